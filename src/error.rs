@@ -1,0 +1,52 @@
+//! One error type for the whole core: every variant names the input it is about and what was wrong.
+
+use std::path::PathBuf;
+
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("{path}:{line}: {msg}")]
+    Pts {
+        path: PathBuf,
+        line: usize,
+        msg: String,
+    },
+    #[error("{path}: not a valid {kind} file: {msg}")]
+    Model {
+        path: PathBuf,
+        kind: &'static str,
+        msg: String,
+    },
+    #[error("{path}: {msg}")]
+    Image { path: PathBuf, msg: String },
+    #[error("{path}: {msg}")]
+    Video { path: PathBuf, msg: String },
+    #[error("{path}:{line}: {msg}")]
+    Csv {
+        path: PathBuf,
+        line: usize,
+        msg: String,
+    },
+    /// Degenerate or non-finite numbers reaching an algorithm (all points equal, NaN, divergence).
+    #[error("{stage}: {msg}")]
+    Numeric { stage: &'static str, msg: String },
+    /// A request that cannot be met with the given arguments (too few frames, k above m, ...).
+    #[error("{0}")]
+    Invalid(String),
+}
+
+pub type Result<T> = std::result::Result<T, Error>;
+
+impl Error {
+    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+        Error::Io {
+            path: path.into(),
+            source,
+        }
+    }
+}

@@ -1,0 +1,1 @@
+//! 3D metrics: e3D and pose (rotation) error.
