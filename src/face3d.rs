@@ -5,8 +5,11 @@
 //! from the camera, so that under the identity rotation the face looks straight at the camera and
 //! the nose tip has the smallest z. Units are centimetres.
 
+use crate::binio::{Reader, Writer};
+use crate::error::{Error, Result};
 use crate::shape::N_POINTS;
 use glam::Vec3;
+use std::path::Path;
 
 /// 68 points in 3D.
 pub type Shape3 = [Vec3; N_POINTS];
@@ -37,5 +40,178 @@ impl FaceModel3d {
             }
         }
         s
+    }
+}
+
+/// The 8 bytes every 3D face model file starts with.
+pub const MAGIC: [u8; 8] = *b"FTFACE3D";
+/// The format version this build writes and reads.
+pub const FORMAT_VERSION: u32 = 1;
+/// At most this many bases in a file (a guard against allocating from a corrupt count).
+pub const MAX_BASES: u32 = 1024;
+
+/// The default model shipped in `assets/`, built by `facetrace build-bases` (see its provenance
+/// string and the README).
+static DEFAULT_MODEL: &[u8] = include_bytes!("../assets/bases.ftb");
+
+/// The 3D model embedded in the binary (`assets/bases.ftb`): 20 bases built from the 300-W
+/// training annotations by the robust NRSfM method.
+pub fn default_model() -> FaceModel3d {
+    FaceModel3d::from_bytes_named(DEFAULT_MODEL, Path::new("<embedded bases.ftb>"))
+        .expect("the embedded 3D face model is valid (checked by tests/nrsfm.rs)")
+}
+
+/// 32-bit FNV-1a, the file's checksum (catches flipped bytes that still parse).
+fn fnv1a(bytes: &[u8]) -> u32 {
+    bytes.iter().fold(0x811C_9DC5u32, |h, &b| {
+        (h ^ b as u32).wrapping_mul(0x0100_0193)
+    })
+}
+
+impl FaceModel3d {
+    /// The file image. Layout (little-endian): magic `FTFACE3D`, u32 version, u32 points (68),
+    /// u32 bases m, u32 length + UTF-8 provenance, 68·3 f32 mean (x, y, z per point), m·68·3
+    /// f32 bases, m f32 variances, u32 FNV-1a checksum of everything before it.
+    pub fn to_bytes(&self) -> Result<Vec<u8>> {
+        self.validate(Path::new("<memory>"))?;
+        let mut w = Writer::new(&MAGIC, FORMAT_VERSION);
+        w.u32(N_POINTS as u32);
+        w.u32(self.bases.len() as u32);
+        w.str(&self.provenance);
+        let flat = |s: &Shape3| s.iter().flat_map(|p| p.to_array()).collect::<Vec<f32>>();
+        w.f32s(&flat(&self.mean));
+        for b in &self.bases {
+            w.f32s(&flat(b));
+        }
+        w.f32s(&self.variances);
+        let sum = fnv1a(&w.bytes);
+        w.u32(sum);
+        Ok(w.bytes)
+    }
+
+    /// Reads a model from its file image (e.g. `include_bytes!`).
+    pub fn from_bytes(bytes: &[u8]) -> Result<FaceModel3d> {
+        FaceModel3d::from_bytes_named(bytes, Path::new("<memory>"))
+    }
+
+    /// As [`FaceModel3d::from_bytes`], naming the input `name` in errors.
+    pub fn from_bytes_named(bytes: &[u8], name: &Path) -> Result<FaceModel3d> {
+        let bad = |msg: String| Error::Model {
+            path: name.to_path_buf(),
+            kind: "3D face model",
+            msg,
+        };
+        if bytes.len() >= MAGIC.len() && bytes[..MAGIC.len()] != MAGIC {
+            return Err(bad(format!(
+                "wrong magic {:?} (expected \"FTFACE3D\"); is this a 3D face model?",
+                String::from_utf8_lossy(&bytes[..MAGIC.len()])
+            )));
+        }
+        if bytes.len() < MAGIC.len() + 4 {
+            return Err(bad(format!(
+                "truncated: {} bytes, shorter than the header",
+                bytes.len()
+            )));
+        }
+        let mut r = Reader::open(bytes, &MAGIC, FORMAT_VERSION).map_err(bad)?;
+        let model = (|| -> std::result::Result<FaceModel3d, String> {
+            let n = r.count("point count", N_POINTS as u32, false)?;
+            if n != N_POINTS {
+                return Err(format!("point count {n}, expected {N_POINTS}"));
+            }
+            let m = r.count("basis count", MAX_BASES, true)?;
+            let provenance = r.str()?;
+            let shape = |r: &mut Reader| -> std::result::Result<Shape3, String> {
+                let v = r.f32s(3 * N_POINTS)?;
+                let mut s = [Vec3::ZERO; N_POINTS];
+                for (p, c) in s.iter_mut().zip(v.chunks_exact(3)) {
+                    *p = Vec3::new(c[0], c[1], c[2]);
+                }
+                Ok(s)
+            };
+            let mean = shape(&mut r)?;
+            let bases = (0..m).map(|_| shape(&mut r)).collect::<std::result::Result<Vec<_>, _>>()?;
+            let variances = r.f32s(m)?;
+            let stored = r.u32()?;
+            r.finish()?;
+            let actual = fnv1a(&bytes[..bytes.len() - 4]);
+            if stored != actual {
+                return Err(format!(
+                    "checksum mismatch (stored {stored:08x}, contents {actual:08x}): the file is corrupt"
+                ));
+            }
+            Ok(FaceModel3d {
+                mean,
+                bases,
+                variances,
+                provenance,
+            })
+        })()
+        .map_err(bad)?;
+        model.validate(name)?;
+        Ok(model)
+    }
+
+    /// Writes the model file.
+    pub fn save(&self, path: &Path) -> Result<()> {
+        let bytes = self.to_bytes().map_err(|e| match e {
+            Error::Model { kind, msg, .. } => Error::Model {
+                path: path.to_path_buf(),
+                kind,
+                msg,
+            },
+            other => other,
+        })?;
+        std::fs::write(path, bytes).map_err(|e| Error::io(path, e))
+    }
+
+    /// Reads a model file.
+    pub fn load(path: &Path) -> Result<FaceModel3d> {
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        FaceModel3d::from_bytes_named(&bytes, path)
+    }
+
+    /// Consistency that the type cannot express: one variance per basis, all numbers finite,
+    /// variances not negative.
+    fn validate(&self, name: &Path) -> Result<()> {
+        let bad = |msg: String| Error::Model {
+            path: name.to_path_buf(),
+            kind: "3D face model",
+            msg,
+        };
+        if self.variances.len() != self.bases.len() {
+            return Err(bad(format!(
+                "{} bases but {} variances",
+                self.bases.len(),
+                self.variances.len()
+            )));
+        }
+        if self.bases.len() > MAX_BASES as usize {
+            return Err(bad(format!(
+                "{} bases, at most {MAX_BASES}",
+                self.bases.len()
+            )));
+        }
+        if !self.mean.iter().all(|p| p.is_finite()) {
+            return Err(bad("the mean shape has a non-finite coordinate".into()));
+        }
+        if let Some(k) = self
+            .bases
+            .iter()
+            .position(|b| !b.iter().all(|p| p.is_finite()))
+        {
+            return Err(bad(format!("basis {k} has a non-finite coordinate")));
+        }
+        if let Some(k) = self
+            .variances
+            .iter()
+            .position(|v| !(v.is_finite() && *v >= 0.0))
+        {
+            return Err(bad(format!(
+                "variance {k} is {} (must be finite and ≥ 0)",
+                self.variances[k]
+            )));
+        }
+        Ok(())
     }
 }

@@ -2,9 +2,22 @@
 //!
 //! The headless core, one module per stage of the method. It depends on no GUI or GPU crate.
 
+pub mod asm;
+pub mod binio;
+pub mod camera;
+pub mod detect;
 pub mod error;
 pub mod face3d;
+pub mod fit;
+pub mod gray;
+pub mod ict;
+pub mod meanface;
 pub mod metrics;
+pub mod nrsfm;
+pub mod overlay;
+pub mod plot;
 pub mod shape;
+pub mod track_csv;
+pub mod video;
 
 pub use error::{Error, Result};

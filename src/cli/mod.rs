@@ -2,6 +2,21 @@
 
 use clap::{Parser, Subcommand};
 
+mod bench_fit;
+mod bench_nrsfm;
+mod build_bases;
+mod eval_fit;
+mod build_mean_face;
+mod eval_landmarks;
+mod eval_nrsfm;
+mod fit_common;
+mod landmarks;
+mod plots;
+pub mod progress;
+mod rms_vs_k;
+mod train_asm;
+mod video_info;
+
 #[derive(Parser)]
 #[command(name = "facetrace", version, about = "Recover a 3D face from monocular video (Sun & Yao 2009)")]
 pub struct Cli {
@@ -10,15 +25,49 @@ pub struct Cli {
 }
 
 #[derive(Subcommand)]
-pub enum Command {}
+pub enum Command {
+    /// Average annotated faces into a statistical mean face (PNG + .pts).
+    BuildMeanFace(build_mean_face::Args),
+    /// Train the Active Shape Model on folders of annotated faces (.pts + image).
+    TrainAsm(train_asm::Args),
+    /// Find the 68 landmarks in one image.
+    Landmarks(landmarks::Args),
+    /// Landmark accuracy (300-W NME) and speed on folders of annotated faces.
+    EvalLandmarks(eval_landmarks::Args),
+    /// Format, size, frame rate and frame count of a video; `--decode` measures decode speed.
+    VideoInfo(video_info::Args),
+    /// Per-frame 3D fit against ICT 3D truth: pose error and e3D per k, λ and noise level.
+    EvalFit(eval_fit::Args),
+    /// The paper's figure 7: per-frame RMS reprojection error of a 2D track for several k, with
+    /// a held-out error.
+    RmsVsK(rms_vs_k::Args),
+    /// Time of the warm-started per-frame fit, µs per frame, for several k.
+    BenchFit(bench_fit::Args),
+    /// 3D deformation bases from 2D landmarks (a track CSV or .pts folders) by NRSfM.
+    BuildBases(build_bases::Args),
+    /// NRSfM against ICT 3D truth: e3D and pose error per method, m, F, noise and projection.
+    EvalNrsfm(eval_nrsfm::Args),
+    /// Time of NRSfM on synthetic data (default 5000 frames, 20 bases).
+    BenchNrsfm(bench_nrsfm::Args),
+}
 
 /// Runs the chosen subcommand; errors are printed by `main`.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
-    match cli.command {
-        None => {
-            println!("facetrace: no command given; see `facetrace --help`");
-            Ok(())
-        }
-        Some(c) => match c {},
+    let Some(command) = cli.command else {
+        println!("facetrace: no command given; see `facetrace --help`");
+        return Ok(());
+    };
+    match command {
+        Command::BuildMeanFace(a) => build_mean_face::run(a),
+        Command::TrainAsm(a) => train_asm::run(a),
+        Command::Landmarks(a) => landmarks::run(a),
+        Command::EvalLandmarks(a) => eval_landmarks::run(a),
+        Command::VideoInfo(a) => video_info::run(a),
+        Command::EvalFit(a) => eval_fit::run(a),
+        Command::RmsVsK(a) => rms_vs_k::run(a),
+        Command::BenchFit(a) => bench_fit::run(a),
+        Command::BuildBases(a) => build_bases::run(a),
+        Command::EvalNrsfm(a) => eval_nrsfm::run(a),
+        Command::BenchNrsfm(a) => bench_nrsfm::run(a),
     }
 }

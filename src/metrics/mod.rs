@@ -3,3 +3,90 @@
 
 mod shape3d;
 pub use shape3d::*;
+
+use crate::shape::Shape;
+
+/// 300-W normalised mean error: mean point-to-point error over the outer-eye-corner distance of
+/// the truth.
+pub fn nme(estimate: &Shape, truth: &Shape) -> f32 {
+    estimate.mean_distance(truth) / truth.outer_eye_distance().max(1e-6)
+}
+
+/// NME above this counts as a failure (300-W convention).
+pub const FAILURE_NME: f32 = 0.08;
+
+/// Summary of a set of per-face errors (fractions, not percent).
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct ErrorSummary {
+    pub count: usize,
+    pub mean: f32,
+    pub median: f32,
+    pub p95: f32,
+    pub failure_rate: f32,
+    /// Area under the cumulative error curve up to 8 %, divided by 0.08 (1 = every face perfect).
+    pub auc_08: f32,
+}
+
+pub fn summarise(errors: &[f32]) -> ErrorSummary {
+    let mut e: Vec<f32> = errors.iter().copied().filter(|v| v.is_finite()).collect();
+    e.sort_by(|a, b| a.total_cmp(b));
+    let n = e.len();
+    if n == 0 {
+        return ErrorSummary {
+            count: 0,
+            mean: f32::NAN,
+            median: f32::NAN,
+            p95: f32::NAN,
+            failure_rate: f32::NAN,
+            auc_08: f32::NAN,
+        };
+    }
+    let quantile = |q: f32| e[((q * (n - 1) as f32).round() as usize).min(n - 1)];
+    // AUC by the trapezoid rule on a fine grid of thresholds.
+    let steps = 800;
+    let mut auc = 0.0;
+    let mut prev = 0.0;
+    for s in 1..=steps {
+        let t = FAILURE_NME * s as f32 / steps as f32;
+        let frac = e.partition_point(|&v| v <= t) as f32 / n as f32;
+        auc += 0.5 * (prev + frac) / steps as f32;
+        prev = frac;
+    }
+    ErrorSummary {
+        count: n,
+        mean: e.iter().sum::<f32>() / n as f32,
+        median: quantile(0.5),
+        p95: quantile(0.95),
+        failure_rate: e.iter().filter(|&&v| v > FAILURE_NME).count() as f32 / n as f32,
+        auc_08: auc,
+    }
+}
+
+/// The cumulative error distribution: (error, fraction of faces with at most that error),
+/// for plotting.
+pub fn cumulative_curve(errors: &[f32], max_error: f32, steps: usize) -> Vec<(f64, f64)> {
+    let mut e: Vec<f32> = errors.iter().copied().filter(|v| v.is_finite()).collect();
+    e.sort_by(|a, b| a.total_cmp(b));
+    let n = e.len().max(1) as f64;
+    (0..=steps)
+        .map(|s| {
+            let t = max_error * s as f32 / steps as f32;
+            (t as f64, e.partition_point(|&v| v <= t) as f64 / n)
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn summary_of_known_errors() {
+        let s = summarise(&[0.01, 0.02, 0.03, 0.10]);
+        assert!((s.mean - 0.04).abs() < 1e-6);
+        assert!((s.failure_rate - 0.25).abs() < 1e-6);
+        // Three faces of four below 8 %: 0.75 minus the ramps up to 1, 2 and 3 %.
+        let expected = 0.75 - (0.01 + 0.02 + 0.03) / 4.0 / 0.08;
+        assert!((s.auc_08 - expected).abs() < 0.01, "{}", s.auc_08);
+    }
+}

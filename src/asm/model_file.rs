@@ -1,0 +1,148 @@
+//! The ASM model file: magic `FTASM`, a format version, then the configuration, the shape model,
+//! the box placement and every profile model, all little-endian f32/u32.
+
+use super::regression::{Cascade, Stage, FEATURES};
+use super::{AsmConfig, AsmModel, BoxPlacement, ProfileModel, ShapeModel};
+use crate::binio::{Reader, Writer};
+use crate::error::{Error, Result};
+use crate::shape::{Shape, N_POINTS};
+use glam::Vec2;
+use std::path::Path;
+
+const MAGIC: &[u8; 8] = b"FTASM\0\0\0";
+const VERSION: u32 = 1;
+
+impl AsmModel {
+    pub fn to_bytes(&self) -> Vec<u8> {
+        let mut w = Writer::new(MAGIC, VERSION);
+        w.str(&self.provenance);
+        let c = &self.config;
+        w.u32(c.levels as u32);
+        w.u32(c.profile_half as u32);
+        w.f32(c.frame_radius);
+        w.u32(c.crop as u32);
+        w.u32(self.shape.modes.len() as u32);
+        w.f32s(&self.shape.mean.to_flat());
+        w.f32s(&self.shape.eigenvalues);
+        for m in &self.shape.modes {
+            w.f32s(m);
+        }
+        w.f32(self.placement.radius);
+        w.f32(self.placement.offset.x);
+        w.f32(self.placement.offset.y);
+        for level in &self.profiles {
+            for p in level {
+                w.f32s(&p.mean);
+                w.f32s(&p.inv_cov);
+            }
+        }
+        match &self.cascade {
+            None => w.u32(0),
+            Some(c) => {
+                w.u32(c.stages.len() as u32);
+                w.f32s(&c.reference.to_flat());
+                for st in &c.stages {
+                    w.f32(st.spacing);
+                    w.f32s(&st.weights);
+                }
+            }
+        }
+        w.bytes
+    }
+
+    /// Parses a model; `path` only names the input in errors.
+    pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<AsmModel> {
+        parse(bytes).map_err(|msg| Error::Model {
+            path: path.to_path_buf(),
+            kind: "facetrace ASM model",
+            msg,
+        })
+    }
+
+    pub fn load(path: &Path) -> Result<AsmModel> {
+        let bytes = std::fs::read(path).map_err(|e| Error::io(path, e))?;
+        AsmModel::from_bytes(&bytes, path)
+    }
+
+    pub fn save(&self, path: &Path) -> Result<()> {
+        std::fs::write(path, self.to_bytes()).map_err(|e| Error::io(path, e))
+    }
+}
+
+fn parse(bytes: &[u8]) -> std::result::Result<AsmModel, String> {
+    let mut r = Reader::open(bytes, MAGIC, VERSION)?;
+    let provenance = r.str()?;
+    let levels = r.count("levels", 8, false)?;
+    let profile_half = r.count("profile half-length", 15, false)?;
+    let frame_radius = r.f32()?;
+    let crop = r.count("crop size", 4096, false)?;
+    if frame_radius <= 0.0 || frame_radius * 2.0 > crop as f32 {
+        return Err(format!("frame radius {frame_radius} does not fit a crop of {crop}"));
+    }
+    let n_modes = r.count("shape modes", 2 * N_POINTS as u32, false)?;
+    let mean = Shape::from_flat(&r.f32s(2 * N_POINTS)?);
+    let eigenvalues = r.f32s(n_modes)?;
+    if eigenvalues.iter().any(|&l| l < 0.0) {
+        return Err("a shape-mode variance is negative".into());
+    }
+    let modes = (0..n_modes)
+        .map(|_| {
+            let v = r.f32s(2 * N_POINTS)?;
+            let mut m = [0.0; 2 * N_POINTS];
+            m.copy_from_slice(&v);
+            Ok(m)
+        })
+        .collect::<std::result::Result<Vec<_>, String>>()?;
+    let placement = BoxPlacement {
+        radius: r.f32()?,
+        offset: Vec2::new(r.f32()?, r.f32()?),
+    };
+    let len = 2 * profile_half + 1;
+    let mut profiles = Vec::with_capacity(levels);
+    for _ in 0..levels {
+        let mut level = Vec::with_capacity(N_POINTS);
+        for _ in 0..N_POINTS {
+            level.push(ProfileModel {
+                mean: r.f32s(len)?,
+                inv_cov: r.f32s(len * len)?,
+            });
+        }
+        profiles.push(level);
+    }
+    let n_stages = r.count("regression stages", 16, true)?;
+    let cascade = if n_stages == 0 {
+        None
+    } else {
+        let reference = Shape::from_flat(&r.f32s(2 * N_POINTS)?);
+        let mut stages = Vec::with_capacity(n_stages);
+        for _ in 0..n_stages {
+            let spacing = r.f32()?;
+            if spacing <= 0.0 {
+                return Err(format!("regression stage spacing {spacing} is not positive"));
+            }
+            stages.push(Stage {
+                spacing,
+                weights: r.f32s(FEATURES * 2 * N_POINTS)?,
+            });
+        }
+        Some(Cascade { reference, stages })
+    };
+    r.finish()?;
+    Ok(AsmModel {
+        cascade,
+        config: AsmConfig {
+            levels,
+            profile_half,
+            frame_radius,
+            crop,
+        },
+        shape: ShapeModel {
+            mean,
+            modes,
+            eigenvalues,
+        },
+        profiles,
+        placement,
+        provenance,
+    })
+}

@@ -1,0 +1,194 @@
+//! ASM search (paper §1.1): coarse to fine over the pyramid, move each landmark to the best
+//! candidate along its normal, then project onto the shape model; iterate to convergence.
+
+use super::{profile, AsmModel, FaceFrame};
+use crate::gray::GrayImage;
+use crate::shape::{Shape, N_POINTS};
+
+/// How candidates are scored and when a level stops.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SearchOptions {
+    /// Weight the Mahalanobis distance by edge strength, `(C − K)·d` (paper eq. 3).
+    pub edge_weighted: bool,
+    /// The constant C of eq. 3 (400 for 8-bit grey in the paper).
+    pub edge_c: f32,
+    /// Candidates tried on each side of the current point, in pixels of the level.
+    pub search_half: usize,
+    pub max_iters_per_level: usize,
+    /// Shape parameters are limited to ±`b_limit`·√λ.
+    pub b_limit: f32,
+    /// Refine with the learned regression cascade instead of the profile search (when the
+    /// model has one).
+    pub regression: bool,
+    /// Pyramid levels searched, finest first (at most the model's).
+    pub levels: usize,
+    /// A level has converged when this fraction of points moved at most half the search range.
+    pub converged_fraction: f32,
+}
+
+impl SearchOptions {
+    /// The paper's configuration: edge-weighted grey profiles over 3 levels.
+    pub fn paper() -> SearchOptions {
+        SearchOptions {
+            edge_weighted: true,
+            edge_c: 400.0,
+            search_half: 3,
+            max_iters_per_level: 8,
+            b_limit: 3.0,
+            converged_fraction: 0.9,
+            levels: 3,
+            regression: false,
+        }
+    }
+
+    /// The classic profile search without the edge weighting.
+    pub fn profiles() -> SearchOptions {
+        SearchOptions {
+            edge_weighted: false,
+            ..SearchOptions::paper()
+        }
+    }
+}
+
+impl Default for SearchOptions {
+    /// facetrace's default: the learned regression cascade.
+    fn default() -> Self {
+        SearchOptions {
+            regression: true,
+            ..SearchOptions::profiles()
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct SearchResult {
+    /// The found shape in image pixels.
+    pub shape: Shape,
+    /// Mean over landmarks of the best candidate's Mahalanobis distance per profile value at
+    /// the finest level: low when every landmark found a profile like its training profiles.
+    pub profile_cost: f32,
+    /// Mean of bⱼ²/λⱼ: how far the shape is from the mean in units of the training spread.
+    pub shape_cost: f32,
+    pub iterations: usize,
+    /// Shape parameters that hit their limit in the last projection.
+    pub clamped: usize,
+}
+
+/// Fits the model to `img` starting from `init` (image pixels).
+pub fn search(model: &AsmModel, img: &GrayImage, init: &Shape, opts: &SearchOptions) -> SearchResult {
+    match (&model.cascade, opts.regression) {
+        (Some(cascade), true) => {
+            let shape = cascade.run(img, init);
+            let proj = model.shape.project(&shape, None, opts.b_limit);
+            SearchResult {
+                shape,
+                profile_cost: profile_cost(model, img, &shape),
+                shape_cost: shape_cost(model, &proj.b),
+                iterations: cascade.stages.len(),
+                clamped: proj.clamped,
+            }
+        }
+        _ => profile_search(model, img, init, opts),
+    }
+}
+
+/// Mean Mahalanobis distance per profile value of the finest level's profiles at `shape`.
+pub fn profile_cost(model: &AsmModel, img: &GrayImage, shape: &Shape) -> f32 {
+    let frame = FaceFrame::for_shape(shape, &model.config);
+    let normals = profile::normals(shape);
+    let half = model.config.profile_half;
+    let mut buf = [0.0f32; 32];
+    let buf = &mut buf[..2 * half + 1];
+    let mut total = 0.0;
+    for i in 0..N_POINTS {
+        // One frame pixel along the normal is 1/scale image pixels.
+        profile::derivatives(img, shape[i], normals[i] / frame.scale, half, buf);
+        profile::normalise(buf);
+        total += model.profiles[0][i].mahalanobis(buf);
+    }
+    total / (N_POINTS * buf.len()) as f32
+}
+
+fn shape_cost(model: &AsmModel, b: &[f32]) -> f32 {
+    b.iter()
+        .zip(&model.shape.eigenvalues)
+        .map(|(b, l)| b * b / l.max(1e-12))
+        .sum::<f32>()
+        / b.len().max(1) as f32
+}
+
+fn profile_search(model: &AsmModel, img: &GrayImage, init: &Shape, opts: &SearchOptions) -> SearchResult {
+    let config = &model.config;
+    let frame = FaceFrame::for_shape(init, config);
+    let pyr = frame.pyramid(img, config);
+    let k = config.profile_half;
+    let len = 2 * k + 1;
+    let ns = opts.search_half;
+    let span = ns + k;
+    let mut long = vec![0.0f32; 2 * span + 1];
+    let mut window = [0.0f32; 32];
+    let mut cur = frame.to_frame(init);
+    let mut iterations = 0;
+    let mut profile_cost = 0.0;
+    let mut last = None;
+    for level in (0..opts.levels.clamp(1, config.levels)).rev() {
+        let limg = &pyr[level];
+        let models = &model.profiles[level];
+        for _ in 0..opts.max_iters_per_level {
+            iterations += 1;
+            let mut ls = cur;
+            for p in ls.0.iter_mut() {
+                *p = profile::to_level(*p, level);
+            }
+            let normals = profile::normals(&ls);
+            let mut target = ls;
+            let mut close = 0;
+            let mut cost_sum = 0.0;
+            for i in 0..N_POINTS {
+                let n = normals[i];
+                profile::derivatives(limg, ls[i], n, span, &mut long);
+                let mut best = (f32::INFINITY, 0isize, f32::INFINITY);
+                for j in 0..=2 * ns {
+                    let w = &mut window[..len];
+                    w.copy_from_slice(&long[j..j + len]);
+                    profile::normalise(w);
+                    let d = models[i].mahalanobis(w);
+                    let offset = j as isize - ns as isize;
+                    let score = if opts.edge_weighted {
+                        let q = ls[i] + n * offset as f32;
+                        let edge = limg.sobel_at(q.x.round() as isize, q.y.round() as isize);
+                        (opts.edge_c - edge).max(1.0) * d
+                    } else {
+                        d
+                    };
+                    if score < best.0 {
+                        best = (score, offset, d);
+                    }
+                }
+                if best.1.unsigned_abs() * 2 <= ns {
+                    close += 1;
+                }
+                cost_sum += best.2;
+                target[i] = ls[i] + n * best.1 as f32;
+            }
+            profile_cost = cost_sum / (N_POINTS * len) as f32;
+            for p in target.0.iter_mut() {
+                *p = profile::from_level(*p, level);
+            }
+            let proj = model.shape.project(&target, None, opts.b_limit);
+            cur = proj.shape;
+            last = Some(proj);
+            if close as f32 >= opts.converged_fraction * N_POINTS as f32 {
+                break;
+            }
+        }
+    }
+    let proj = last.expect("at least one iteration ran");
+    SearchResult {
+        shape: frame.to_image(&cur),
+        profile_cost,
+        shape_cost: shape_cost(model, &proj.b),
+        iterations,
+        clamped: proj.clamped,
+    }
+}

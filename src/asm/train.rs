@@ -1,0 +1,364 @@
+//! ASM training: Procrustes + PCA shape model, per-level per-landmark profile Gaussians, and the
+//! placement of the mean shape in the detector's boxes.
+
+use super::{profile, regression, AsmConfig, AsmModel, BoxPlacement, FaceFrame, ProfileModel, ShapeModel};
+use crate::detect::{Detector, FaceBox};
+use crate::error::{Error, Result};
+use crate::gray::GrayImage;
+use crate::shape::{read_pts, Shape, N_POINTS};
+use glam::Vec2;
+use std::path::{Path, PathBuf};
+
+/// An annotated face on disk: an image and its `.pts`.
+#[derive(Clone, Debug)]
+pub struct AnnotatedFace {
+    pub image: PathBuf,
+    pub shape: Shape,
+}
+
+/// Every `.pts` in the folders with an image of the same stem (`.jpg`, `.jpeg` or `.png`),
+/// sorted by path.
+pub fn list_faces(dirs: &[PathBuf]) -> Result<Vec<AnnotatedFace>> {
+    let mut out = Vec::new();
+    for dir in dirs {
+        let entries = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
+        let mut pts: Vec<PathBuf> = entries
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|x| x == "pts"))
+            .collect();
+        pts.sort();
+        for p in pts {
+            let image = ["jpg", "jpeg", "png"]
+                .iter()
+                .map(|ext| p.with_extension(ext))
+                .find(|i| i.exists())
+                .ok_or_else(|| Error::Image {
+                    path: p.clone(),
+                    msg: "no image (.jpg, .jpeg or .png) with the same name".into(),
+                })?;
+            out.push(AnnotatedFace {
+                image,
+                shape: read_pts(&p)?,
+            });
+        }
+    }
+    if out.is_empty() {
+        return Err(Error::Invalid(format!(
+            "no annotated faces (.pts + image) in {}",
+            dirs.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", ")
+        )));
+    }
+    Ok(out)
+}
+
+pub fn load_gray(path: &Path) -> Result<GrayImage> {
+    let img = ::image::open(path).map_err(|e| Error::Image {
+        path: path.to_path_buf(),
+        msg: e.to_string(),
+    })?;
+    Ok(GrayImage::from_luma8(&img.to_luma8()))
+}
+
+/// The left-right mirror of an image.
+pub fn mirror_image(img: &GrayImage) -> GrayImage {
+    let mut out = img.clone();
+    for y in 0..img.height {
+        let row = &mut out.data[y * img.width..(y + 1) * img.width];
+        row.reverse();
+    }
+    out
+}
+
+#[derive(Clone, Debug)]
+pub struct TrainOptions {
+    pub config: AsmConfig,
+    /// Add the mirror image of every face (with the point order mirrored).
+    pub mirror: bool,
+    /// Fraction of shape variance the PCA keeps.
+    pub keep_variance: f64,
+    /// Ridge added to each profile covariance, as a fraction of its mean diagonal.
+    pub ridge: f32,
+    /// Descriptor spacing of each regression stage (frame pixels); empty: no refinement.
+    pub regression_spacings: Vec<f32>,
+    /// Starts per training view for the regression: the detector's box, then perturbed copies.
+    pub regression_starts: usize,
+    /// Ridge penalty of the regression, relative to the mean feature energy.
+    pub regression_ridge: f32,
+}
+
+impl Default for TrainOptions {
+    fn default() -> Self {
+        TrainOptions {
+            config: AsmConfig::default(),
+            mirror: true,
+            keep_variance: 0.98,
+            ridge: 0.05,
+            regression_spacings: vec![6.0, 4.0, 3.0, 2.0],
+            regression_starts: 4,
+            regression_ridge: 0.5,
+        }
+    }
+}
+
+#[derive(Clone, Debug)]
+pub struct TrainReport {
+    pub faces: usize,
+    pub shapes: usize,
+    pub detected: usize,
+    /// Variance share of each kept shape mode.
+    pub mode_shares: Vec<f64>,
+    /// Mean landmark error of the regression's training starts before each stage and after the
+    /// last, in frame pixels (shape RMS radius 50 px).
+    pub regression_errors: Vec<f32>,
+}
+
+/// Running sums for one profile Gaussian.
+struct ProfileStats {
+    n: f64,
+    sum: Vec<f64>,
+    outer: Vec<f64>,
+}
+
+impl ProfileStats {
+    fn new(len: usize) -> Self {
+        ProfileStats {
+            n: 0.0,
+            sum: vec![0.0; len],
+            outer: vec![0.0; len * len],
+        }
+    }
+
+    fn add(&mut self, l: &[f32]) {
+        let len = self.sum.len();
+        self.n += 1.0;
+        for r in 0..len {
+            self.sum[r] += l[r] as f64;
+            for c in 0..len {
+                self.outer[r * len + c] += (l[r] * l[c]) as f64;
+            }
+        }
+    }
+
+    fn model(&self, ridge: f32) -> ProfileModel {
+        let len = self.sum.len();
+        let n = self.n.max(2.0);
+        let mean: Vec<f64> = self.sum.iter().map(|s| s / n).collect();
+        let mut cov = nalgebra::DMatrix::<f64>::zeros(len, len);
+        for r in 0..len {
+            for c in 0..len {
+                cov[(r, c)] = (self.outer[r * len + c] - n * mean[r] * mean[c]) / (n - 1.0);
+            }
+        }
+        let mean_diag = cov.trace() / len as f64;
+        for r in 0..len {
+            cov[(r, r)] += ridge as f64 * mean_diag + 1e-9;
+        }
+        let inv = cov
+            .try_inverse()
+            .unwrap_or_else(|| nalgebra::DMatrix::identity(len, len));
+        ProfileModel {
+            mean: mean.iter().map(|&v| v as f32).collect(),
+            inv_cov: inv.iter().map(|&v| v as f32).collect(),
+        }
+    }
+}
+
+/// Trains an ASM on annotated faces; `progress(done, total)` is called after each face.
+pub fn train(
+    faces: &[AnnotatedFace],
+    opts: &TrainOptions,
+    provenance: &str,
+    progress: &mut dyn FnMut(usize, usize),
+) -> Result<(AsmModel, TrainReport)> {
+    let config = opts.config;
+    let len = 2 * config.profile_half + 1;
+    let mut stats: Vec<Vec<ProfileStats>> = (0..config.levels)
+        .map(|_| (0..N_POINTS).map(|_| ProfileStats::new(len)).collect())
+        .collect();
+    let mut shapes = Vec::new();
+    let mut radii = Vec::new();
+    let mut offsets = Vec::new();
+    let mut detector = Detector::new();
+    let mut profile_buf = vec![0.0; len];
+    // Each view (a face or its mirror image) with its pyramid and the detector's box, kept for
+    // the regression stage.
+    let mut kept: Vec<(regression::Pyramid, Shape, Option<FaceBox>)> = Vec::new();
+    for (done, face) in faces.iter().enumerate() {
+        if !face.shape.is_finite() || face.shape.rms_radius() < 1.0 {
+            return Err(Error::Invalid(format!(
+                "{}: degenerate annotation (points coincide or are not finite)",
+                face.image.display()
+            )));
+        }
+        let img = load_gray(&face.image)?;
+        // Where the detector puts this face: the largest box holding the landmarks' centroid.
+        let c = face.shape.centroid();
+        let found = detector
+            .detect(&img)
+            .into_iter()
+            .filter(|b| b.contains(c))
+            .max_by(|a, b| a.area().total_cmp(&b.area()));
+        if let Some(b) = found {
+            radii.push(face.shape.rms_radius() / b.width);
+            offsets.push((c - b.centre()) / b.width);
+        }
+        let mut views = vec![(img, face.shape, found)];
+        if opts.mirror {
+            let m = mirror_image(&views[0].0);
+            let w = views[0].0.width as f32;
+            let axis = 0.5 * (w - 1.0);
+            let mirrored_box = found.map(|b| FaceBox {
+                x: w - 1.0 - b.x - b.width,
+                ..b
+            });
+            views.push((m, face.shape.mirrored(axis), mirrored_box));
+        }
+        for (img, shape, found) in views {
+            let shape = &shape;
+            let frame = FaceFrame::for_shape(shape, &config);
+            let pyr = frame.pyramid(&img, &config);
+            let fs = frame.to_frame(shape);
+            for (level, limg) in pyr.iter().enumerate() {
+                let mut ls = fs;
+                for p in ls.0.iter_mut() {
+                    *p = profile::to_level(*p, level);
+                }
+                let normals = profile::normals(&ls);
+                for i in 0..N_POINTS {
+                    profile::derivatives(limg, ls[i], normals[i], config.profile_half, &mut profile_buf);
+                    profile::normalise(&mut profile_buf);
+                    stats[level][i].add(&profile_buf);
+                }
+            }
+            shapes.push(*shape);
+            if !opts.regression_spacings.is_empty() {
+                kept.push((regression::Pyramid::new(&img), *shape, found));
+            }
+        }
+        progress(done + 1, faces.len());
+    }
+    let (aligned, mean) = super::shape_model::procrustes(&shapes);
+    let (shape_model, mode_shares) = ShapeModel::train(&aligned, &mean, opts.keep_variance);
+    if radii.is_empty() {
+        return Err(Error::Invalid(
+            "the face detector found none of the training faces; cannot learn where faces sit in its boxes"
+                .into(),
+        ));
+    }
+    let placement = BoxPlacement {
+        radius: median(&mut radii),
+        offset: Vec2::new(
+            median(&mut offsets.iter().map(|o| o.x).collect::<Vec<_>>()),
+            median(&mut offsets.iter().map(|o| o.y).collect::<Vec<_>>()),
+        ),
+    };
+    let mut model = AsmModel {
+        config,
+        shape: shape_model,
+        profiles: Vec::new(),
+        placement,
+        cascade: None,
+        provenance: provenance.to_string(),
+    };
+    let mut regression_errors = Vec::new();
+    if !opts.regression_spacings.is_empty() {
+        let (cascade, errors) = train_regression(&model, &kept, opts, progress);
+        model.cascade = Some(cascade);
+        regression_errors = errors;
+    }
+    model.profiles = stats
+        .iter()
+        .map(|level| level.iter().map(|s| s.model(opts.ridge)).collect())
+        .collect();
+    let report = TrainReport {
+        faces: faces.len(),
+        shapes: shapes.len(),
+        detected: radii.len(),
+        mode_shares,
+        regression_errors,
+    };
+    Ok((model, report))
+}
+
+/// Trains the regression cascade from starts like those the search will meet: the mean shape in
+/// the detector's box (or fitted to the annotation's bounding box where the detector missed),
+/// and copies of it moved by random similarities.
+fn train_regression(
+    model: &AsmModel,
+    views: &[(regression::Pyramid, Shape, Option<FaceBox>)],
+    opts: &TrainOptions,
+    progress: &mut dyn FnMut(usize, usize),
+) -> (regression::Cascade, Vec<f32>) {
+    let mut rng = SplitMix(0x5eed_f00d);
+    let mut samples = Vec::with_capacity(views.len() * opts.regression_starts);
+    for (pyramid, truth, found) in views {
+        let base = match found {
+            Some(b) => model.shape_in_box(b),
+            None => {
+                let (min, max) = truth.bbox();
+                model.shape_in_bbox(min, max)
+            }
+        };
+        for k in 0..opts.regression_starts {
+            let current = if k == 0 {
+                base
+            } else {
+                let r = base.rms_radius();
+                let c = base.centroid();
+                let scale = (0.06 * rng.normal()).exp();
+                let angle = (6.0f32).to_radians() * rng.normal();
+                let shift = Vec2::new(rng.normal(), rng.normal()) * 0.06 * r;
+                let mut s = base;
+                for p in s.0.iter_mut() {
+                    *p = Vec2::from_angle(angle).rotate(*p - c) * scale + c + shift;
+                }
+                s
+            };
+            samples.push(regression::Sample {
+                pyramid,
+                truth: *truth,
+                current,
+            });
+        }
+    }
+    let reference = model.shape.mean.transformed(
+        regression::FRAME_RADIUS / model.shape.mean.rms_radius(),
+        0.0,
+        Vec2::ZERO,
+    );
+    regression::train(
+        reference,
+        &mut samples,
+        &opts.regression_spacings,
+        opts.regression_ridge,
+        progress,
+    )
+}
+
+/// A small deterministic generator (SplitMix64) so training is reproducible.
+struct SplitMix(u64);
+
+impl SplitMix {
+    fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9e37_79b9_7f4a_7c15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^ (z >> 31)
+    }
+
+    fn uniform(&mut self) -> f32 {
+        ((self.next_u64() >> 40) as f32 + 0.5) / (1u64 << 24) as f32
+    }
+
+    /// A standard normal sample (Box-Muller).
+    fn normal(&mut self) -> f32 {
+        let (u, v) = (self.uniform(), self.uniform());
+        (-2.0 * u.ln()).sqrt() * (std::f32::consts::TAU * v).cos()
+    }
+}
+
+fn median(v: &mut [f32]) -> f32 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}

@@ -1,0 +1,230 @@
+//! `facetrace build-bases`: 3D deformation bases from 2D landmarks (a track CSV or folders of
+//! `.pts` stills) by non-rigid structure from motion.
+
+use anyhow::Context;
+use facetrace::nrsfm::{self, Measurements, Method, Options};
+use facetrace::plot::{LinePlot, Series};
+use facetrace::shape::{read_pts, Shape};
+use facetrace::track_csv::read_track;
+use std::path::{Path, PathBuf};
+
+#[derive(clap::Args)]
+#[command(group(clap::ArgGroup::new("input").required(true).args(["track", "pts"])))]
+pub struct Args {
+    /// A track CSV (`frame,timestamp,success,confidence,x_0..,y_0..` or dlib's `frame,x0,y0,..`).
+    #[arg(long)]
+    track: Option<PathBuf>,
+    /// Folders of 300-W `.pts` files; each face is one "frame".
+    #[arg(long, num_args = 1..)]
+    pts: Vec<PathBuf>,
+    /// Number of deformation bases m.
+    #[arg(long, default_value_t = 20)]
+    bases: usize,
+    /// `paper` (SVD + corrective matrix) or `robust` (rigid start + EM-PPCA).
+    #[arg(long, default_value = "robust")]
+    method: Method,
+    /// Add each `.pts` face's mirror image too (left-right flipped, point order mirrored).
+    #[arg(long)]
+    mirror: bool,
+    /// Where to write the model (.ftb).
+    #[arg(long)]
+    out: PathBuf,
+    /// Where to draw the singular-value spectrum (default: the model path with `.spectrum.png`).
+    #[arg(long)]
+    spectrum_png: Option<PathBuf>,
+    /// Most EM (robust) or G-fit (paper) iterations.
+    #[arg(long, default_value_t = Options::default().max_iterations)]
+    max_iterations: usize,
+    /// Provenance text stored in the model (default: the data and method, in words).
+    #[arg(long)]
+    provenance: Option<String>,
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let start = std::time::Instant::now();
+    let (shapes, source) = if let Some(track) = &a.track {
+        let t = read_track(track)?;
+        let lost = t.rows.iter().filter(|r| r.shape.is_none()).count();
+        eprintln!(
+            "{}: {} frames, {} lost",
+            track.display(),
+            t.rows.len(),
+            lost
+        );
+        (t.shapes(), format!("the track {}", file_name(track)))
+    } else {
+        let mut shapes = Vec::new();
+        let mut files = 0;
+        for dir in &a.pts {
+            let mut paths: Vec<PathBuf> = std::fs::read_dir(dir)
+                .with_context(|| format!("{}: cannot list the folder", dir.display()))?
+                .filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.extension().is_some_and(|x| x == "pts"))
+                .collect();
+            paths.sort();
+            if paths.is_empty() {
+                anyhow::bail!("{}: no .pts files", dir.display());
+            }
+            for p in &paths {
+                let s = read_pts(p)?;
+                shapes.push(Some(s));
+                if a.mirror {
+                    shapes.push(Some(mirror(&s)));
+                }
+            }
+            files += paths.len();
+        }
+        eprintln!(
+            "{} faces from {} folders{}",
+            files,
+            a.pts.len(),
+            if a.mirror { " (+ mirror images)" } else { "" }
+        );
+        let dirs: Vec<String> = a.pts.iter().map(|d| d.display().to_string()).collect();
+        (
+            shapes,
+            format!(
+                "{} 300-W .pts annotations from {}{}",
+                files,
+                dirs.join(", "),
+                if a.mirror {
+                    " and their mirror images"
+                } else {
+                    ""
+                }
+            ),
+        )
+    };
+    let w = Measurements::from_shapes(&shapes)?;
+    let provenance = a.provenance.clone().unwrap_or_else(|| {
+        format!(
+            "built by `facetrace build-bases --method {} --bases {}` (non-rigid structure from motion) from {} ({} frames)",
+            a.method,
+            a.bases,
+            source,
+            w.num_frames()
+        )
+    });
+    let opts = Options {
+        max_iterations: a.max_iterations,
+        provenance,
+        ..Options::default()
+    };
+    let mut last = String::new();
+    let rec = nrsfm::factorize_with(&w, a.bases, a.method, &opts, &mut |p| {
+        // One line per stage change; EM iterations overwrite each other.
+        let key: String = p
+            .stage
+            .chars()
+            .take_while(|c| !c.is_ascii_digit())
+            .collect();
+        if key != last {
+            eprintln!();
+            last = key;
+        }
+        eprint!("\r[{:3.0}%] {:<70}", 100.0 * p.fraction, p.stage);
+    })?;
+    eprintln!();
+    rec.model.save(&a.out)?;
+    let d = &rec.diagnostics;
+    let sv = &d.singular_values;
+    let energy: f64 = sv.iter().map(|s| s * s).sum();
+    println!(
+        "singular values of W ({} x {}), with the cumulative share of energy:",
+        w.w.nrows(),
+        w.w.ncols()
+    );
+    let mut cum = 0.0;
+    for (i, s) in sv.iter().enumerate() {
+        cum += s * s / energy;
+        let mark = if i + 1 == d.rank {
+            "   <- rank used"
+        } else {
+            ""
+        };
+        println!("  {:2} {:12.4} {:8.5}{mark}", i + 1, s, cum);
+    }
+    println!(
+        "method {}  bases {}  frames {}",
+        a.method,
+        a.bases,
+        w.num_frames()
+    );
+    println!(
+        "G fit (rotation constraint) residual: {:.3e}",
+        d.g_fit_residual
+    );
+    if !d.completion_eigenvalues.is_empty() {
+        println!(
+            "G completion eigenvalues (first {} should be ~0, the next not): {}",
+            a.bases + 1,
+            d.completion_eigenvalues
+                .iter()
+                .map(|v| format!("{v:.2e}"))
+                .collect::<Vec<_>>()
+                .join(" ")
+        );
+        println!("G condition number: {:.3e}", d.g_condition);
+    }
+    if d.q_clipped {
+        println!("note: the rigid start's Q was not positive definite and was clipped");
+    }
+    println!("reprojection RMS: {:.3} px", d.reprojection_rms_px);
+    if a.method == Method::Robust {
+        println!(
+            "estimated noise: {:.3} px over {} iterations",
+            d.noise_px, d.iterations
+        );
+    }
+    println!("mirrored in depth to face the camera: {}", d.reflected);
+    println!("variance share per basis (variance in cm²):");
+    for (k, (share, var)) in d
+        .variance_share
+        .iter()
+        .zip(&rec.model.variances)
+        .enumerate()
+    {
+        println!("  S{:<2} {:6.2} %  {:.4}", k + 1, 100.0 * share, var);
+    }
+    for n in &d.notes {
+        println!("note: {n}");
+    }
+    println!(
+        "wrote {} in {:.2} s",
+        a.out.display(),
+        start.elapsed().as_secs_f64()
+    );
+    let png = a
+        .spectrum_png
+        .clone()
+        .unwrap_or_else(|| a.out.with_extension("spectrum.png"));
+    let mut plot = LinePlot::new(
+        format!("Singular values of W ({} frames)", w.num_frames()),
+        "index",
+        "singular value",
+    );
+    plot.log_y = true;
+    plot.series.push(Series::new(
+        "W",
+        sv.iter()
+            .enumerate()
+            .map(|(i, &s)| ((i + 1) as f64, s))
+            .collect(),
+    ));
+    plot.vlines
+        .push((d.rank as f64, format!("rank {}", d.rank)));
+    plot.save_png(&png)?;
+    println!("spectrum plot: {}", png.display());
+    Ok(())
+}
+
+fn file_name(p: &Path) -> String {
+    p.file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| p.display().to_string())
+}
+
+/// The mirror image about the shape's own centroid.
+fn mirror(s: &Shape) -> Shape {
+    s.mirrored(s.centroid().x)
+}

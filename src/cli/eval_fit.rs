@@ -1,0 +1,277 @@
+//! `facetrace eval-fit`: the per-frame fit against 3D truth. ICT-68 sequences (people the model
+//! never saw) are projected through a known full-perspective camera with Gaussian landmark noise;
+//! each is fitted frame by frame, warm-started, and scored by pose error and e3D per k and λ.
+
+use super::fit_common::{ict_nrsfm_model, ict_pca_model, parse_list, summarise};
+use anyhow::{bail, Context};
+use facetrace::face3d::FaceModel3d;
+use facetrace::fit::{self, FitOptions};
+use facetrace::ict::{self, IctModel, Projection, SequenceConfig};
+use facetrace::metrics;
+use glam::Mat3;
+use std::path::PathBuf;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// The ICT-68 landmark model (ict68.json).
+    #[arg(long, default_value = "../shared/data/ict68/ict68.json")]
+    pub ict: PathBuf,
+    /// Numbers of bases to fit.
+    #[arg(long, default_value = "0,5,10,20")]
+    pub k: String,
+    /// Tikhonov weights λ (px²).
+    #[arg(long, default_value = "0,1")]
+    pub lambda: String,
+    /// Landmark noise levels σ, pixels per coordinate.
+    #[arg(long, default_value = "0,0.5,1,2")]
+    pub sigma: String,
+    /// Test sequences (people), each a different seed from the training people.
+    #[arg(long, default_value_t = 3)]
+    pub sequences: usize,
+    /// Frames per test sequence.
+    #[arg(long, default_value_t = 200)]
+    pub frames: usize,
+    /// The 3D models to evaluate, comma-separated: `nrsfm` (robust NRSfM of 2D tracks of 4
+    /// other ICT people, 300 frames each), `pca` (PCA of the 3D truth of 20 other ICT people:
+    /// an oracle-quality reference), `default` (the embedded model, from 300-W), `file` (the
+    /// model of --bases). For all but `pca` the model's fixed axes rotation is calibrated on the
+    /// first NRSfM training person.
+    #[arg(long, default_value = "nrsfm,pca")]
+    pub models: String,
+    /// A 3D model file (face3d format) for `--models file`.
+    #[arg(long)]
+    pub bases: Option<PathBuf>,
+    /// Print one JSON object instead of the table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Training people use seeds from these up; test sequences use seeds 1..=sequences.
+const TRAIN_SEED: u64 = 10_000;
+const NRSFM_SEED: u64 = 20_000;
+
+#[derive(serde::Serialize)]
+struct Row {
+    model: String,
+    sigma: f32,
+    k: usize,
+    lambda: f32,
+    pose_err_deg_mean: f64,
+    pose_err_deg_median: f64,
+    e3d_mean: f64,
+    rms_px_mean: f64,
+    us_per_frame: f64,
+    iterations_mean: f64,
+    frames: usize,
+    failed: usize,
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let ks: Vec<usize> = parse_list(&args.k, "--k")?;
+    let lambdas: Vec<f32> = parse_list(&args.lambda, "--lambda")?;
+    let sigmas: Vec<f32> = parse_list(&args.sigma, "--sigma")?;
+    let names: Vec<String> = parse_list(&args.models, "--models")?;
+    let ict_model = IctModel::load(&args.ict)?;
+    // A model not built from 3D truth sits in its own axes (a factorisation fixes them only up
+    // to a rotation). That fixed rotation is estimated from fits to a *training* person (never
+    // a test one) whose true rotations are known; the PCA model is in ICT's axes already.
+    let mut models: Vec<(String, FaceModel3d, Mat3)> = Vec::new();
+    for name in &names {
+        let m = match name.as_str() {
+            "pca" => ict_pca_model(&ict_model, 20, 100, 24, TRAIN_SEED)?,
+            "nrsfm" => ict_nrsfm_model(&ict_model, 4, 300, 20, NRSFM_SEED)?,
+            "default" => facetrace::face3d::default_model(),
+            "file" => {
+                let path = args
+                    .bases
+                    .as_ref()
+                    .context("--models file needs --bases FILE")?;
+                FaceModel3d::load(path)?
+            }
+            other => bail!("--models: unknown model {other:?} (nrsfm, pca, default, file)"),
+        };
+        let align = if name == "pca" {
+            Mat3::IDENTITY
+        } else {
+            axes_rotation(&ict_model, &m)?
+        };
+        models.push((name.clone(), m, align));
+    }
+    let mut rows = Vec::new();
+    for &sigma in &sigmas {
+        let seqs: Vec<ict::Sequence> = (1..=args.sequences as u64)
+            .map(|seed| {
+                ict::sample_sequence(
+                    &ict_model,
+                    &SequenceConfig {
+                        frames: args.frames,
+                        seed,
+                        projection: Projection::Perspective,
+                        noise_px: sigma,
+                        ..SequenceConfig::default()
+                    },
+                )
+            })
+            .collect::<facetrace::Result<_>>()?;
+        for (name, model, align) in &models {
+            for &lambda in &lambdas {
+                for &k in &ks {
+                    if k > model.num_bases() {
+                        continue;
+                    }
+                    let opts = FitOptions {
+                        lambda,
+                        ..FitOptions::default()
+                    };
+                    let mut pose_errs = Vec::new();
+                    let mut e3ds = Vec::new();
+                    let (mut rms, mut us, mut iters, mut failed, mut fitted) =
+                        (0.0, 0.0, 0.0, 0, 0);
+                    for seq in &seqs {
+                        let out = fit::sequence(model, &seq.camera, &seq.shapes2d(), k, &opts)?;
+                        let s = summarise(&out);
+                        rms += s.mean_rms * s.fitted as f64;
+                        us += s.mean_micros * s.fitted as f64;
+                        iters += s.mean_iterations * s.fitted as f64;
+                        failed += s.failed;
+                        fitted += s.fitted;
+                        for (frame, f) in seq.frames.iter().zip(&out.frames) {
+                            let Some(f) = f else { continue };
+                            let est = f.pose.rotation() * *align;
+                            pose_errs
+                                .push(metrics::rotation_error_deg(&frame.rotation, &est) as f64);
+                            e3ds.push(metrics::e3d(&frame.truth, &f.landmarks3d) as f64);
+                        }
+                    }
+                    let n = fitted.max(1) as f64;
+                    rows.push(Row {
+                        model: name.clone(),
+                        sigma,
+                        k,
+                        lambda,
+                        pose_err_deg_mean: mean(&pose_errs),
+                        pose_err_deg_median: median(&mut pose_errs),
+                        e3d_mean: mean(&e3ds),
+                        rms_px_mean: rms / n,
+                        us_per_frame: us / n,
+                        iterations_mean: iters / n,
+                        frames: fitted,
+                        failed,
+                    });
+                }
+            }
+        }
+    }
+    let about: Vec<serde_json::Value> = models
+        .iter()
+        .map(|(name, m, a)| {
+            serde_json::json!({
+                "name": name,
+                "provenance": m.provenance,
+                "bases": m.num_bases(),
+                "axes_vs_ict_deg": metrics::rotation_error_deg(&Mat3::IDENTITY, a),
+            })
+        })
+        .collect();
+    let test = format!(
+        "{} ICT people (seeds 1..={}), {} frames each, full perspective, 640x480, face ~200 px \
+         wide; warm-started per sequence",
+        args.sequences, args.sequences, args.frames
+    );
+    if args.json {
+        let out = serde_json::json!({ "models": about, "test": test, "rows": rows });
+        println!("{}", serde_json::to_string_pretty(&out)?);
+        return Ok(());
+    }
+    for (name, m, a) in &models {
+        println!(
+            "model {name}: {} (axes {:.2}° from ICT's, calibrated on a training person)",
+            m.provenance,
+            metrics::rotation_error_deg(&Mat3::IDENTITY, a)
+        );
+    }
+    println!("test: {test}");
+    println!(
+        "{:>6} {:>6} {:>4} {:>7} | {:>9} {:>9} {:>7} {:>7} {:>8} {:>6} {:>6}",
+        "model",
+        "σ px",
+        "k",
+        "λ",
+        "pose° mn",
+        "pose° md",
+        "e3D",
+        "RMS px",
+        "µs/frame",
+        "iters",
+        "fail"
+    );
+    for r in &rows {
+        println!(
+            "{:>6} {:>6.2} {:>4} {:>7.2} | {:>9.3} {:>9.3} {:>7.4} {:>7.3} {:>8.1} {:>6.2} {:>6}",
+            r.model,
+            r.sigma,
+            r.k,
+            r.lambda,
+            r.pose_err_deg_mean,
+            r.pose_err_deg_median,
+            r.e3d_mean,
+            r.rms_px_mean,
+            r.us_per_frame,
+            r.iterations_mean,
+            r.failed
+        );
+    }
+    Ok(())
+}
+
+/// The fixed rotation Q with `R_true ≈ R_est · Q` for a model in its own axes: the rotation
+/// nearest to `Σ R_estᵀ R_true` over the warm-started fits (k = min(10, m)) of the first
+/// NRSfM training person's sequence.
+fn axes_rotation(ict_model: &IctModel, model: &FaceModel3d) -> anyhow::Result<Mat3> {
+    let seq = ict::sample_sequence(
+        ict_model,
+        &SequenceConfig {
+            frames: 300,
+            seed: NRSFM_SEED,
+            projection: Projection::Perspective,
+            noise_px: 0.5,
+            ..SequenceConfig::default()
+        },
+    )?;
+    let k = model.num_bases().min(10);
+    let out = fit::sequence(
+        model,
+        &seq.camera,
+        &seq.shapes2d(),
+        k,
+        &FitOptions::default(),
+    )?;
+    let mut sum = nalgebra::Matrix3::<f64>::zeros();
+    for (frame, f) in seq.frames.iter().zip(&out.frames) {
+        let Some(f) = f else { continue };
+        let m = f.pose.rotation_d().transpose() * frame.rotation.as_dmat3();
+        sum += nalgebra::Matrix3::from_column_slice(&m.to_cols_array());
+    }
+    let svd = sum.svd(true, true);
+    let (u, vt) = (svd.u.context("SVD")?, svd.v_t.context("SVD")?);
+    let mut q = u * vt;
+    if q.determinant() < 0.0 {
+        let mut d = nalgebra::Matrix3::identity();
+        d[(2, 2)] = -1.0;
+        q = u * d * vt;
+    }
+    let cols: Vec<f32> = q.as_slice().iter().map(|v| *v as f32).collect();
+    Ok(Mat3::from_cols_slice(&cols))
+}
+
+fn mean(v: &[f64]) -> f64 {
+    v.iter().sum::<f64>() / v.len().max(1) as f64
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[v.len() / 2]
+}

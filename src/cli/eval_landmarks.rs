@@ -1,0 +1,165 @@
+use facetrace::asm::train::{list_faces, load_gray};
+use facetrace::asm::{AsmModel, SearchOptions};
+use facetrace::detect::Detector;
+use facetrace::metrics::{nme, summarise};
+use std::path::PathBuf;
+use std::time::Instant;
+
+/// Which search configuration to run.
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum Mode {
+    /// The paper's: grey profiles scored by `(C − K)·d`, 3 levels.
+    Paper,
+    /// The classic profile search, Mahalanobis distance alone.
+    Profiles,
+    /// facetrace's default: the learned regression cascade.
+    Default,
+}
+
+impl Mode {
+    pub fn options(self) -> SearchOptions {
+        match self {
+            Mode::Paper => SearchOptions::paper(),
+            Mode::Profiles => SearchOptions::profiles(),
+            Mode::Default => SearchOptions::default(),
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+enum Init {
+    Detector,
+    Truth,
+}
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Folders of annotated faces (.pts + image).
+    #[arg(required = true)]
+    dirs: Vec<PathBuf>,
+    #[arg(long, default_value = "default")]
+    mode: Mode,
+    /// An ASM model file (default: the embedded one).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// Write the cumulative error curve as a PNG.
+    #[arg(long)]
+    ced_png: Option<PathBuf>,
+    /// Where the search starts: the detector's box (the real task), or the annotation itself
+    /// (how far the profile models pull a correct shape away: a diagnostic).
+    #[arg(long, default_value = "detector")]
+    init: Init,
+    /// Report the error of the initial shape, without searching.
+    #[arg(long)]
+    no_search: bool,
+    /// Override the search's candidates per side of each point.
+    #[arg(long)]
+    search_half: Option<usize>,
+    /// Override the iterations per level.
+    #[arg(long)]
+    iters: Option<usize>,
+    /// Override the pyramid levels searched.
+    #[arg(long)]
+    levels: Option<usize>,
+    /// Print the summary as one JSON object.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(serde::Serialize)]
+struct Summary {
+    faces: usize,
+    detected: usize,
+    nme_mean: f32,
+    nme_median: f32,
+    failure_rate: f32,
+    auc_08: f32,
+    ms_search: f64,
+    ms_detect_search: f64,
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let model = match &a.model {
+        Some(p) => AsmModel::load(p)?,
+        None => AsmModel::default_model(),
+    };
+    let mut opts = a.mode.options();
+    opts.search_half = a.search_half.unwrap_or(opts.search_half);
+    opts.max_iters_per_level = a.iters.unwrap_or(opts.max_iters_per_level);
+    opts.levels = a.levels.unwrap_or(opts.levels);
+    let faces = list_faces(&a.dirs)?;
+    let mut detector = Detector::new();
+    let mut errors = Vec::with_capacity(faces.len());
+    let (mut t_search, mut t_detect, mut detected) = (0.0, 0.0, 0);
+    let mut bar = super::progress::Progress::new("evaluating");
+    for (i, face) in faces.iter().enumerate() {
+        let img = load_gray(&face.image)?;
+        let t0 = Instant::now();
+        let centre = face.shape.centroid();
+        let boxes = detector.detect(&img);
+        t_detect += t0.elapsed().as_secs_f64();
+        // As peer_dlib.py: the largest detection holding the landmarks' centre, else the
+        // landmarks' bounding box.
+        let init = match boxes
+            .iter()
+            .filter(|b| b.contains(centre))
+            .max_by(|x, y| x.area().total_cmp(&y.area()))
+        {
+            Some(b) => {
+                detected += 1;
+                model.shape_in_box(b)
+            }
+            None => {
+                let (min, max) = face.shape.bbox();
+                model.shape_in_bbox(min, max)
+            }
+        };
+        let init = match a.init {
+            Init::Detector => init,
+            Init::Truth => face.shape,
+        };
+        let t1 = Instant::now();
+        let found = if a.no_search {
+            init
+        } else {
+            facetrace::asm::search(&model, &img, &init, &opts).shape
+        };
+        t_search += t1.elapsed().as_secs_f64();
+        errors.push(nme(&found, &face.shape));
+        if !a.json {
+            bar.update(i + 1, faces.len());
+        }
+    }
+    let s = summarise(&errors);
+    let n = faces.len() as f64;
+    let summary = Summary {
+        faces: faces.len(),
+        detected,
+        nme_mean: s.mean,
+        nme_median: s.median,
+        failure_rate: s.failure_rate,
+        auc_08: s.auc_08,
+        ms_search: 1e3 * t_search / n,
+        ms_detect_search: 1e3 * (t_search + t_detect) / n,
+    };
+    if let Some(p) = &a.ced_png {
+        super::plots::cumulative_error_png(p, &[(format!("facetrace ({:?})", a.mode), errors.clone())])?;
+    }
+    if a.json {
+        println!("{}", serde_json::to_string(&summary)?);
+    } else {
+        println!(
+            "faces {}  detected {}  NME mean {:.2}%  median {:.2}%  failure(>8%) {:.1}%  AUC0.08 {:.3}  search {:.2} ms/face  detect+search {:.2} ms/face  ({:?} mode)",
+            summary.faces,
+            summary.detected,
+            100.0 * summary.nme_mean,
+            100.0 * summary.nme_median,
+            100.0 * summary.failure_rate,
+            summary.auc_08,
+            summary.ms_search,
+            summary.ms_detect_search,
+            a.mode
+        );
+    }
+    Ok(())
+}

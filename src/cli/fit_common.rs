@@ -1,0 +1,170 @@
+//! What the fit commands share: the 3D model they fit with, k and λ lists, per-run summaries.
+
+use anyhow::{bail, Context};
+use facetrace::face3d::{FaceModel3d, Shape3};
+use facetrace::fit::{FrameFit, SequenceFit};
+use facetrace::ict::{self, IctModel, Projection, SequenceConfig};
+use facetrace::shape::N_POINTS;
+use glam::Vec3;
+use nalgebra::DMatrix;
+use std::path::Path;
+
+/// Parses a comma-separated list (`0,5,10`).
+pub fn parse_list<T: std::str::FromStr>(text: &str, what: &str) -> anyhow::Result<Vec<T>> {
+    let v: Vec<T> = text
+        .split(',')
+        .map(|s| s.trim())
+        .filter(|s| !s.is_empty())
+        .map(|s| {
+            s.parse::<T>()
+                .ok()
+                .with_context(|| format!("{what}: {s:?} is not a number"))
+        })
+        .collect::<anyhow::Result<_>>()?;
+    if v.is_empty() {
+        bail!("{what}: empty list");
+    }
+    Ok(v)
+}
+
+/// A 3D face model by PCA of ICT landmark shapes: `people` sampled people (random identities,
+/// seeds `seed..seed + people`), each making `frames` random expressions, every shape centred
+/// on its centroid; S₀ their mean, S₁..S_m the top principal directions (unit norm over the 204
+/// coordinates), variances the PCA eigenvalues (cm²). Built from 3D truth, so it is an
+/// oracle-quality stand-in for bases factorised from 2D tracks.
+pub fn ict_pca_model(
+    ict: &IctModel,
+    people: usize,
+    frames: usize,
+    m: usize,
+    seed: u64,
+) -> anyhow::Result<FaceModel3d> {
+    let mut rows: Vec<[f64; 3 * N_POINTS]> = Vec::with_capacity(people * frames);
+    for person in 0..people as u64 {
+        let cfg = SequenceConfig {
+            frames,
+            seed: seed + person,
+            projection: Projection::Perspective,
+            ..SequenceConfig::default()
+        };
+        let seq = ict::sample_sequence(ict, &cfg)?;
+        for f in &seq.frames {
+            let c = f.truth.iter().copied().sum::<Vec3>() / N_POINTS as f32;
+            let mut row = [0.0; 3 * N_POINTS];
+            for (i, p) in f.truth.iter().enumerate() {
+                let q = *p - c;
+                row[3 * i..3 * i + 3].copy_from_slice(&[q.x as f64, q.y as f64, q.z as f64]);
+            }
+            rows.push(row);
+        }
+    }
+    let n = rows.len();
+    let dim = 3 * N_POINTS;
+    let mut mean = vec![0.0f64; dim];
+    for r in &rows {
+        for (m, v) in mean.iter_mut().zip(r) {
+            *m += v / n as f64;
+        }
+    }
+    let x = DMatrix::from_fn(n, dim, |i, j| rows[i][j] - mean[j]);
+    let cov = (x.transpose() * &x) / (n.max(2) - 1) as f64;
+    let eig = cov.symmetric_eigen();
+    let mut order: Vec<usize> = (0..dim).collect();
+    order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
+    let to_shape = |v: &dyn Fn(usize) -> f64| -> Shape3 {
+        std::array::from_fn(|i| {
+            Vec3::new(v(3 * i) as f32, v(3 * i + 1) as f32, v(3 * i + 2) as f32)
+        })
+    };
+    let bases = order[..m]
+        .iter()
+        .map(|&c| to_shape(&|j| eig.eigenvectors[(j, c)]))
+        .collect();
+    let variances = order[..m]
+        .iter()
+        .map(|&c| eig.eigenvalues[c] as f32)
+        .collect();
+    Ok(FaceModel3d {
+        mean: to_shape(&|j| mean[j]),
+        bases,
+        variances,
+        provenance: format!(
+            "PCA of ICT-68 3D landmark truth: {people} people (seeds {seed}..{}), {frames} \
+             random expressions each, {m} bases",
+            seed + people as u64 - 1
+        ),
+    })
+}
+
+/// The model the fit commands use: an ICT PCA model built from `ict_path` with 24 bases.
+pub fn model_from_ict(ict_path: &Path, seed: u64) -> anyhow::Result<(IctModel, FaceModel3d)> {
+    let ict = IctModel::load(ict_path)?;
+    let model = ict_pca_model(&ict, 20, 100, 24, seed)?;
+    Ok((ict, model))
+}
+
+/// Per-run averages over the fitted frames of a [`SequenceFit`].
+pub struct RunSummary {
+    pub fitted: usize,
+    pub failed: usize,
+    pub mean_rms: f64,
+    pub mean_micros: f64,
+    pub mean_iterations: f64,
+}
+
+pub fn summarise(seq: &SequenceFit) -> RunSummary {
+    let fits: Vec<&FrameFit> = seq.frames.iter().flatten().collect();
+    let n = fits.len().max(1) as f64;
+    RunSummary {
+        fitted: fits.len(),
+        failed: seq.failures.len(),
+        mean_rms: fits.iter().map(|f| f.rms_px as f64).sum::<f64>() / n,
+        mean_micros: fits.iter().map(|f| f.micros as f64).sum::<f64>() / n,
+        mean_iterations: fits.iter().map(|f| f.iterations as f64).sum::<f64>() / n,
+    }
+}
+
+/// A model factorised by NRSfM (robust method) from 2D shapes, with `m` bases.
+pub fn nrsfm_model(
+    shapes: &[Option<facetrace::shape::Shape>],
+    m: usize,
+    what: &str,
+) -> anyhow::Result<FaceModel3d> {
+    use facetrace::nrsfm::{self, Method, Options};
+    let w = nrsfm::Measurements::from_shapes(shapes)?;
+    let opts = Options {
+        provenance: format!("NRSfM (robust) of {what}, {m} bases"),
+        ..Options::default()
+    };
+    let rec = nrsfm::factorize_with(&w, m, Method::Robust, &opts, &mut |_| {})
+        .with_context(|| format!("factorising {what}"))?;
+    Ok(rec.model)
+}
+
+/// An NRSfM model of ICT people the test never sees: `people` sequences (seeds
+/// `seed..seed + people`) of `frames` frames each, projected with full perspective and 0.5 px
+/// noise, stacked into one W (several people in one factorisation, as the paper trains).
+pub fn ict_nrsfm_model(
+    ict: &IctModel,
+    people: usize,
+    frames: usize,
+    m: usize,
+    seed: u64,
+) -> anyhow::Result<FaceModel3d> {
+    let mut shapes = Vec::with_capacity(people * frames);
+    for person in 0..people as u64 {
+        let cfg = SequenceConfig {
+            frames,
+            seed: seed + person,
+            projection: Projection::Perspective,
+            noise_px: 0.5,
+            ..SequenceConfig::default()
+        };
+        shapes.extend(ict::sample_sequence(ict, &cfg)?.shapes2d());
+    }
+    let what = format!(
+        "{people} ICT training people (seeds {seed}..{}), {frames} frames each, perspective, 0.5 px noise",
+        seed + people as u64 - 1
+    );
+    nrsfm_model(&shapes, m, &what)
+}

@@ -1,0 +1,62 @@
+use facetrace::asm::{AsmModel, SearchOptions};
+use facetrace::detect::Detector;
+use facetrace::shape::write_pts;
+use std::path::PathBuf;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// The image to search.
+    image: PathBuf,
+    /// Write the landmarks as a 300-W .pts file.
+    #[arg(long)]
+    pts: Option<PathBuf>,
+    /// Write the image with the landmarks and contours drawn over it.
+    #[arg(long)]
+    png: Option<PathBuf>,
+    /// An ASM model file (default: the embedded one).
+    #[arg(long)]
+    model: Option<PathBuf>,
+    /// `paper`: the paper's edge-weighted search; `default`: facetrace's.
+    #[arg(long, default_value = "default")]
+    mode: super::eval_landmarks::Mode,
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let model = match &a.model {
+        Some(p) => AsmModel::load(p)?,
+        None => AsmModel::default_model(),
+    };
+    let rgb = ::image::open(&a.image)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", a.image.display()))?
+        .to_rgb8();
+    let gray = facetrace::gray::GrayImage::from_rgb(&rgb);
+    let mut detector = Detector::new();
+    let faces = detector.detect(&gray);
+    let Some(face) = faces.first() else {
+        anyhow::bail!("{}: no face found", a.image.display());
+    };
+    let opts: SearchOptions = a.mode.options();
+    let t = std::time::Instant::now();
+    let found = facetrace::asm::search(&model, &gray, &model.shape_in_box(face), &opts);
+    let ms = t.elapsed().as_secs_f64() * 1e3;
+    println!(
+        "{}: {} face(s); landmarks in {ms:.2} ms, {} iterations, profile cost {:.3}, shape cost {:.3}",
+        a.image.display(),
+        faces.len(),
+        found.iterations,
+        found.profile_cost,
+        found.shape_cost
+    );
+    if let Some(p) = &a.pts {
+        write_pts(p, &found.shape)?;
+    }
+    if let Some(p) = &a.png {
+        let mut canvas = rgb.clone();
+        facetrace::overlay::draw_shape(&mut canvas, &found.shape, [0, 255, 0]);
+        facetrace::overlay::draw_box(&mut canvas, face, [255, 200, 0]);
+        canvas
+            .save(p)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+    }
+    Ok(())
+}

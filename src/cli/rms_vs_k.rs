@@ -1,0 +1,445 @@
+//! `facetrace rms-vs-k`: the paper's figure 7. Each frame of a 2D track is fitted with the first
+//! k bases for several k; per-frame RMS reprojection error as CSV and PNG (time on x, one curve
+//! per k), the mean per k, and a held-out error: the fit on 58 points, the error on the 10 left
+//! out ([`fit::HELDOUT_POINTS`]), which tells a better face from mere overfitting.
+
+use super::fit_common::{model_from_ict, nrsfm_model, parse_list};
+use anyhow::{bail, Context};
+use facetrace::camera::Camera;
+use facetrace::face3d::FaceModel3d;
+use facetrace::fit::{self, FitOptions, SequenceFit};
+use facetrace::plot::{LinePlot, Series};
+use facetrace::shape::{Shape, N_POINTS};
+use glam::Vec2;
+use std::fmt::Write as _;
+use std::path::{Path, PathBuf};
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// A 2D track CSV: dlib's `frame,x0,y0,...,x67,y67` or facetrace's
+    /// `frame,timestamp,success,confidence,x_0..x_67,y_0..y_67`.
+    #[arg(long)]
+    pub track: PathBuf,
+    /// Numbers of bases to compare.
+    #[arg(long, default_value = "0,5,10,15,20")]
+    pub k: String,
+    /// Only the first N frames.
+    #[arg(long)]
+    pub frames: Option<usize>,
+    /// Tikhonov weights λ (px²), comma-separated; 0 is the paper's fit.
+    #[arg(long, default_value = "0")]
+    pub lambda: String,
+    /// A 3D model file (face3d format); default: the embedded model (`face3d::default_model`).
+    #[arg(long)]
+    pub bases: Option<PathBuf>,
+    /// Factorise the model (robust NRSfM, max k bases) from this 2D track instead (same
+    /// layouts as --track); pick frames the evaluation does not use with --train-frames.
+    #[arg(long)]
+    pub train_track: Option<PathBuf>,
+    /// Frame range `A:B` (0-based, B exclusive) of --train-track.
+    #[arg(long)]
+    pub train_frames: Option<String>,
+    /// Factorise the model from the 300-W `.pts` files under these folders instead (still
+    /// faces of many people, like the paper's training set).
+    #[arg(long, num_args = 1..)]
+    pub train_pts: Vec<PathBuf>,
+    /// Use a PCA model of ICT 3D faces (from --ict) instead of the embedded default model.
+    #[arg(long)]
+    pub ict_pca: bool,
+    /// The ICT-68 landmarks for --ict-pca.
+    #[arg(long, default_value = "../shared/data/ict68/ict68.json")]
+    pub ict: PathBuf,
+    /// Focal length in pixels (default: a 60° horizontal field of view).
+    #[arg(long)]
+    pub focal: Option<f32>,
+    /// Frame width in pixels (sets the principal point and the default focal length).
+    #[arg(long)]
+    pub width: Option<u32>,
+    /// Frame height in pixels.
+    #[arg(long)]
+    pub height: Option<u32>,
+    /// Frame rate for the time axis when the track has no timestamps.
+    #[arg(long, default_value_t = 25.0)]
+    pub fps: f64,
+    /// Per-frame RMS per k (and λ) as CSV.
+    #[arg(long)]
+    pub out_csv: Option<PathBuf>,
+    /// The figure: RMS over time, one curve per k (the first λ).
+    #[arg(long)]
+    pub out_png: Option<PathBuf>,
+    /// Print `{k, rms_mean, heldout_rms_mean, ms_per_frame, ...}` as JSON instead of the table.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// A 2D track: per frame an optional shape and its time in seconds.
+pub struct Track {
+    pub shapes: Vec<Option<Shape>>,
+    pub times: Vec<f64>,
+}
+
+/// One (k, λ) run.
+struct Run {
+    k: usize,
+    lambda: f32,
+    all: SequenceFit,
+    heldout: SequenceFit,
+    heldout_rms: Vec<Option<f32>>,
+}
+
+pub fn run(args: Args) -> anyhow::Result<()> {
+    let ks: Vec<usize> = parse_list(&args.k, "--k")?;
+    let lambdas: Vec<f32> = parse_list(&args.lambda, "--lambda")?;
+    let mut track = read_track(&args.track, args.fps)?;
+    if let Some(n) = args.frames {
+        track.shapes.truncate(n);
+        track.times.truncate(n);
+    }
+    let (Some(w), Some(h)) = (args.width, args.height) else {
+        bail!("give the track's frame size with --width and --height (the principal point is its centre)");
+    };
+    let camera = match args.focal {
+        Some(f) => Camera::with_focal(f, w, h),
+        None => Camera::from_frame_size(w, h),
+    };
+    let m = ks.iter().copied().max().unwrap_or(0);
+    let model = load_model(&args, m)?;
+    let runs = fit_all(&model, &camera, &track.shapes, &ks, &lambdas)?;
+    if let Some(path) = &args.out_csv {
+        std::fs::write(path, csv(&track, &runs, lambdas.len() > 1))
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    if let Some(path) = &args.out_png {
+        figure(&track, &runs, lambdas[0]).save_png(path)?;
+    }
+    let mean = |v: &mut dyn Iterator<Item = f32>| {
+        let (s, n) = v.fold((0.0f64, 0usize), |(s, n), x| (s + x as f64, n + 1));
+        s / n.max(1) as f64
+    };
+    let rms_mean: Vec<f64> = runs
+        .iter()
+        .map(|r| mean(&mut r.all.frames.iter().flatten().map(|f| f.rms_px)))
+        .collect();
+    let heldout_mean: Vec<f64> = runs
+        .iter()
+        .map(|r| mean(&mut r.heldout_rms.iter().flatten().copied()))
+        .collect();
+    let ms: Vec<f64> = runs
+        .iter()
+        .map(|r| mean(&mut r.all.frames.iter().flatten().map(|f| f.micros)) / 1000.0)
+        .collect();
+    let present = track.shapes.iter().filter(|s| s.is_some()).count();
+    if args.json {
+        let out = serde_json::json!({
+            "k": runs.iter().map(|r| r.k).collect::<Vec<_>>(),
+            "lambda": runs.iter().map(|r| r.lambda).collect::<Vec<_>>(),
+            "rms_mean": rms_mean,
+            "heldout_rms_mean": heldout_mean,
+            "ms_per_frame": ms,
+            "failed": runs.iter().map(|r| r.all.failures.len()).collect::<Vec<_>>(),
+            "frames": track.shapes.len(),
+            "frames_with_shape": present,
+            "heldout_points": fit::HELDOUT_POINTS,
+            "model": model.provenance,
+            "camera": camera,
+        });
+        println!("{out}");
+        return Ok(());
+    }
+    println!(
+        "track: {} ({} frames, {present} with a shape)",
+        args.track.display(),
+        track.shapes.len()
+    );
+    println!("model: {}", model.provenance);
+    println!(
+        "camera: f = {:.1} px ({:.1}° horizontal), principal point ({:.1}, {:.1})",
+        camera.fx,
+        camera.hfov_deg(w),
+        camera.cx,
+        camera.cy
+    );
+    println!(
+        "held-out points (fit on the other 58): {:?}",
+        fit::HELDOUT_POINTS
+    );
+    println!(
+        "{:>4} {:>7} | {:>8} {:>12} {:>9} {:>6} {:>6}",
+        "k", "λ", "RMS px", "held-out px", "ms/frame", "conv%", "fail"
+    );
+    for (i, r) in runs.iter().enumerate() {
+        let fits: Vec<_> = r.all.frames.iter().flatten().collect();
+        let conv =
+            100.0 * fits.iter().filter(|f| f.converged).count() as f64 / fits.len().max(1) as f64;
+        println!(
+            "{:>4} {:>7.2} | {:>8.3} {:>12.3} {:>9.4} {:>6.1} {:>6}",
+            r.k,
+            r.lambda,
+            rms_mean[i],
+            heldout_mean[i],
+            ms[i],
+            conv,
+            r.all.failures.len() + r.heldout.failures.len()
+        );
+    }
+    Ok(())
+}
+
+/// The model to fit with: a face3d file, an NRSfM factorisation of a training track or of 300-W
+/// `.pts` files, a PCA model of ICT faces, else the embedded default model.
+fn load_model(args: &Args, m: usize) -> anyhow::Result<FaceModel3d> {
+    if let Some(p) = &args.bases {
+        return Ok(FaceModel3d::load(p)?);
+    }
+    if let Some(p) = &args.train_track {
+        let mut shapes = read_track(p, args.fps)?.shapes;
+        let mut what = p.display().to_string();
+        if let Some(range) = &args.train_frames {
+            let (a, b) = range
+                .split_once(':')
+                .and_then(|(a, b)| Some((a.parse::<usize>().ok()?, b.parse::<usize>().ok()?)))
+                .with_context(|| format!("--train-frames {range:?}: expected A:B"))?;
+            let b = b.min(shapes.len());
+            if a >= b {
+                bail!(
+                    "--train-frames {range:?}: empty range for a {}-frame track",
+                    shapes.len()
+                );
+            }
+            shapes = shapes[a..b].to_vec();
+            what = format!("{what} frames {a}..{b}");
+        }
+        return nrsfm_model(&shapes, m, &what);
+    }
+    if !args.train_pts.is_empty() {
+        let mut files = Vec::new();
+        for dir in &args.train_pts {
+            collect_pts(dir, &mut files)?;
+        }
+        files.sort();
+        let shapes = files
+            .iter()
+            .map(|f| Ok(Some(facetrace::shape::read_pts(f)?)))
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        let dirs: Vec<String> = args
+            .train_pts
+            .iter()
+            .map(|d| d.display().to_string())
+            .collect();
+        return nrsfm_model(
+            &shapes,
+            m,
+            &format!("{} .pts faces under {}", shapes.len(), dirs.join(", ")),
+        );
+    }
+    if args.ict_pca {
+        return Ok(model_from_ict(&args.ict, 10_000)?.1);
+    }
+    Ok(facetrace::face3d::default_model())
+}
+
+fn collect_pts(dir: &Path, out: &mut Vec<PathBuf>) -> anyhow::Result<()> {
+    for entry in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
+        let path = entry?.path();
+        if path.is_dir() {
+            collect_pts(&path, out)?;
+        } else if path.extension().is_some_and(|e| e == "pts") {
+            out.push(path);
+        }
+    }
+    Ok(())
+}
+
+/// The per-frame fitting loop over a track for every (λ, k): once on all 68 points, once on the
+/// 58 of [`fit::heldout_fit_mask`] with the error measured on the other 10. A `None` frame is a
+/// lost face (the next fit starts cold).
+fn fit_all(
+    model: &FaceModel3d,
+    camera: &Camera,
+    shapes: &[Option<Shape>],
+    ks: &[usize],
+    lambdas: &[f32],
+) -> anyhow::Result<Vec<Run>> {
+    let eval_mask = fit::heldout_eval_mask();
+    let mut runs = Vec::new();
+    for &lambda in lambdas {
+        for &k in ks {
+            let opts = FitOptions {
+                lambda,
+                ..FitOptions::default()
+            };
+            let all = fit::sequence(model, camera, shapes, k, &opts)?;
+            let held_opts = FitOptions {
+                mask: Some(fit::heldout_fit_mask()),
+                ..opts
+            };
+            let heldout = fit::sequence(model, camera, shapes, k, &held_opts)?;
+            let heldout_rms = heldout
+                .frames
+                .iter()
+                .zip(shapes)
+                .map(|(f, s)| match (f, s) {
+                    (Some(f), Some(s)) => {
+                        Some(fit::rms_px(&f.project(camera), s, Some(&eval_mask)))
+                    }
+                    _ => None,
+                })
+                .collect();
+            runs.push(Run {
+                k,
+                lambda,
+                all,
+                heldout,
+                heldout_rms,
+            });
+        }
+    }
+    Ok(runs)
+}
+
+fn column_suffix(r: &Run, with_lambda: bool) -> String {
+    if with_lambda {
+        format!("k{}_lambda{}", r.k, r.lambda)
+    } else {
+        format!("k{}", r.k)
+    }
+}
+
+/// `frame,time_s,rms_k0,..,heldout_k0,..`: empty cells where a frame has no fit.
+fn csv(track: &Track, runs: &[Run], with_lambda: bool) -> String {
+    let mut s = String::from("frame,time_s");
+    for r in runs {
+        let _ = write!(s, ",rms_{}", column_suffix(r, with_lambda));
+    }
+    for r in runs {
+        let _ = write!(s, ",heldout_{}", column_suffix(r, with_lambda));
+    }
+    s.push('\n');
+    let cell = |v: Option<f32>| v.map_or(String::new(), |x| format!("{x:.4}"));
+    for f in 0..track.shapes.len() {
+        let _ = write!(s, "{f},{:.4}", track.times[f]);
+        for r in runs {
+            let _ = write!(s, ",{}", cell(r.all.frames[f].as_ref().map(|x| x.rms_px)));
+        }
+        for r in runs {
+            let _ = write!(s, ",{}", cell(r.heldout_rms[f]));
+        }
+        s.push('\n');
+    }
+    s
+}
+
+fn figure(track: &Track, runs: &[Run], lambda: f32) -> LinePlot {
+    let series = runs
+        .iter()
+        .filter(|r| r.lambda == lambda)
+        .map(|r| {
+            // A lost or failed frame breaks the line (NaN).
+            let pts = r
+                .all
+                .frames
+                .iter()
+                .zip(&track.times)
+                .map(|(f, t)| (*t, f.as_ref().map_or(f64::NAN, |f| f.rms_px as f64)))
+                .collect();
+            Series::new(format!("k = {}", r.k), pts)
+        })
+        .collect();
+    LinePlot {
+        // The plot font is ASCII: no λ.
+        title: format!("RMS reprojection error per frame (lambda = {lambda})"),
+        x_label: "time (s)".into(),
+        y_label: "RMS (px)".into(),
+        series,
+        width: 1000,
+        height: 500,
+        ..LinePlot::default()
+    }
+}
+
+/// Reads a 2D track CSV in either of the two layouts (see [`Args::track`]). Frames missing from
+/// the file, and rows with `success` 0 or non-finite coordinates, become `None`; the times come
+/// from `timestamp` when present, else from the frame number and `fps`.
+pub fn read_track(path: &Path, fps: f64) -> anyhow::Result<Track> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    let mut lines = text.lines().enumerate();
+    let Some((_, header)) = lines.next() else {
+        bail!("{}: empty file", path.display());
+    };
+    let cols: Vec<&str> = header.split(',').map(|c| c.trim()).collect();
+    let find = |name: &str| cols.iter().position(|c| *c == name);
+    let frame_col =
+        find("frame").with_context(|| format!("{}: no 'frame' column", path.display()))?;
+    let (xs, ys): (Vec<usize>, Vec<usize>) = {
+        let pick = |fmt: &dyn Fn(usize) -> String| {
+            (0..N_POINTS)
+                .map(|i| find(&fmt(i)))
+                .collect::<Option<Vec<_>>>()
+        };
+        match (pick(&|i| format!("x{i}")), pick(&|i| format!("y{i}"))) {
+            (Some(x), Some(y)) => (x, y),
+            _ => match (pick(&|i| format!("x_{i}")), pick(&|i| format!("y_{i}"))) {
+                (Some(x), Some(y)) => (x, y),
+                _ => bail!(
+                    "{}: expected columns x0..x67, y0..y67 or x_0..x_67, y_0..y_67",
+                    path.display()
+                ),
+            },
+        }
+    };
+    let success_col = find("success");
+    let time_col = find("timestamp");
+    let mut rows: Vec<(usize, Option<f64>, Option<Shape>)> = Vec::new();
+    for (n, line) in lines {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let cells: Vec<&str> = line.split(',').collect();
+        let num = |c: usize| -> anyhow::Result<f64> {
+            let cell = cells.get(c).map(|s| s.trim()).unwrap_or("");
+            cell.parse::<f64>().with_context(|| {
+                format!(
+                    "{}:{}: column {} is not a number: {cell:?}",
+                    path.display(),
+                    n + 1,
+                    c + 1
+                )
+            })
+        };
+        let frame = num(frame_col)?;
+        if !(frame >= 0.0 && frame.fract() == 0.0) {
+            bail!(
+                "{}:{}: frame {frame} is not a frame number",
+                path.display(),
+                n + 1
+            );
+        }
+        let ok = match success_col {
+            Some(c) => num(c)? != 0.0,
+            None => true,
+        };
+        let time = time_col.map(num).transpose()?;
+        let mut shape = Shape::default();
+        for i in 0..N_POINTS {
+            shape[i] = Vec2::new(num(xs[i])? as f32, num(ys[i])? as f32);
+        }
+        rows.push((
+            frame as usize,
+            time,
+            (ok && shape.is_finite()).then_some(shape),
+        ));
+    }
+    let frames = rows.iter().map(|r| r.0 + 1).max().unwrap_or(0);
+    let mut track = Track {
+        shapes: vec![None; frames],
+        times: (0..frames).map(|f| f as f64 / fps).collect(),
+    };
+    for (f, t, s) in rows {
+        track.shapes[f] = s;
+        if let Some(t) = t {
+            track.times[f] = t;
+        }
+    }
+    Ok(track)
+}

@@ -1,0 +1,74 @@
+use facetrace::asm::train::{list_faces, train, TrainOptions};
+use std::path::PathBuf;
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// Folders of annotated faces (.pts + .jpg/.png of the same name).
+    #[arg(required = true)]
+    dirs: Vec<PathBuf>,
+    /// Where to write the model.
+    #[arg(long)]
+    out: PathBuf,
+    /// Do not add mirrored copies of the faces.
+    #[arg(long)]
+    no_mirror: bool,
+    /// Fraction of the shape variance the PCA keeps.
+    #[arg(long, default_value_t = 0.98)]
+    keep_variance: f64,
+    /// Profile half-length k (profiles have 2k+1 values).
+    #[arg(long, default_value_t = 4)]
+    profile_half: usize,
+    /// RMS radius of the face in the ASM's working frame, level-0 pixels.
+    #[arg(long, default_value_t = 50.0)]
+    frame_radius: f32,
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let start = std::time::Instant::now();
+    let faces = list_faces(&a.dirs)?;
+    let mut opts = TrainOptions {
+        mirror: !a.no_mirror,
+        keep_variance: a.keep_variance,
+        ..TrainOptions::default()
+    };
+    opts.config.profile_half = a.profile_half;
+    opts.config.frame_radius = a.frame_radius;
+    // The crop holds the face (about ±2.3 radii) plus the coarsest level's search reach.
+    opts.config.crop = ((a.frame_radius * 5.2) as usize).next_multiple_of(8);
+    let provenance = format!(
+        "trained by `facetrace train-asm` on {} faces from {}{}",
+        faces.len(),
+        a.dirs
+            .iter()
+            .map(|d| d.display().to_string())
+            .collect::<Vec<_>>()
+            .join(", "),
+        if opts.mirror { " (and their mirror images)" } else { "" }
+    );
+    let mut bar = super::progress::Progress::new("training");
+    let (model, report) = train(&faces, &opts, &provenance, &mut |d, t| bar.update(d, t))?;
+    model.save(&a.out)?;
+    println!(
+        "faces {}  shapes {}  detector found {} ({:.1} %)",
+        report.faces,
+        report.shapes,
+        report.detected,
+        100.0 * report.detected as f64 / report.faces as f64
+    );
+    println!(
+        "box placement: shape RMS radius = {:.3} x box width, centroid offset = ({:.3}, {:.3}) x box width",
+        model.placement.radius, model.placement.offset.x, model.placement.offset.y
+    );
+    let mut cumulative = 0.0;
+    println!("shape modes kept: {} (98 % target {:.0} %)", report.mode_shares.len(), 100.0 * a.keep_variance);
+    for (j, s) in report.mode_shares.iter().enumerate() {
+        cumulative += s;
+        println!("  mode {:2}: {:5.2} %  (cumulative {:5.2} %)", j + 1, 100.0 * s, 100.0 * cumulative);
+    }
+    if !report.regression_errors.is_empty() {
+        let e: Vec<String> = report.regression_errors.iter().map(|v| format!("{v:.2}")).collect();
+        println!("regression cascade: mean training error per stage (frame px, radius 50): {}", e.join(" -> "));
+    }
+    println!("wrote {} in {:.1} s", a.out.display(), start.elapsed().as_secs_f64());
+    Ok(())
+}

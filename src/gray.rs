@@ -1,0 +1,187 @@
+//! Grey-level images as the ASM sees them: f32 intensities on the 8-bit scale (0..255),
+//! bilinear sampling, 2x pyramid reduction, a similarity-resampled crop and the Sobel magnitude.
+
+use glam::Vec2;
+
+#[derive(Clone, Debug, PartialEq)]
+pub struct GrayImage {
+    pub width: usize,
+    pub height: usize,
+    /// Row-major intensities, 0..255.
+    pub data: Vec<f32>,
+}
+
+impl GrayImage {
+    pub fn new(width: usize, height: usize) -> GrayImage {
+        GrayImage {
+            width,
+            height,
+            data: vec![0.0; width * height],
+        }
+    }
+
+    /// Luma (Rec. 601) of an RGB image.
+    pub fn from_rgb(img: &::image::RgbImage) -> GrayImage {
+        let (w, h) = img.dimensions();
+        let data = img
+            .pixels()
+            .map(|p| 0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32)
+            .collect();
+        GrayImage {
+            width: w as usize,
+            height: h as usize,
+            data,
+        }
+    }
+
+    pub fn from_luma8(img: &::image::GrayImage) -> GrayImage {
+        let (w, h) = img.dimensions();
+        GrayImage {
+            width: w as usize,
+            height: h as usize,
+            data: img.as_raw().iter().map(|&v| v as f32).collect(),
+        }
+    }
+
+    pub fn to_luma8(&self) -> ::image::GrayImage {
+        let raw = self.data.iter().map(|v| v.round().clamp(0.0, 255.0) as u8).collect();
+        ::image::GrayImage::from_raw(self.width as u32, self.height as u32, raw)
+            .expect("buffer size matches dimensions")
+    }
+
+    #[inline]
+    pub fn at(&self, x: usize, y: usize) -> f32 {
+        self.data[y * self.width + x]
+    }
+
+    /// Pixel at integer coordinates, clamped to the border.
+    #[inline]
+    pub fn at_clamped(&self, x: isize, y: isize) -> f32 {
+        let x = x.clamp(0, self.width as isize - 1) as usize;
+        let y = y.clamp(0, self.height as isize - 1) as usize;
+        self.at(x, y)
+    }
+
+    /// Bilinear sample at a sub-pixel position (pixel centres at integer coordinates),
+    /// clamped to the border so that search near the edge stays defined.
+    #[inline]
+    pub fn sample(&self, p: Vec2) -> f32 {
+        let x = p.x.clamp(0.0, (self.width - 1) as f32);
+        let y = p.y.clamp(0.0, (self.height - 1) as f32);
+        let x0 = x.floor() as usize;
+        let y0 = y.floor() as usize;
+        let x1 = (x0 + 1).min(self.width - 1);
+        let y1 = (y0 + 1).min(self.height - 1);
+        let fx = x - x0 as f32;
+        let fy = y - y0 as f32;
+        let top = self.at(x0, y0) * (1.0 - fx) + self.at(x1, y0) * fx;
+        let bottom = self.at(x0, y1) * (1.0 - fx) + self.at(x1, y1) * fx;
+        top * (1.0 - fy) + bottom * fy
+    }
+
+    /// Bilinear sample at a point known to lie in `[0, width−1) x [0, height−1)`: no clamping,
+    /// for the hot loops that check their whole window once.
+    #[inline]
+    pub fn sample_inside(&self, p: Vec2) -> f32 {
+        let x0 = p.x as usize;
+        let y0 = p.y as usize;
+        let fx = p.x - x0 as f32;
+        let fy = p.y - y0 as f32;
+        let i = y0 * self.width + x0;
+        let top = self.data[i] + (self.data[i + 1] - self.data[i]) * fx;
+        let j = i + self.width;
+        let bottom = self.data[j] + (self.data[j + 1] - self.data[j]) * fx;
+        top + (bottom - top) * fy
+    }
+
+    /// Whether every point of the parallelogram `origin + s·u + t·v`, s, t in [0, 1], lies where
+    /// `sample_inside` is valid.
+    pub fn contains_parallelogram(&self, origin: Vec2, u: Vec2, v: Vec2) -> bool {
+        let (w, h) = ((self.width - 1) as f32, (self.height - 1) as f32);
+        [origin, origin + u, origin + v, origin + u + v]
+            .iter()
+            .all(|c| c.x >= 0.0 && c.y >= 0.0 && c.x < w && c.y < h)
+    }
+
+    /// Half-size image, each pixel the mean of a 2x2 block (the next pyramid level).
+    pub fn half(&self) -> GrayImage {
+        let w = (self.width / 2).max(1);
+        let h = (self.height / 2).max(1);
+        let mut out = GrayImage::new(w, h);
+        for y in 0..h {
+            for x in 0..w {
+                let (sx, sy) = (2 * x as isize, 2 * y as isize);
+                out.data[y * w + x] = 0.25
+                    * (self.at_clamped(sx, sy)
+                        + self.at_clamped(sx + 1, sy)
+                        + self.at_clamped(sx, sy + 1)
+                        + self.at_clamped(sx + 1, sy + 1));
+            }
+        }
+        out
+    }
+
+    /// A `width` x `height` image whose pixel (u, v) is this image at `origin + (u, v) / scale`:
+    /// the face frame the ASM works in, at a fixed face size whatever the input's.
+    /// Downscaling by more than 2 first halves the source so the crop does not alias.
+    pub fn resampled(&self, origin: Vec2, scale: f32, width: usize, height: usize) -> GrayImage {
+        if scale < 0.5 && self.width > 2 && self.height > 2 {
+            return self.half().resampled(origin * 0.5, scale * 2.0, width, height);
+        }
+        let mut out = GrayImage::new(width, height);
+        let inv = 1.0 / scale;
+        for v in 0..height {
+            for u in 0..width {
+                let p = origin + Vec2::new(u as f32, v as f32) * inv;
+                out.data[v * width + u] = self.sample(p);
+            }
+        }
+        out
+    }
+
+    /// Sobel gradient magnitude at an integer pixel (8-bit scale: up to about 1,440).
+    #[inline]
+    pub fn sobel_at(&self, x: isize, y: isize) -> f32 {
+        let p = |dx: isize, dy: isize| self.at_clamped(x + dx, y + dy);
+        let gx = (p(1, -1) + 2.0 * p(1, 0) + p(1, 1)) - (p(-1, -1) + 2.0 * p(-1, 0) + p(-1, 1));
+        let gy = (p(-1, 1) + 2.0 * p(0, 1) + p(1, 1)) - (p(-1, -1) + 2.0 * p(0, -1) + p(1, -1));
+        (gx * gx + gy * gy).sqrt()
+    }
+}
+
+/// Coarse-to-fine levels: `levels[0]` is the full-resolution image, each next one half the size.
+pub fn pyramid(base: GrayImage, levels: usize) -> Vec<GrayImage> {
+    let mut out = vec![base];
+    while out.len() < levels {
+        let next = out.last().expect("pyramid has a base").half();
+        out.push(next);
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bilinear_sampling_reproduces_a_linear_ramp() {
+        let mut img = GrayImage::new(8, 4);
+        for y in 0..4 {
+            for x in 0..8 {
+                img.data[y * 8 + x] = 10.0 * x as f32 + y as f32;
+            }
+        }
+        let v = img.sample(Vec2::new(2.25, 1.5));
+        assert!((v - 24.0).abs() < 1e-4, "{v}");
+    }
+
+    #[test]
+    fn half_averages_blocks() {
+        let img = GrayImage {
+            width: 2,
+            height: 2,
+            data: vec![0.0, 4.0, 8.0, 12.0],
+        };
+        assert_eq!(img.half().data, vec![6.0]);
+    }
+}

@@ -1,0 +1,257 @@
+//! Fixing the gauge of a factorisation: which combination of bases is the mean, their order
+//! and norm, the face's orientation, the depth reflection and the metric scale. Neither W nor
+//! the reprojection changes; only the description of the same shapes does.
+
+use super::{Diagnostics, Method, Options, RawFit, Reconstruction};
+use crate::error::{Error, Result};
+use crate::face3d::FaceModel3d;
+use crate::shape::{N_POINTS, OUTER_EYE_CORNERS};
+use glam::{DMat3, DVec3, Vec3};
+use nalgebra::{DMatrix, SymmetricEigen};
+
+use super::measurement::Measurements;
+use super::rigid::rotation_from_rows;
+
+/// Nose tip, the point that must face the camera.
+const NOSE_TIP: usize = 30;
+
+pub(super) fn finish(
+    w: &Measurements,
+    raw: RawFit,
+    method: Method,
+    opts: &Options,
+    mut diag: Diagnostics,
+) -> Result<Reconstruction> {
+    let frames = raw.rotations.len();
+    let m = raw.bases.len();
+    let dim = 3 * N_POINTS;
+    let flat =
+        |s: &[DVec3; N_POINTS]| -> Vec<f64> { s.iter().flat_map(|p| p.to_array()).collect() };
+
+    // 1. The mean of the per-frame shapes becomes S₀; the bases become the principal axes of
+    //    the shapes' spread about it (covariance of the coefficients, plus the EM posterior's).
+    let mut zbar = vec![0.0; m];
+    for z in &raw.coeffs {
+        for (a, b) in zbar.iter_mut().zip(z) {
+            *a += b / frames as f64;
+        }
+    }
+    let mut cov = DMatrix::<f64>::zeros(m, m);
+    for z in &raw.coeffs {
+        for k in 0..m {
+            for l in 0..m {
+                cov[(k, l)] += (z[k] - zbar[k]) * (z[l] - zbar[l]) / frames as f64;
+            }
+        }
+    }
+    if let Some(c) = &raw.coeff_cov {
+        cov += c;
+    }
+    let mut mean = flat(&raw.mean);
+    for (k, b) in raw.bases.iter().enumerate() {
+        for (x, y) in mean.iter_mut().zip(flat(b)) {
+            *x += zbar[k] * y;
+        }
+    }
+    centre(&mut mean);
+    // V (dim x m), centred: translation of a 3D shape is not observed.
+    let mut v = DMatrix::<f64>::zeros(dim, m);
+    for (k, b) in raw.bases.iter().enumerate() {
+        let mut col = flat(b);
+        centre(&mut col);
+        for (i, x) in col.into_iter().enumerate() {
+            v[(i, k)] = x;
+        }
+    }
+    let (bases_flat, variances, coeff_map) = if m > 0 {
+        let qr = v.clone().qr();
+        let (q, r) = (qr.q(), qr.r());
+        let inner = &r * &cov * r.transpose();
+        let eig = SymmetricEigen::new(inner);
+        let mut order: Vec<usize> = (0..m).collect();
+        order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
+        let mut u = DMatrix::<f64>::zeros(m, m);
+        for (c, &k) in order.iter().enumerate() {
+            u.set_column(c, &eig.eigenvectors.column(k));
+        }
+        let bases = &q * &u; // dim x m, orthonormal columns
+        let variances: Vec<f64> = order.iter().map(|&k| eig.eigenvalues[k].max(0.0)).collect();
+        // New coefficients p = Uᵀ R (z − z̄).
+        let map = u.transpose() * r;
+        (bases, variances, map)
+    } else {
+        (DMatrix::zeros(dim, 0), Vec::new(), DMatrix::zeros(0, 0))
+    };
+    let mut coeffs: Vec<Vec<f64>> = raw
+        .coeffs
+        .iter()
+        .map(|z| {
+            let dz = nalgebra::DVector::from_iterator(m, z.iter().zip(&zbar).map(|(a, b)| a - b));
+            (&coeff_map * dz).iter().copied().collect()
+        })
+        .collect();
+
+    // 2. Orientation: x along the outer eye corners (36 → 45, image left to right), y from the
+    //    eyes down to the mouth, z = x × y away from the camera.
+    let pt = |s: &[f64], j: usize| DVec3::new(s[3 * j], s[3 * j + 1], s[3 * j + 2]);
+    let x_axis = (pt(&mean, OUTER_EYE_CORNERS.1) - pt(&mean, OUTER_EYE_CORNERS.0)).try_normalize();
+    let eyes = (36..48).map(|j| pt(&mean, j)).sum::<DVec3>() / 12.0;
+    let mouth = (48..68).map(|j| pt(&mean, j)).sum::<DVec3>() / 20.0;
+    let Some(x_axis) = x_axis else {
+        return Err(Error::Numeric {
+            stage: "nrsfm",
+            msg: "the reconstructed outer eye corners coincide".into(),
+        });
+    };
+    let down = mouth - eyes;
+    let Some(y_axis) = (down - down.dot(x_axis) * x_axis).try_normalize() else {
+        return Err(Error::Numeric {
+            stage: "nrsfm",
+            msg: "the reconstructed eyes and mouth are not apart".into(),
+        });
+    };
+    let c = rotation_from_rows(x_axis, y_axis);
+    // 3. The depth reflection: after turning, the nose tip must be nearer the camera than the
+    //    face's centroid (which is the origin).
+    let reflect = (c * pt(&mean, NOSE_TIP)).z > 0.0;
+    diag.reflected = reflect;
+    let d = if reflect {
+        DMat3::from_diagonal(DVec3::new(1.0, 1.0, -1.0))
+    } else {
+        DMat3::IDENTITY
+    };
+    let t = d * c; // model-space change: p' = T p
+    let apply = |s: &mut [f64]| {
+        for p in s.chunks_exact_mut(3) {
+            let q = t * DVec3::new(p[0], p[1], p[2]);
+            p.copy_from_slice(&q.to_array());
+        }
+    };
+    apply(&mut mean);
+    let mut bases: Vec<Vec<f64>> = (0..m)
+        .map(|k| bases_flat.column(k).iter().copied().collect())
+        .collect();
+    for b in bases.iter_mut() {
+        apply(b);
+    }
+    // W_f = s R P S = s (R Tᵀ)(T P S): the camera rows follow with T's inverse (its transpose,
+    // as T is orthogonal). The third row is rebuilt so that each stays a proper rotation.
+    let rotations: Vec<DMat3> = raw
+        .rotations
+        .iter()
+        .map(|r| {
+            let rt = *r * t.transpose();
+            rotation_from_rows(rt.row(0), rt.row(1))
+        })
+        .collect();
+
+    // 4. Metric scale: mean outer-eye-corner distance over the frames.
+    let mut eye = 0.0;
+    for z in &coeffs {
+        let mut a = pt(&mean, OUTER_EYE_CORNERS.0);
+        let mut b = pt(&mean, OUTER_EYE_CORNERS.1);
+        for (k, &zk) in z.iter().enumerate() {
+            a += zk * pt(&bases[k], OUTER_EYE_CORNERS.0);
+            b += zk * pt(&bases[k], OUTER_EYE_CORNERS.1);
+        }
+        eye += a.distance(b) / frames as f64;
+    }
+    if !(eye.is_finite() && eye > 0.0) {
+        return Err(Error::Numeric {
+            stage: "nrsfm",
+            msg: format!("the reconstructed eye-corner distance is {eye}"),
+        });
+    }
+    let k = opts.eye_distance_cm / eye;
+    mean.iter_mut().for_each(|x| *x *= k);
+    for z in coeffs.iter_mut() {
+        z.iter_mut().for_each(|x| *x *= k);
+    }
+    let variances: Vec<f64> = variances.iter().map(|v| v * k * k).collect();
+    let scales: Vec<f64> = raw.scales.iter().map(|s| s / k).collect();
+
+    // Diagnostics on the final description.
+    let total: f64 = variances.iter().sum();
+    diag.variance_share = variances
+        .iter()
+        .map(|v| if total > 0.0 { v / total } else { 0.0 })
+        .collect();
+    let mut sq = 0.0;
+    for f in 0..frames {
+        let obs = w.frame(f);
+        let r = rotations[f];
+        let (r1, r2) = (r.row(0), r.row(1));
+        for (j, o) in obs.iter().enumerate() {
+            let mut p = pt(&mean, j);
+            for (kk, &zk) in coeffs[f].iter().enumerate() {
+                p += zk * pt(&bases[kk], j);
+            }
+            let du = o.x - scales[f] * r1.dot(p);
+            let dv = o.y - scales[f] * r2.dot(p);
+            sq += du * du + dv * dv;
+        }
+    }
+    diag.reprojection_rms_px = (sq / (frames * N_POINTS) as f64).sqrt();
+
+    let to_shape = |s: &[f64]| -> [Vec3; N_POINTS] {
+        let mut out = [Vec3::ZERO; N_POINTS];
+        for (o, p) in out.iter_mut().zip(s.chunks_exact(3)) {
+            *o = Vec3::new(p[0] as f32, p[1] as f32, p[2] as f32);
+        }
+        out
+    };
+    let finite = mean.iter().all(|x| x.is_finite())
+        && bases.iter().all(|b| b.iter().all(|x| x.is_finite()))
+        && coeffs.iter().all(|z| z.iter().all(|x| x.is_finite()))
+        && scales.iter().all(|s| s.is_finite())
+        && variances.iter().all(|v| v.is_finite());
+    if !finite {
+        return Err(Error::Numeric {
+            stage: "nrsfm",
+            msg: format!("the {method} method produced non-finite numbers"),
+        });
+    }
+    let provenance = if opts.provenance.is_empty() {
+        format!(
+            "facetrace nrsfm {} method, {} bases, {} frames",
+            method.name(),
+            m,
+            frames
+        )
+    } else {
+        opts.provenance.clone()
+    };
+    Ok(Reconstruction {
+        model: FaceModel3d {
+            mean: to_shape(&mean),
+            bases: bases.iter().map(|b| to_shape(b)).collect(),
+            variances: variances.iter().map(|&v| v as f32).collect(),
+            provenance,
+        },
+        method,
+        frames: w.frames.clone(),
+        rotations: rotations.iter().map(|r| r.as_mat3()).collect(),
+        scales: scales.iter().map(|&s| s as f32).collect(),
+        coefficients: coeffs
+            .iter()
+            .map(|z| z.iter().map(|&x| x as f32).collect())
+            .collect(),
+        diagnostics: diag,
+    })
+}
+
+/// Removes the centroid of a point-major 3n vector.
+fn centre(s: &mut [f64]) {
+    let n = (s.len() / 3) as f64;
+    let mut c = [0.0; 3];
+    for p in s.chunks_exact(3) {
+        for a in 0..3 {
+            c[a] += p[a] / n;
+        }
+    }
+    for p in s.chunks_exact_mut(3) {
+        for a in 0..3 {
+            p[a] -= c[a];
+        }
+    }
+}

@@ -1,0 +1,273 @@
+//! Non-rigid structure from motion (paper §1.2): from 2D landmark tracks to a 3D mean shape S₀
+//! and deformation bases S₁..S_m, in centimetres.
+//!
+//! The model: each frame's centred 2D shape is `W_f = s_f R_f (S₀ + Σᵢ pᵢᶠ Sᵢ)` with `R_f` the
+//! first two rows of a rotation and `s_f` the weak-perspective scale. Stacking F frames gives
+//! `W = M B` (2F x 68) with rank at most 3(m + 1).
+//!
+//! Two methods, chosen by [`Method`]:
+//! - [`Method::Paper`]: the paper's closed form ([`paper`]). Rank-3(m+1) SVD, the corrective
+//!   matrix G from the rotation constraints `|i|² = |j|²`, `i·j = 0` by least squares, then
+//!   `B = G⁻¹ B̃`. Its failure modes are reported in [`Diagnostics`].
+//! - [`Method::Robust`]: a rigid Tomasi–Kanade start, then EM on a probabilistic PCA shape
+//!   model with orthonormal rotations ([`robust`], after Torresani, Hertzmann & Bregler 2008).
+//!
+//! Both end the same way ([`gauge`]): bases ordered by the variance they explain, each of unit
+//! norm with its coefficient variance kept; the face turned to look at the camera (x toward
+//! image right, y down, the nose toward −z, resolving the depth reflection); metric scale from
+//! a mean outer-eye-corner distance of 9 cm.
+//!
+//! ```no_run
+//! use facetrace::nrsfm::{self, Measurements, Method};
+//! # let shapes: Vec<Option<facetrace::shape::Shape>> = vec![];
+//! let w = Measurements::from_shapes(&shapes)?;
+//! let rec = nrsfm::factorize(&w, 10, Method::Robust, &mut |p| eprintln!("{} {:.0}%", p.stage, 100.0 * p.fraction))?;
+//! rec.model.save("bases.ftb".as_ref())?;
+//! # Ok::<(), facetrace::Error>(())
+//! ```
+
+mod evaluate;
+mod gauge;
+mod measurement;
+mod paper;
+mod rigid;
+mod robust;
+pub mod synthetic;
+
+pub use evaluate::{score, Score};
+pub use measurement::Measurements;
+
+use crate::error::{Error, Result};
+use crate::face3d::{FaceModel3d, Shape3};
+use crate::shape::{Shape, N_POINTS};
+use glam::Mat3;
+
+/// The largest m the paper's method allows: a centred 68-point W has rank at most 67, and
+/// 3(m + 1) ≤ 67.
+pub const PAPER_MAX_BASES: usize = (N_POINTS - 1) / 3 - 1;
+/// The largest m the robust method allows: the dimension of 68-point 3D shapes modulo
+/// rotation, translation and scale (3·68 − 7).
+pub const ROBUST_MAX_BASES: usize = 3 * N_POINTS - 7;
+
+/// Which factorisation to run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Method {
+    /// SVD + corrective matrix from the rotation constraints (the paper's method).
+    Paper,
+    /// Rigid start + EM-PPCA with orthonormal rotations.
+    Robust,
+}
+
+impl Method {
+    pub fn name(self) -> &'static str {
+        match self {
+            Method::Paper => "paper",
+            Method::Robust => "robust",
+        }
+    }
+}
+
+impl std::str::FromStr for Method {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Method, String> {
+        match s {
+            "paper" => Ok(Method::Paper),
+            "robust" => Ok(Method::Robust),
+            other => Err(format!(
+                "unknown method {other:?} (expected paper or robust)"
+            )),
+        }
+    }
+}
+
+impl std::fmt::Display for Method {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// Tuning that rarely needs changing.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Options {
+    /// The most iterations of the robust method's EM (and of the paper's G fit).
+    pub max_iterations: usize,
+    /// The robust method stops when the noise variance changes by less than this fraction
+    /// between iterations.
+    pub tolerance: f64,
+    /// Mean outer-eye-corner distance (points 36 and 45) the result is scaled to, cm.
+    pub eye_distance_cm: f64,
+    /// Provenance text for the model; empty for a generic one naming the method and data size.
+    pub provenance: String,
+}
+
+impl Default for Options {
+    fn default() -> Self {
+        Options {
+            max_iterations: 60,
+            tolerance: 1e-4,
+            eye_distance_cm: 9.0,
+            provenance: String::new(),
+        }
+    }
+}
+
+/// A progress report: the stage, and how far through the whole run (0..=1).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Progress {
+    pub stage: String,
+    pub fraction: f64,
+}
+
+/// What went right or wrong, stage by stage.
+#[derive(Clone, Debug, PartialEq, Default)]
+pub struct Diagnostics {
+    /// Singular values of W, largest first.
+    pub singular_values: Vec<f64>,
+    /// The rank the method factorised W at: 3(m + 1) for the paper's method, 3 for the robust
+    /// method's rigid start.
+    pub rank: usize,
+    /// RMS over frames of the normalised rotation-constraint residual
+    /// `sqrt(((|i|² − |j|²)² + (2 i·j)²)) / (|i|² + |j|²)` of the corrective matrix's rotation
+    /// part (0 when every frame's rows are exactly a scaled rotation).
+    pub g_fit_residual: f64,
+    /// Paper's method: the m + 1 smallest and the next eigenvalue of the system that completes
+    /// G (every column triple of M̃G a multiple of the frame's rotation), divided by the
+    /// largest. The first m + 1 near 0 and the next clearly not: G is well determined.
+    pub completion_eigenvalues: Vec<f64>,
+    /// Paper's method: condition number of G.
+    pub g_condition: f64,
+    /// The rigid start's Q needed clipping to be positive definite.
+    pub q_clipped: bool,
+    /// RMS reprojection error of the result over all frames and points, pixels.
+    pub reprojection_rms_px: f64,
+    /// Robust method: the estimated noise standard deviation, pixels.
+    pub noise_px: f64,
+    /// Iterations run (EM for the robust method, LM for the paper's G fit).
+    pub iterations: usize,
+    /// Share of the deformation variance each basis explains (sums to 1 when m > 0).
+    pub variance_share: Vec<f64>,
+    /// The face had to be mirrored in depth to point its nose toward the camera.
+    pub reflected: bool,
+    /// Anything else worth knowing, in words.
+    pub notes: Vec<String>,
+}
+
+/// The result of [`factorize`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct Reconstruction {
+    /// S₀ and the bases in cm, in the face's own frame (x toward image right, y down, nose
+    /// toward −z), with the coefficient variances and a provenance string.
+    pub model: FaceModel3d,
+    pub method: Method,
+    /// For each reconstructed frame, its index in the input (lost frames were skipped).
+    pub frames: Vec<usize>,
+    /// Per frame: the camera-from-model rotation (its first two rows project).
+    pub rotations: Vec<Mat3>,
+    /// Per frame: weak-perspective scale, pixels per cm.
+    pub scales: Vec<f32>,
+    /// Per frame: the coefficient of each basis (cm; the bases have unit norm).
+    pub coefficients: Vec<Vec<f32>>,
+    pub diagnostics: Diagnostics,
+}
+
+impl Reconstruction {
+    /// The reconstructed 3D shape of frame `i` (an index into `frames`), cm, model frame.
+    pub fn frame_shape(&self, i: usize) -> Shape3 {
+        self.model.shape(&self.coefficients[i])
+    }
+}
+
+/// [`factorize_with`] with the default [`Options`].
+pub fn factorize(
+    w: &Measurements,
+    bases: usize,
+    method: Method,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<Reconstruction> {
+    factorize_with(w, bases, method, &Options::default(), progress)
+}
+
+/// Builds `bases` deformation bases (m) and the mean shape from W by `method`.
+///
+/// Errors, before any work: m above the method's cap ([`PAPER_MAX_BASES`],
+/// [`ROBUST_MAX_BASES`]); too few frames (the paper's method needs 3(m + 1), the robust one
+/// m + 2, both at least 4); and from the numbers: W of rank below 3(m + 1) for the paper's
+/// method, views too alike to recover depth, a singular G, or a divergence.
+pub fn factorize_with(
+    w: &Measurements,
+    bases: usize,
+    method: Method,
+    opts: &Options,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<Reconstruction> {
+    let frames = w.num_frames();
+    let (cap, needed) = match method {
+        Method::Paper => (PAPER_MAX_BASES, (3 * (bases + 1)).max(4)),
+        Method::Robust => (ROBUST_MAX_BASES, (bases + 2).max(4)),
+    };
+    if bases > cap {
+        return Err(Error::Invalid(match method {
+            Method::Paper => format!(
+                "nrsfm paper method: {bases} bases need rank 3(m+1) = {}, but a centred \
+                 {N_POINTS}-point W has rank at most {}: use at most {cap} bases",
+                3 * (bases + 1),
+                N_POINTS - 1
+            ),
+            Method::Robust => format!("nrsfm robust method: {bases} bases, at most {cap}"),
+        }));
+    }
+    if frames < needed {
+        return Err(Error::Invalid(format!(
+            "nrsfm {method} method with {bases} bases needs at least {needed} frames, got {frames}"
+        )));
+    }
+    if !(opts.eye_distance_cm.is_finite() && opts.eye_distance_cm > 0.0) {
+        return Err(Error::Invalid(format!(
+            "nrsfm: eye distance {} cm must be positive",
+            opts.eye_distance_cm
+        )));
+    }
+    let mut diag = Diagnostics {
+        singular_values: w.singular_values(),
+        ..Diagnostics::default()
+    };
+    progress(Progress {
+        stage: "spectrum of W".into(),
+        fraction: 0.02,
+    });
+    let raw = match method {
+        Method::Paper => paper::factorize(w, bases, opts, &mut diag, progress)?,
+        Method::Robust => robust::factorize(w, bases, opts, &mut diag, progress)?,
+    };
+    let rec = gauge::finish(w, raw, method, opts, diag)?;
+    progress(Progress {
+        stage: "done".into(),
+        fraction: 1.0,
+    });
+    Ok(rec)
+}
+
+/// Builds W from `shapes` (lost frames `None`) and runs [`factorize`].
+pub fn factorize_shapes(
+    shapes: &[Option<Shape>],
+    bases: usize,
+    method: Method,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<Reconstruction> {
+    let w = Measurements::from_shapes(shapes)?;
+    factorize(&w, bases, method, progress)
+}
+
+/// The factorisation before the gauge is fixed: per-frame motion and a linear shape model.
+pub(crate) struct RawFit {
+    /// Proper rotations; rows 0 and 1 project.
+    pub rotations: Vec<glam::DMat3>,
+    pub scales: Vec<f64>,
+    pub mean: [glam::DVec3; N_POINTS],
+    pub bases: Vec<[glam::DVec3; N_POINTS]>,
+    /// Per frame, one coefficient per basis.
+    pub coeffs: Vec<Vec<f64>>,
+    /// The mean posterior covariance of the coefficients (EM), added to their spread when
+    /// the bases are reordered by variance.
+    pub coeff_cov: Option<nalgebra::DMatrix<f64>>,
+}

@@ -1,0 +1,71 @@
+//! Synthetic NRSfM input with known truth, needing no data files: a linear 3D model
+//! (`S₀ + Σ pₖ Sₖ`) seen under random head poses by a weak-perspective camera. For tests and
+//! the benchmark; the ICT sampler ([`crate::ict`]) is the evaluation against real 3D faces.
+
+use crate::face3d::{FaceModel3d, Shape3};
+use crate::ict::{rotation_from_angles, Rng};
+use crate::shape::Shape;
+use glam::{Mat3, Vec2, Vec3};
+
+/// What [`sequence`] made: the 2D input and the truth behind it.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Synthetic {
+    /// The 2D shapes, pixels (every frame present).
+    pub shapes: Vec<Option<Shape>>,
+    /// Per frame: the 3D shape in model coordinates, cm.
+    pub truth: Vec<Shape3>,
+    /// Per frame: camera-from-model rotation.
+    pub rotations: Vec<Mat3>,
+    /// Per frame: the coefficients used.
+    pub coefficients: Vec<Vec<f32>>,
+}
+
+/// `frames` views of `model` with its first `bases` bases: coefficients drawn from
+/// N(0, variance) (unit variance where the model stores none), yaw, pitch and roll uniform in
+/// ±45°, ±25°, ±15°, a scale of 12–16 px/cm, a random image position, and Gaussian noise of
+/// `noise_px` on every coordinate. Deterministic in `seed`.
+pub fn sequence(
+    model: &FaceModel3d,
+    frames: usize,
+    bases: usize,
+    noise_px: f32,
+    seed: u64,
+) -> Synthetic {
+    let mut rng = Rng::new(seed);
+    let bases = bases.min(model.num_bases());
+    let mut out = Synthetic {
+        shapes: Vec::with_capacity(frames),
+        truth: Vec::with_capacity(frames),
+        rotations: Vec::with_capacity(frames),
+        coefficients: Vec::with_capacity(frames),
+    };
+    for _ in 0..frames {
+        let coeffs: Vec<f32> = (0..bases)
+            .map(|k| {
+                let var = model.variances.get(k).copied().unwrap_or(1.0);
+                var.max(0.0).sqrt() * rng.gaussian() as f32
+            })
+            .collect();
+        let truth = model.shape(&coeffs);
+        let yaw = 45.0 * (2.0 * rng.uniform() - 1.0);
+        let pitch = 25.0 * (2.0 * rng.uniform() - 1.0);
+        let roll = 15.0 * (2.0 * rng.uniform() - 1.0);
+        let r = rotation_from_angles(yaw, pitch, roll).as_mat3();
+        let scale = 12.0 + 4.0 * rng.uniform() as f32;
+        let t = Vec2::new(
+            200.0 + 100.0 * rng.uniform() as f32,
+            150.0 + 100.0 * rng.uniform() as f32,
+        );
+        let mut s = Shape::default();
+        for (out_p, q) in s.0.iter_mut().zip(truth.iter()) {
+            let p: Vec3 = r * *q;
+            let noise = Vec2::new(rng.gaussian() as f32, rng.gaussian() as f32) * noise_px;
+            *out_p = t + scale * Vec2::new(p.x, p.y) + noise;
+        }
+        out.shapes.push(Some(s));
+        out.truth.push(truth);
+        out.rotations.push(r);
+        out.coefficients.push(coeffs);
+    }
+    out
+}

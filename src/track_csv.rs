@@ -1,0 +1,235 @@
+//! Per-frame landmark tracks as CSV, in two dialects:
+//! - facetrace/OpenFace-like: a header naming `frame`, `timestamp`, `success`, `confidence`,
+//!   `x_0..x_67`, `y_0..y_67` (other columns, such as pose or basis coefficients, are ignored;
+//!   spaces after commas are allowed, as OpenFace writes them). `success = 0` marks a lost
+//!   frame, whose landmarks are not read.
+//! - the dlib reference track: `frame,x0,y0,...,x67,y67` (every row a found face).
+//!
+//! Coordinates are 0-based pixels. A malformed file is an error naming the file, the line and
+//! the column.
+
+use crate::error::{Error, Result};
+use crate::shape::{Shape, N_POINTS};
+use glam::Vec2;
+use std::path::Path;
+
+/// One row of a track.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrackRow {
+    /// The frame number as written in the file.
+    pub frame: u64,
+    /// Seconds, where the file has a `timestamp` column.
+    pub timestamp: Option<f64>,
+    /// Tracker confidence, where the file has a `confidence` column.
+    pub confidence: Option<f32>,
+    /// The landmarks; `None` where the row says the face was lost (`success = 0`).
+    pub shape: Option<Shape>,
+}
+
+/// A whole track file, in file order.
+#[derive(Clone, Debug, PartialEq, Default)]
+pub struct Track {
+    pub rows: Vec<TrackRow>,
+}
+
+impl Track {
+    /// The shapes in file order, `None` for lost frames (the input of NRSfM).
+    pub fn shapes(&self) -> Vec<Option<Shape>> {
+        self.rows.iter().map(|r| r.shape).collect()
+    }
+}
+
+/// Reads a track CSV (either dialect, recognised by its header).
+pub fn read_track(path: &Path) -> Result<Track> {
+    let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
+    parse_track(&text, path)
+}
+
+/// Parses the text of a track CSV; `path` only names the input in errors.
+pub fn parse_track(text: &str, path: &Path) -> Result<Track> {
+    let err = |line: usize, msg: String| Error::Csv {
+        path: path.to_path_buf(),
+        line,
+        msg,
+    };
+    let mut lines = text.lines().enumerate().map(|(i, l)| (i + 1, l));
+    let (header_line, header) = loop {
+        match lines.next() {
+            None => return Err(err(1, "empty file: no header".into())),
+            Some((_, l)) if l.trim().is_empty() => continue,
+            Some((n, l)) => break (n, l),
+        }
+    };
+    let names: Vec<String> = header.split(',').map(|c| c.trim().to_string()).collect();
+    let find = |name: &str| names.iter().position(|c| c == name);
+    let frame_col =
+        find("frame").ok_or_else(|| err(header_line, "missing column `frame`".into()))?;
+    // The OpenFace-like dialect names x_0; the dlib one x0.
+    let underscore = find("x_0").is_some();
+    let col = |axis: char, i: usize| -> Result<usize> {
+        let name = if underscore {
+            format!("{axis}_{i}")
+        } else {
+            format!("{axis}{i}")
+        };
+        find(&name).ok_or_else(|| err(header_line, format!("missing column `{name}`")))
+    };
+    let mut xy = Vec::with_capacity(N_POINTS);
+    for i in 0..N_POINTS {
+        xy.push((col('x', i)?, col('y', i)?));
+    }
+    let success_col = find("success");
+    if underscore && success_col.is_none() {
+        return Err(err(header_line, "missing column `success`".into()));
+    }
+    let timestamp_col = find("timestamp");
+    let confidence_col = find("confidence");
+
+    let mut rows = Vec::new();
+    for (n, line) in lines {
+        if line.trim().is_empty() {
+            continue;
+        }
+        let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+        if fields.len() != names.len() {
+            return Err(err(
+                n,
+                format!("{} fields, the header has {}", fields.len(), names.len()),
+            ));
+        }
+        let num = |c: usize| -> Result<f64> {
+            fields[c].parse::<f64>().map_err(|_| {
+                err(
+                    n,
+                    format!("column `{}`: {:?} is not a number", names[c], fields[c]),
+                )
+            })
+        };
+        let frame_v = num(frame_col)?;
+        if !(frame_v >= 0.0 && frame_v.fract() == 0.0 && frame_v < 1e15) {
+            return Err(err(
+                n,
+                format!(
+                    "column `frame`: {:?} is not a frame number",
+                    fields[frame_col]
+                ),
+            ));
+        }
+        let success = match success_col {
+            Some(c) => match fields[c] {
+                "1" | "1.0" => true,
+                "0" | "0.0" => false,
+                other => {
+                    return Err(err(
+                        n,
+                        format!("column `success`: {other:?} is neither 0 nor 1"),
+                    ));
+                }
+            },
+            None => true,
+        };
+        let timestamp = timestamp_col.map(num).transpose()?;
+        let confidence = confidence_col.map(num).transpose()?.map(|v| v as f32);
+        let shape = if success {
+            let mut s = Shape::default();
+            for (i, &(cx, cy)) in xy.iter().enumerate() {
+                let (x, y) = (num(cx)?, num(cy)?);
+                if !(x.is_finite() && y.is_finite() && x.abs() < 1e7 && y.abs() < 1e7) {
+                    return Err(err(
+                        n,
+                        format!("point {i}: ({x}, {y}) is not a usable coordinate"),
+                    ));
+                }
+                s.0[i] = Vec2::new(x as f32, y as f32);
+            }
+            Some(s)
+        } else {
+            None
+        };
+        rows.push(TrackRow {
+            frame: frame_v as u64,
+            timestamp,
+            confidence,
+            shape,
+        });
+    }
+    Ok(Track { rows })
+}
+
+/// Writes a track in the OpenFace-like dialect (`frame,timestamp,success,confidence,x_*,y_*`),
+/// `fps` giving the timestamps; lost frames get `success = 0` and empty landmarks.
+pub fn format_track(shapes: &[Option<Shape>], fps: f64) -> String {
+    let mut s = String::from("frame,timestamp,success,confidence");
+    for axis in ['x', 'y'] {
+        for i in 0..N_POINTS {
+            s.push_str(&format!(",{axis}_{i}"));
+        }
+    }
+    s.push('\n');
+    for (f, shape) in shapes.iter().enumerate() {
+        let t = if fps > 0.0 { f as f64 / fps } else { 0.0 };
+        match shape {
+            Some(sh) => {
+                s.push_str(&format!("{f},{t:.4},1,1"));
+                for p in sh.0.iter() {
+                    s.push_str(&format!(",{:.3}", p.x));
+                }
+                for p in sh.0.iter() {
+                    s.push_str(&format!(",{:.3}", p.y));
+                }
+            }
+            None => {
+                s.push_str(&format!("{f},{t:.4},0,0"));
+                for _ in 0..2 * N_POINTS {
+                    s.push_str(",0");
+                }
+            }
+        }
+        s.push('\n');
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn round_trip_with_a_lost_frame() {
+        let mut a = Shape::default();
+        for (i, p) in a.0.iter_mut().enumerate() {
+            *p = Vec2::new(i as f32, 2.0 * i as f32 + 0.5);
+        }
+        let text = format_track(&[Some(a), None], 25.0);
+        let t = parse_track(&text, Path::new("t.csv")).unwrap();
+        assert_eq!(t.rows.len(), 2);
+        assert_eq!(t.rows[0].shape, Some(a));
+        assert_eq!(t.rows[1].shape, None);
+        assert_eq!(t.rows[1].timestamp, Some(0.04));
+    }
+
+    #[test]
+    fn dlib_dialect_and_errors_name_line_and_column() {
+        let mut header = String::from("frame");
+        let mut row = String::from("7");
+        for i in 0..N_POINTS {
+            header.push_str(&format!(",x{i},y{i}"));
+            row.push_str(&format!(",{i}.0,1.5"));
+        }
+        let t = parse_track(&format!("{header}\n{row}\n"), Path::new("d.csv")).unwrap();
+        assert_eq!(t.rows[0].frame, 7);
+        assert_eq!(t.rows[0].shape.unwrap().0[3], Vec2::new(3.0, 1.5));
+        let bad = parse_track(
+            &format!("{}\n{row}\n", header.replace(",y5", ",q5")),
+            Path::new("d.csv"),
+        );
+        let msg = bad.unwrap_err().to_string();
+        assert!(msg.contains("d.csv:1") && msg.contains("`y5`"), "{msg}");
+        let bad = parse_track(
+            &format!("{header}\n{}\n", row.replacen("1.5", "abc", 1)),
+            Path::new("d.csv"),
+        );
+        let msg = bad.unwrap_err().to_string();
+        assert!(msg.contains("d.csv:2") && msg.contains("`y0`"), "{msg}");
+    }
+}

@@ -1,0 +1,447 @@
+//! Video input: one [`FrameSource`] interface over every container we read.
+//!
+//! Built in (cargo only): MP4/H.264 ([`mp4`]: re_mp4 demux + OpenH264), animated GIF ([`gif`]),
+//! a folder of PNG/JPEG frames or a single still ([`folder`]), and Y4M ([`y4m`], reader and
+//! writer). With the `ffmpeg` feature, everything else the system FFmpeg knows ([`ffmpeg`]).
+//!
+//! [`open`] sniffs the file's first bytes, not its extension. Sources stream: one decoded frame
+//! is held at a time (plus the decoder's own reorder buffer), so memory stays flat over a clip.
+//!
+//! Damage policy, the same for every source: the frames before the damage are returned, then one
+//! `Err` describing it, then `Ok(None)`. Declared sizes outside 1..=[`MAX_DIMENSION`] are
+//! rejected before any frame buffer is allocated.
+
+use std::fs::File;
+use std::io::Read;
+use std::path::{Path, PathBuf};
+
+use crate::error::{Error, Result};
+
+pub mod folder;
+pub mod gif;
+pub mod mp4;
+pub mod y4m;
+
+#[cfg(feature = "ffmpeg")]
+pub mod ffmpeg;
+
+pub use y4m::{Y4mChroma, Y4mWriter};
+
+/// Largest width or height accepted from any container (checked before allocating frames).
+pub const MAX_DIMENSION: u32 = 8192;
+
+/// One decoded picture, in display order.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Frame {
+    /// Display index, 0-based.
+    pub index: usize,
+    /// Presentation time in seconds from the first frame.
+    pub timestamp_s: f64,
+    pub rgb: image::RgbImage,
+}
+
+impl Frame {
+    /// Grey levels as the ASM consumes them: (width, height, row-major f32 on 0..255).
+    pub fn to_gray_f32(&self) -> (u32, u32, Vec<f32>) {
+        rgb_to_gray_f32(&self.rgb)
+    }
+}
+
+/// Rec. 601 luma of an RGB image as f32 on 0..255 (same weights as `gray::GrayImage::from_rgb`).
+pub fn rgb_to_gray_f32(img: &image::RgbImage) -> (u32, u32, Vec<f32>) {
+    let (w, h) = img.dimensions();
+    let data = img
+        .as_raw()
+        .chunks_exact(3)
+        .map(|p| 0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32)
+        .collect();
+    (w, h, data)
+}
+
+/// Which decoder serves a source.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Backend {
+    /// Pure cargo build: re_mp4 + OpenH264, the `gif` and `image` crates, our Y4M reader.
+    Native,
+    /// The system FFmpeg through ffmpeg-next (feature `ffmpeg`).
+    Ffmpeg,
+}
+
+/// What a source knows before decoding.
+#[derive(Clone, Debug, PartialEq)]
+pub struct VideoInfo {
+    pub path: PathBuf,
+    /// Container, e.g. "MP4", "GIF", "Y4M", "image folder", or FFmpeg's demuxer name.
+    pub container: String,
+    /// Codec, e.g. "H.264 High (avc1.64001E)", "raw YUV 4:2:0", "PNG".
+    pub codec: String,
+    pub backend: Backend,
+    pub width: u32,
+    pub height: u32,
+    /// Nominal frames per second (from the stream's timing; a default for image folders).
+    pub fps: f64,
+    /// Number of frames, when the container says so without decoding.
+    pub frame_count: Option<usize>,
+}
+
+/// A video stream decoded one frame at a time, with random access by frame index.
+///
+/// After an `Err` from [`next_frame`](Self::next_frame) the stream is over (`Ok(None)`) until a
+/// [`seek`](Self::seek).
+pub trait FrameSource: Send {
+    fn info(&self) -> &VideoInfo;
+
+    /// Presentation time of frame `index` in seconds, if known without decoding.
+    fn timestamp_s(&self, index: usize) -> Option<f64>;
+
+    /// Display index of the frame the next [`next_frame`](Self::next_frame) returns.
+    fn position(&self) -> usize;
+
+    /// Decodes the next frame in display order; `Ok(None)` at the end of the stream.
+    fn next_frame(&mut self) -> Result<Option<Frame>>;
+
+    /// Positions the stream so that the next frame returned is frame `index`: decoding restarts
+    /// at the nearest keyframe at or before it and the frames in between are decoded and dropped.
+    fn seek(&mut self, index: usize) -> Result<()>;
+
+    fn frame_count(&self) -> Option<usize> {
+        self.info().frame_count
+    }
+
+    fn fps(&self) -> f64 {
+        self.info().fps
+    }
+
+    fn size(&self) -> (u32, u32) {
+        (self.info().width, self.info().height)
+    }
+
+    /// Seeks to `index` and decodes that frame.
+    fn frame_at(&mut self, index: usize) -> Result<Frame> {
+        self.seek(index)?;
+        match self.next_frame()? {
+            Some(f) => Ok(f),
+            None => Err(video_err(
+                &self.info().path,
+                format!("frame {index} is past the end of the stream"),
+            )),
+        }
+    }
+}
+
+/// What the first bytes of a path say it is.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Detected {
+    Mp4,
+    Gif,
+    Y4m,
+    ImageFolder,
+    /// A single PNG or JPEG still.
+    Image,
+    /// Matroska; `webm` when its DocType says so.
+    Matroska {
+        webm: bool,
+    },
+    /// Recognised, but only FFmpeg decodes it (AVI, MPEG-TS, FLV, Ogg, raw H.264, ...).
+    Other(&'static str),
+    Empty,
+    Unknown,
+}
+
+impl Detected {
+    pub fn describe(&self) -> &'static str {
+        match self {
+            Detected::Mp4 => "MP4/QuickTime",
+            Detected::Gif => "GIF",
+            Detected::Y4m => "Y4M",
+            Detected::ImageFolder => "image folder",
+            Detected::Image => "still image",
+            Detected::Matroska { webm: true } => "WebM/Matroska video",
+            Detected::Matroska { webm: false } => "Matroska video",
+            Detected::Other(name) => name,
+            Detected::Empty => "an empty file",
+            Detected::Unknown => "unrecognised content",
+        }
+    }
+}
+
+/// What the default build decodes, for error messages.
+pub const NATIVE_FORMATS: &str = "MP4/H.264, GIF, Y4M and image folders";
+
+/// Identifies a file by its magic bytes (a folder is an image folder).
+pub fn sniff(path: &Path) -> Result<Detected> {
+    let meta = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
+    if meta.is_dir() {
+        return Ok(Detected::ImageFolder);
+    }
+    let mut head = Vec::with_capacity(4096);
+    File::open(path)
+        .and_then(|f| f.take(4096).read_to_end(&mut head))
+        .map_err(|e| Error::io(path, e))?;
+    Ok(sniff_bytes(&head))
+}
+
+/// [`sniff`] on the first bytes of a file (4 KiB is plenty).
+pub fn sniff_bytes(h: &[u8]) -> Detected {
+    if h.is_empty() {
+        return Detected::Empty;
+    }
+    // HEIF/AVIF stills are ISO-BMFF too; their ftyp brand tells them apart.
+    if h.len() >= 12
+        && &h[4..8] == b"ftyp"
+        && matches!(&h[8..12], b"heic" | b"heix" | b"mif1" | b"msf1" | b"avif" | b"avis")
+    {
+        return Detected::Other("HEIF/AVIF image");
+    }
+    if h.len() >= 8
+        && matches!(
+            &h[4..8],
+            b"ftyp" | b"moov" | b"mdat" | b"free" | b"skip" | b"wide" | b"pnot"
+        )
+    {
+        return Detected::Mp4;
+    }
+    if h.starts_with(b"GIF87a") || h.starts_with(b"GIF89a") {
+        return Detected::Gif;
+    }
+    if h.starts_with(b"YUV4MPEG2") {
+        return Detected::Y4m;
+    }
+    if h.starts_with(b"\x89PNG\r\n\x1a\n") || h.starts_with(b"\xff\xd8\xff") {
+        return Detected::Image;
+    }
+    if h.starts_with(b"\x1a\x45\xdf\xa3") {
+        // The EBML header carries the DocType as a string within its first bytes.
+        let webm = h.windows(4).take(64).any(|w| w == b"webm");
+        return Detected::Matroska { webm };
+    }
+    if h.len() >= 12 && &h[0..4] == b"RIFF" && &h[8..12] == b"AVI " {
+        return Detected::Other("AVI video");
+    }
+    if h.starts_with(b"FLV") {
+        return Detected::Other("FLV video");
+    }
+    if h.starts_with(b"OggS") {
+        return Detected::Other("Ogg media");
+    }
+    if h.len() >= 4 && &h[0..4] == b"\x00\x00\x01\xba" {
+        return Detected::Other("MPEG program stream");
+    }
+    if h.len() > 376 && h[0] == 0x47 && h[188] == 0x47 && h[376] == 0x47 {
+        return Detected::Other("MPEG transport stream");
+    }
+    if h.starts_with(b"\x00\x00\x00\x01") || h.starts_with(b"\x00\x00\x01") {
+        return Detected::Other("raw H.264/H.265 elementary stream");
+    }
+    if h.starts_with(b"BM") || h.starts_with(b"RIFF") || h.starts_with(b"II*\0") {
+        return Detected::Other("an image or RIFF file that is not a supported video");
+    }
+    Detected::Unknown
+}
+
+/// Opens any supported video: sniffs the content and picks the source.
+pub fn open(path: impl AsRef<Path>) -> Result<Box<dyn FrameSource>> {
+    let path = path.as_ref();
+    let detected = sniff(path)?;
+    match detected {
+        Detected::Mp4 => match mp4::Mp4Source::open_inner(path) {
+            Ok(s) => Ok(Box::new(s)),
+            // An MP4 holding another codec (HEVC, AV1, ...) is FFmpeg's, where we have it.
+            Err(mp4::OpenError::OtherCodec(codec)) => {
+                open_other(path, &format!("MP4 with {codec} video"))
+            }
+            Err(mp4::OpenError::Fatal(e)) => Err(e),
+        },
+        Detected::Gif => Ok(Box::new(gif::GifSource::open(path)?)),
+        Detected::Y4m => Ok(Box::new(y4m::Y4mSource::open(path)?)),
+        Detected::ImageFolder => Ok(Box::new(folder::ImageFolderSource::open(
+            path,
+            folder::DEFAULT_FPS,
+        )?)),
+        Detected::Image => Ok(Box::new(folder::ImageFolderSource::open_single(
+            path,
+            folder::DEFAULT_FPS,
+        )?)),
+        Detected::Empty => Err(video_err(path, "empty file (0 bytes), not a video")),
+        other => open_other(path, other.describe()),
+    }
+}
+
+/// Forces the FFmpeg path, whatever the content (useful to compare decoders).
+#[cfg(feature = "ffmpeg")]
+pub fn open_ffmpeg(path: impl AsRef<Path>) -> Result<Box<dyn FrameSource>> {
+    Ok(Box::new(ffmpeg::FfmpegSource::open(path.as_ref())?))
+}
+
+#[cfg(feature = "ffmpeg")]
+fn open_other(path: &Path, found: &str) -> Result<Box<dyn FrameSource>> {
+    match ffmpeg::FfmpegSource::open(path) {
+        Ok(s) => Ok(Box::new(s)),
+        Err(Error::Video { msg, .. }) => Err(video_err(
+            path,
+            format!("{found}; FFmpeg could not decode it either: {msg}"),
+        )),
+        Err(e) => Err(e),
+    }
+}
+
+#[cfg(not(feature = "ffmpeg"))]
+fn open_other(path: &Path, found: &str) -> Result<Box<dyn FrameSource>> {
+    Err(video_err(
+        path,
+        format!(
+            "{found}; this build decodes {NATIVE_FORMATS} — rebuild with `--features ffmpeg` \
+             to decode it through the system FFmpeg"
+        ),
+    ))
+}
+
+pub(crate) fn video_err(path: &Path, msg: impl Into<String>) -> Error {
+    Error::Video {
+        path: path.to_path_buf(),
+        msg: msg.into(),
+    }
+}
+
+/// Rejects sizes no real video has, before anything is allocated for them.
+pub(crate) fn check_dimensions(path: &Path, width: u32, height: u32) -> Result<()> {
+    if width == 0 || height == 0 || width > MAX_DIMENSION || height > MAX_DIMENSION {
+        return Err(video_err(
+            path,
+            format!(
+                "declared frame size {width}x{height} is outside 1..={MAX_DIMENSION} per side; \
+                 the file is corrupt or not supported"
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// A nominal frame rate from per-frame timestamps (median step; falls back to `default`).
+pub(crate) fn fps_from_timestamps(ts: &[f64], default: f64) -> f64 {
+    let mut steps: Vec<f64> = ts
+        .windows(2)
+        .map(|w| w[1] - w[0])
+        .filter(|d| *d > 0.0)
+        .collect();
+    if steps.is_empty() {
+        return default;
+    }
+    steps.sort_by(f64::total_cmp);
+    let median = steps[steps.len() / 2];
+    1.0 / median
+}
+
+/// Natural order of file names: digit runs compare as numbers ("f2" < "f10").
+pub fn natural_cmp(a: &str, b: &str) -> std::cmp::Ordering {
+    use std::cmp::Ordering;
+    let (a, b) = (a.as_bytes(), b.as_bytes());
+    let (mut i, mut j) = (0, 0);
+    while i < a.len() && j < b.len() {
+        if a[i].is_ascii_digit() && b[j].is_ascii_digit() {
+            let si = i;
+            while i < a.len() && a[i].is_ascii_digit() {
+                i += 1;
+            }
+            let sj = j;
+            while j < b.len() && b[j].is_ascii_digit() {
+                j += 1;
+            }
+            // Compare by value without parsing (runs may exceed u64): strip zeros, then length.
+            let da = trim_zeros(&a[si..i]);
+            let db = trim_zeros(&b[sj..j]);
+            let ord = da.len().cmp(&db.len()).then_with(|| da.cmp(db));
+            if ord != Ordering::Equal {
+                return ord;
+            }
+            // Equal values: fewer leading zeros first, so the order is total.
+            let ord = (i - si).cmp(&(j - sj));
+            if ord != Ordering::Equal {
+                return ord;
+            }
+        } else {
+            let ord = a[i].cmp(&b[j]);
+            if ord != Ordering::Equal {
+                return ord;
+            }
+            i += 1;
+            j += 1;
+        }
+    }
+    (a.len() - i).cmp(&(b.len() - j))
+}
+
+fn trim_zeros(d: &[u8]) -> &[u8] {
+    let k = d.iter().take_while(|&&c| c == b'0').count();
+    &d[k..]
+}
+
+/// BT.601 YUV -> RGB, one pixel. `full` selects full-range (JPEG) levels instead of 16..235.
+#[inline]
+pub(crate) fn yuv_to_rgb(y: u8, u: u8, v: u8, full: bool) -> [u8; 3] {
+    // 16.16 fixed point; coefficients from the BT.601 matrix.
+    let (c, d, e) = (y as i32, u as i32 - 128, v as i32 - 128);
+    let (r, g, b) = if full {
+        let c = c << 16;
+        (c + 91881 * e, c - 22554 * d - 46802 * e, c + 116130 * d)
+    } else {
+        let c = (c - 16) * 76309;
+        (c + 104597 * e, c - 25675 * d - 53279 * e, c + 132201 * d)
+    };
+    let px = |x: i32| ((x + 32768) >> 16).clamp(0, 255) as u8;
+    [px(r), px(g), px(b)]
+}
+
+/// BT.601 RGB -> limited-range YUV, one pixel, as f32 (so chroma can be averaged before rounding).
+#[inline]
+pub(crate) fn rgb_to_yuv_f32(p: [u8; 3]) -> [f32; 3] {
+    let (r, g, b) = (p[0] as f32, p[1] as f32, p[2] as f32);
+    [
+        16.0 + (65.481 * r + 128.553 * g + 24.966 * b) / 255.0,
+        128.0 + (-37.797 * r - 74.203 * g + 112.0 * b) / 255.0,
+        128.0 + (112.0 * r - 93.786 * g - 18.214 * b) / 255.0,
+    ]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn natural_order() {
+        let mut v = vec!["f10.png", "f2.png", "f1.png", "f02.png", "g.png", "f.png"];
+        v.sort_by(|a, b| natural_cmp(a, b));
+        assert_eq!(
+            v,
+            ["f.png", "f1.png", "f2.png", "f02.png", "f10.png", "g.png"]
+        );
+    }
+
+    #[test]
+    fn yuv_round_trip_is_close() {
+        for &p in &[[0u8, 0, 0], [255, 255, 255], [200, 30, 90], [12, 240, 128]] {
+            let [y, u, v] = rgb_to_yuv_f32(p);
+            let q = yuv_to_rgb(y.round() as u8, u.round() as u8, v.round() as u8, false);
+            for k in 0..3 {
+                assert!((p[k] as i32 - q[k] as i32).abs() <= 2, "{p:?} -> {q:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn sniffing() {
+        assert_eq!(sniff_bytes(b""), Detected::Empty);
+        assert_eq!(sniff_bytes(b"\0\0\0\x20ftypisom"), Detected::Mp4);
+        assert_eq!(sniff_bytes(b"GIF89a...."), Detected::Gif);
+        assert_eq!(sniff_bytes(b"YUV4MPEG2 W2 H2"), Detected::Y4m);
+        assert_eq!(
+            sniff_bytes(b"\x1a\x45\xdf\xa3\x9f\x42\x86\x81\x01\x42\x82\x84webm"),
+            Detected::Matroska { webm: true }
+        );
+        assert_eq!(sniff_bytes(b"hello world"), Detected::Unknown);
+        assert_eq!(
+            sniff_bytes(b"\0\0\0\x1cftypavif\0\0\0\0"),
+            Detected::Other("HEIF/AVIF image")
+        );
+    }
+}

@@ -1,0 +1,445 @@
+//! YUV4MPEG2 (.y4m): raw frames behind a one-line text header. Reader and writer.
+//!
+//! Colour: BT.601, limited range (16..235) unless the header carries `XCOLORRANGE=FULL`, which is
+//! what FFmpeg assumes and writes. The reader indexes every frame header when it opens, so the
+//! frame count is exact, seeking is free and a cut-off last frame is known up front.
+
+use std::fs::File;
+use std::io::{BufReader, BufWriter, Read, Seek, SeekFrom, Write};
+use std::path::{Path, PathBuf};
+
+use image::RgbImage;
+
+use super::{
+    check_dimensions, rgb_to_yuv_f32, video_err, yuv_to_rgb, Backend, Frame, FrameSource, VideoInfo,
+};
+use crate::error::{Error, Result};
+
+const MAX_HEADER: usize = 4096;
+
+/// Chroma layouts the reader understands.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Layout {
+    C420,
+    C422,
+    C444,
+    Mono,
+}
+
+impl Layout {
+    fn chroma_size(self, w: usize, h: usize) -> (usize, usize) {
+        match self {
+            Layout::C420 => (w.div_ceil(2), h.div_ceil(2)),
+            Layout::C422 => (w.div_ceil(2), h),
+            Layout::C444 => (w, h),
+            Layout::Mono => (0, 0),
+        }
+    }
+}
+
+/// Chroma subsampling the writer produces.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Y4mChroma {
+    /// 4:2:0, `C420jpeg` (the common default; what most tools expect).
+    C420,
+    /// 4:4:4, no chroma loss.
+    C444,
+}
+
+pub struct Y4mSource {
+    info: VideoInfo,
+    reader: BufReader<File>,
+    /// Byte offset of each complete frame's pixel data.
+    offsets: Vec<u64>,
+    frame_bytes: usize,
+    layout: Layout,
+    full_range: bool,
+    /// Damage after the last complete frame, reported once the frames are read.
+    tail_damage: Option<String>,
+    pos: usize,
+    /// Where the reader is, so sequential reads need no seek (which drops the buffer).
+    at: u64,
+    buf: Vec<u8>,
+}
+
+impl Y4mSource {
+    pub fn open(path: &Path) -> Result<Y4mSource> {
+        let file = File::open(path).map_err(|e| Error::io(path, e))?;
+        let file_len = file.metadata().map_err(|e| Error::io(path, e))?.len();
+        let mut reader = BufReader::new(file);
+        let header = read_line(&mut reader, MAX_HEADER)
+            .map_err(|e| Error::io(path, e))?
+            .ok_or_else(|| {
+                video_err(path, "Y4M header line is missing its end (file truncated?)")
+            })?;
+        let header = String::from_utf8_lossy(&header).into_owned();
+        let mut tokens = header.split_ascii_whitespace();
+        if tokens.next() != Some("YUV4MPEG2") {
+            return Err(video_err(path, "not a Y4M file (no YUV4MPEG2 signature)"));
+        }
+        let (mut w, mut h) = (None, None);
+        let mut fps = None;
+        let mut layout = Layout::C420;
+        let mut colour = "420jpeg".to_string();
+        let mut full_range = false;
+        for t in tokens {
+            let (tag, val) = t.split_at(1);
+            match tag {
+                "W" => w = val.parse::<u32>().ok(),
+                "H" => h = val.parse::<u32>().ok(),
+                "F" => {
+                    if let Some((n, d)) = val.split_once(':') {
+                        if let (Ok(n), Ok(d)) = (n.parse::<u32>(), d.parse::<u32>()) {
+                            if n > 0 && d > 0 {
+                                fps = Some(n as f64 / d as f64);
+                            }
+                        }
+                    }
+                }
+                "C" => {
+                    colour = val.to_string();
+                    layout = match val {
+                        "420jpeg" | "420paldv" | "420mpeg2" | "420" => Layout::C420,
+                        "422" => Layout::C422,
+                        "444" => Layout::C444,
+                        "mono" => Layout::Mono,
+                        other => {
+                            return Err(video_err(
+                                path,
+                                format!(
+                                    "Y4M colourspace C{other} is not supported (8-bit 4:2:0, \
+                                     4:2:2, 4:4:4 and mono are)"
+                                ),
+                            ))
+                        }
+                    }
+                }
+                "X" if val.eq_ignore_ascii_case("COLORRANGE=FULL") => full_range = true,
+                _ => {}
+            }
+        }
+        let (w, h) = match (w, h) {
+            (Some(w), Some(h)) => (w, h),
+            _ => return Err(video_err(path, "Y4M header lacks a valid W or H")),
+        };
+        check_dimensions(path, w, h)?;
+        let (cw, ch) = layout.chroma_size(w as usize, h as usize);
+        let frame_bytes = w as usize * h as usize + 2 * cw * ch;
+
+        // Index the frame headers; stop at the first damage and keep what came before.
+        let mut offsets = Vec::new();
+        let mut at = reader.stream_position().map_err(|e| Error::io(path, e))?;
+        let mut tail_damage = None;
+        while at < file_len {
+            let line = read_line(&mut reader, 1024).map_err(|e| Error::io(path, e))?;
+            let Some(line) = line else {
+                tail_damage = Some(format!(
+                    "frame {} header is cut short at byte {file_len}: the file is truncated",
+                    offsets.len()
+                ));
+                break;
+            };
+            if !line.starts_with(b"FRAME") {
+                tail_damage = Some(format!(
+                    "frame {} at byte {at} does not start with FRAME: damaged data",
+                    offsets.len()
+                ));
+                break;
+            }
+            let data = at + line.len() as u64 + 1;
+            if data + frame_bytes as u64 > file_len {
+                tail_damage = Some(format!(
+                    "frame {} needs {frame_bytes} bytes from byte {data} but the file ends at \
+                     {file_len}: the file is truncated",
+                    offsets.len()
+                ));
+                break;
+            }
+            offsets.push(data);
+            at = data + frame_bytes as u64;
+            reader
+                .seek(SeekFrom::Start(at))
+                .map_err(|e| Error::io(path, e))?;
+        }
+        let fps = fps.unwrap_or(25.0);
+        let at = reader.stream_position().map_err(|e| Error::io(path, e))?;
+        Ok(Y4mSource {
+            info: VideoInfo {
+                path: path.to_path_buf(),
+                container: "Y4M".into(),
+                codec: format!("raw YUV C{colour}"),
+                backend: Backend::Native,
+                width: w,
+                height: h,
+                fps,
+                frame_count: Some(offsets.len()),
+            },
+            reader,
+            offsets,
+            frame_bytes,
+            layout,
+            full_range,
+            tail_damage,
+            pos: 0,
+            at,
+            buf: Vec::new(),
+        })
+    }
+
+    fn to_rgb(&self) -> RgbImage {
+        let (w, h) = (self.info.width as usize, self.info.height as usize);
+        let (cw, ch) = self.layout.chroma_size(w, h);
+        let (yp, rest) = self.buf.split_at(w * h);
+        let (up, vp) = rest.split_at(cw * ch);
+        let mut out = vec![0u8; w * h * 3];
+        for y in 0..h {
+            let cy = match self.layout {
+                Layout::C420 => y / 2,
+                _ => y,
+            };
+            let row = &mut out[y * w * 3..(y + 1) * w * 3];
+            for x in 0..w {
+                let luma = yp[y * w + x];
+                let (u, v) = match self.layout {
+                    Layout::Mono => (128, 128),
+                    Layout::C444 => (up[cy * cw + x], vp[cy * cw + x]),
+                    Layout::C420 | Layout::C422 => (up[cy * cw + x / 2], vp[cy * cw + x / 2]),
+                };
+                row[x * 3..x * 3 + 3].copy_from_slice(&yuv_to_rgb(luma, u, v, self.full_range));
+            }
+        }
+        RgbImage::from_raw(w as u32, h as u32, out).expect("buffer matches size")
+    }
+}
+
+impl FrameSource for Y4mSource {
+    fn info(&self) -> &VideoInfo {
+        &self.info
+    }
+
+    fn timestamp_s(&self, index: usize) -> Option<f64> {
+        (index < self.offsets.len()).then(|| index as f64 / self.info.fps)
+    }
+
+    fn position(&self) -> usize {
+        self.pos
+    }
+
+    fn next_frame(&mut self) -> Result<Option<Frame>> {
+        let Some(&off) = self.offsets.get(self.pos) else {
+            return match self.tail_damage.take() {
+                Some(m) => Err(video_err(&self.info.path, m)),
+                None => Ok(None),
+            };
+        };
+        let path = &self.info.path;
+        if self.at != off {
+            self.reader
+                .seek(SeekFrom::Start(off))
+                .map_err(|e| Error::io(path, e))?;
+        }
+        self.buf.resize(self.frame_bytes, 0);
+        self.reader
+            .read_exact(&mut self.buf)
+            .map_err(|e| Error::io(path, e))?;
+        self.at = off + self.frame_bytes as u64;
+        let index = self.pos;
+        self.pos += 1;
+        Ok(Some(Frame {
+            index,
+            timestamp_s: index as f64 / self.info.fps,
+            rgb: self.to_rgb(),
+        }))
+    }
+
+    fn seek(&mut self, index: usize) -> Result<()> {
+        let n = self.offsets.len();
+        if index > n {
+            return Err(video_err(
+                &self.info.path,
+                format!("cannot seek to frame {index}: the video has {n} frames"),
+            ));
+        }
+        self.pos = index;
+        Ok(())
+    }
+}
+
+/// Reads up to `max` bytes through a newline; `None` if the input ends or runs past `max` first.
+fn read_line(r: &mut impl Read, max: usize) -> std::io::Result<Option<Vec<u8>>> {
+    let mut line = Vec::new();
+    let mut byte = [0u8; 1];
+    while line.len() <= max {
+        if r.read(&mut byte)? == 0 {
+            return Ok(None);
+        }
+        if byte[0] == b'\n' {
+            return Ok(Some(line));
+        }
+        line.push(byte[0]);
+    }
+    Ok(None)
+}
+
+/// Writes RGB frames as Y4M (BT.601 limited range, as the reader and FFmpeg expect).
+pub struct Y4mWriter<W: Write> {
+    out: W,
+    label: PathBuf,
+    width: u32,
+    height: u32,
+    chroma: Y4mChroma,
+    frames: usize,
+    buf: Vec<u8>,
+}
+
+impl Y4mWriter<BufWriter<File>> {
+    /// Creates (truncates) `path` and writes the header.
+    pub fn create(
+        path: impl AsRef<Path>,
+        width: u32,
+        height: u32,
+        fps: f64,
+        chroma: Y4mChroma,
+    ) -> Result<Self> {
+        let path = path.as_ref();
+        let file = File::create(path).map_err(|e| Error::io(path, e))?;
+        Y4mWriter::new(BufWriter::new(file), path, width, height, fps, chroma)
+    }
+}
+
+impl<W: Write> Y4mWriter<W> {
+    /// Writes the header to `out`; `label` names the output in errors.
+    pub fn new(
+        mut out: W,
+        label: impl Into<PathBuf>,
+        width: u32,
+        height: u32,
+        fps: f64,
+        chroma: Y4mChroma,
+    ) -> Result<Self> {
+        let label = label.into();
+        check_dimensions(&label, width, height)?;
+        if !(fps.is_finite() && fps > 0.0) {
+            return Err(video_err(
+                &label,
+                format!("frame rate {fps} is not positive"),
+            ));
+        }
+        let (n, d) = fps_ratio(fps);
+        let c = match chroma {
+            Y4mChroma::C420 => "420jpeg",
+            Y4mChroma::C444 => "444",
+        };
+        writeln!(out, "YUV4MPEG2 W{width} H{height} F{n}:{d} Ip A1:1 C{c}")
+            .map_err(|e| Error::io(&label, e))?;
+        Ok(Y4mWriter {
+            out,
+            label,
+            width,
+            height,
+            chroma,
+            frames: 0,
+            buf: Vec::new(),
+        })
+    }
+
+    pub fn write_frame(&mut self, img: &RgbImage) -> Result<()> {
+        if img.dimensions() != (self.width, self.height) {
+            return Err(video_err(
+                &self.label,
+                format!(
+                    "frame {} is {}x{} but the stream is {}x{}",
+                    self.frames,
+                    img.width(),
+                    img.height(),
+                    self.width,
+                    self.height
+                ),
+            ));
+        }
+        let (w, h) = (self.width as usize, self.height as usize);
+        // Convert once; 4:2:0 chroma then averages the converted values.
+        let yuv: Vec<[f32; 3]> = img
+            .as_raw()
+            .chunks_exact(3)
+            .map(|p| rgb_to_yuv_f32([p[0], p[1], p[2]]))
+            .collect();
+        let px = |x: usize, y: usize| yuv[y * w + x];
+        let q = |v: f32| v.round().clamp(0.0, 255.0) as u8;
+        self.buf.clear();
+        self.buf.extend_from_slice(b"FRAME\n");
+        for y in 0..h {
+            for x in 0..w {
+                self.buf.push(q(px(x, y)[0]));
+            }
+        }
+        match self.chroma {
+            Y4mChroma::C444 => {
+                for plane in 1..3 {
+                    for y in 0..h {
+                        for x in 0..w {
+                            self.buf.push(q(px(x, y)[plane]));
+                        }
+                    }
+                }
+            }
+            Y4mChroma::C420 => {
+                // Each chroma sample averages the (up to four) pixels it covers.
+                for plane in 1..3 {
+                    for cy in 0..h.div_ceil(2) {
+                        for cx in 0..w.div_ceil(2) {
+                            let mut sum = 0.0;
+                            let mut k = 0.0;
+                            for y in 2 * cy..(2 * cy + 2).min(h) {
+                                for x in 2 * cx..(2 * cx + 2).min(w) {
+                                    sum += px(x, y)[plane];
+                                    k += 1.0;
+                                }
+                            }
+                            self.buf.push(q(sum / k));
+                        }
+                    }
+                }
+            }
+        }
+        self.out
+            .write_all(&self.buf)
+            .map_err(|e| Error::io(&self.label, e))?;
+        self.frames += 1;
+        Ok(())
+    }
+
+    pub fn frames_written(&self) -> usize {
+        self.frames
+    }
+
+    /// Flushes and returns the underlying writer.
+    pub fn finish(mut self) -> Result<W> {
+        self.out.flush().map_err(|e| Error::io(&self.label, e))?;
+        Ok(self.out)
+    }
+}
+
+/// A frame rate as the n:d ratio Y4M stores (NTSC rates exactly).
+fn fps_ratio(fps: f64) -> (u64, u64) {
+    if (fps - fps.round()).abs() < 1e-9 {
+        return (fps.round() as u64, 1);
+    }
+    let ntsc = fps * 1.001;
+    if (ntsc - ntsc.round()).abs() < 1e-6 {
+        return (ntsc.round() as u64 * 1000, 1001);
+    }
+    ((fps * 1000.0).round() as u64, 1000)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::fps_ratio;
+
+    #[test]
+    fn ratios() {
+        assert_eq!(fps_ratio(24.0), (24, 1));
+        assert_eq!(fps_ratio(30000.0 / 1001.0), (30000, 1001));
+        assert_eq!(fps_ratio(12.5), (12500, 1000));
+    }
+}

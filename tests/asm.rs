@@ -1,0 +1,163 @@
+//! The ASM stage: shape model, model file, and search on an image with a known answer.
+
+use facetrace::asm::shape_model::{align, procrustes, ShapeModel};
+use facetrace::asm::{search, AsmModel, SearchOptions};
+use facetrace::gray::GrayImage;
+use facetrace::metrics::nme;
+use facetrace::shape::{parse_pts, Shape, N_POINTS};
+use facetrace::Error;
+use glam::Vec2;
+use std::path::Path;
+
+static MEAN_FACE_PNG: &[u8] = include_bytes!("../assets/meanface.png");
+static MEAN_FACE_PTS: &str = include_str!("../assets/meanface.pts");
+
+fn mean_face() -> (GrayImage, Shape) {
+    let img = image::load_from_memory(MEAN_FACE_PNG).unwrap().to_luma8();
+    let shape = parse_pts(MEAN_FACE_PTS, Path::new("meanface.pts")).unwrap();
+    (GrayImage::from_luma8(&img), shape)
+}
+
+/// A deterministic jitter so the shapes differ without a random-number crate.
+fn jittered(base: &Shape, seed: usize, amount: f32) -> Shape {
+    let mut s = *base;
+    for i in 0..N_POINTS {
+        let h = ((i * 7919 + seed * 104_729) % 1000) as f32 / 1000.0 - 0.5;
+        let g = ((i * 6007 + seed * 15_485_863) % 1000) as f32 / 1000.0 - 0.5;
+        s[i] += Vec2::new(h, g) * amount;
+    }
+    s
+}
+
+#[test]
+fn procrustes_is_invariant_to_a_similarity_transform() {
+    let model = AsmModel::default_model();
+    let base = model.shape.mean.transformed(300.0, 0.0, Vec2::ZERO);
+    let shapes: Vec<Shape> = (0..12).map(|k| jittered(&base, k, 6.0)).collect();
+    let moved: Vec<Shape> = shapes
+        .iter()
+        .enumerate()
+        .map(|(k, s)| s.transformed(0.5 + 0.2 * k as f32, 0.3 * k as f32 - 1.0, Vec2::new(40.0 * k as f32, -7.0)))
+        .collect();
+    let (a, mean_a) = procrustes(&shapes);
+    let (b, mean_b) = procrustes(&moved);
+    // The aligned shapes agree up to one common similarity.
+    let common = align(&mean_b, &mean_a, None);
+    for (x, y) in a.iter().zip(&b) {
+        assert!(common.apply_shape(y).mean_distance(x) < 1e-4 * x.rms_radius().max(1e-3));
+    }
+}
+
+#[test]
+fn pca_reconstructs_a_training_shape() {
+    let model = AsmModel::default_model();
+    let base = model.shape.mean;
+    let shapes: Vec<Shape> = (0..40)
+        .map(|k| {
+            // Two modes of variation: a mouth opening and a head turn.
+            let mut s = base;
+            let open = (k as f32 * 0.7).sin() * 0.01;
+            let turn = (k as f32 * 1.3).cos() * 0.01;
+            for i in 48..68 {
+                s[i].y += open * (s[i].y - base[57].y).signum();
+            }
+            for i in 0..N_POINTS {
+                s[i].x += turn * (1.0 - s[i].x.abs() * 5.0);
+            }
+            s
+        })
+        .collect();
+    let (aligned, mean) = procrustes(&shapes);
+    let (pca, shares) = ShapeModel::train(&aligned, &mean, 0.999);
+    assert!(pca.modes.len() <= 4, "two modes of variation need few PCA modes, got {}", pca.modes.len());
+    assert!(shares[0] > 0.3);
+    let x = aligned[7];
+    let b = pca.parameters(&x);
+    let back = pca.instance(&b);
+    assert!(back.mean_distance(&x) < 1e-3 * x.rms_radius(), "{}", back.mean_distance(&x));
+}
+
+#[test]
+fn shipped_model_loads_and_round_trips() {
+    let model = AsmModel::default_model();
+    assert_eq!(model.config.levels, 3);
+    assert_eq!(model.profiles.len(), 3);
+    assert!(model.cascade.is_some());
+    assert!(model.provenance.contains("300w"), "{}", model.provenance);
+    let bytes = model.to_bytes();
+    let back = AsmModel::from_bytes(&bytes, Path::new("copy.ftasm")).unwrap();
+    assert_eq!(back, model);
+}
+
+#[test]
+fn bad_model_files_are_rejected_with_a_clear_message() {
+    let bytes = AsmModel::default_model().to_bytes();
+    let check = |data: &[u8], expect: &str| match AsmModel::from_bytes(data, Path::new("m.ftasm")) {
+        Err(e @ Error::Model { .. }) => {
+            let msg = e.to_string();
+            assert!(msg.contains("m.ftasm") && msg.contains(expect), "{msg}");
+        }
+        other => panic!("expected a model error, got {:?}", other.map(|_| ())),
+    };
+    check(b"", "wrong magic");
+    check(b"PNG\x89 not a model at all", "wrong magic");
+    check(&bytes[..bytes.len() / 2], "truncated");
+    check(&bytes[..40], "truncated");
+    let mut version = bytes.clone();
+    version[8] = 99;
+    check(&version, "format version 99");
+    let mut extra = bytes.clone();
+    extra.extend_from_slice(&[0, 0, 0, 0]);
+    check(&extra, "unexpected bytes");
+    let mut nan = bytes.clone();
+    let at = nan.len() - 8;
+    nan[at..at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+    check(&nan, "non-finite");
+}
+
+/// The mean face moved by a similarity: an image whose landmarks are known exactly.
+fn moved_mean_face(scale: f32, angle: f32, shift: Vec2) -> (GrayImage, Shape) {
+    let (img, shape) = mean_face();
+    let c = Vec2::splat(0.5 * img.width as f32);
+    let fwd = |p: Vec2| Vec2::from_angle(angle).rotate(p - c) * scale + c + shift;
+    let inv = |q: Vec2| Vec2::from_angle(-angle).rotate(q - c - shift) / scale + c;
+    let mut out = GrayImage::new(img.width, img.height);
+    for y in 0..img.height {
+        for x in 0..img.width {
+            out.data[y * img.width + x] = img.sample(inv(Vec2::new(x as f32, y as f32)));
+        }
+    }
+    let mut s = shape;
+    for p in s.0.iter_mut() {
+        *p = fwd(*p);
+    }
+    (out, s)
+}
+
+#[test]
+fn search_converges_on_a_moved_mean_face_from_a_displaced_start() {
+    let model = AsmModel::default_model();
+    for (scale, angle, shift) in [(1.0, 0.0, Vec2::ZERO), (0.9, 0.12, Vec2::new(6.0, -4.0)), (1.1, -0.1, Vec2::new(-5.0, 3.0))] {
+        let (img, truth) = moved_mean_face(scale, angle, shift);
+        // Start from the mean shape displaced by 6 % of the face size and 5 % in scale.
+        let r = truth.rms_radius();
+        let (min, max) = truth.bbox();
+        let start = model.shape_in_bbox(min, max);
+        let c = start.centroid();
+        let mut init = start;
+        for p in init.0.iter_mut() {
+            *p = (*p - c) * 1.05 + c + Vec2::new(0.06 * r, -0.04 * r);
+        }
+        let before = nme(&init, &truth);
+        // The mean face is blurrier than any photo, so the bounds are looser than on real
+        // faces; measured: the regression lands at about 4.2 %, the profile search at 5-8 %.
+        for (name, opts, ratio, bound) in [
+            ("default", SearchOptions::default(), 0.6, 0.05),
+            ("profiles", SearchOptions::profiles(), 0.9, 0.085),
+        ] {
+            let found = search(&model, &img, &init, &opts);
+            let after = nme(&found.shape, &truth);
+            assert!(after < ratio * before && after < bound, "{name}: NME {before:.3} -> {after:.3}");
+        }
+    }
+}

@@ -1,0 +1,328 @@
+//! Non-rigid structure from motion and the 3D model file, on synthetic data with known truth
+//! (no ../shared data needed).
+
+use facetrace::face3d::{default_model, FaceModel3d, Shape3};
+use facetrace::nrsfm::{self, synthetic, Measurements, Method, Options};
+use facetrace::shape::{Shape, N_POINTS};
+use facetrace::Error;
+use glam::{Vec2, Vec3};
+
+fn rigid_model() -> FaceModel3d {
+    let m = default_model();
+    FaceModel3d {
+        mean: m.mean,
+        bases: vec![],
+        variances: vec![],
+        provenance: "test".into(),
+    }
+}
+
+/// The default mean face with two hand-made deformations, each an affine displacement field
+/// on part of the face (so that, like a real deformation, it has rank 3 in 3D): a jaw drop on
+/// the jaw, chin and lower lip, and a smile on the mouth.
+fn two_basis_model() -> FaceModel3d {
+    let mean = default_model().mean;
+    let field = |points: &[usize], a: [[f32; 3]; 3], t: Vec3| {
+        let mut b = [Vec3::ZERO; N_POINTS];
+        let a = glam::Mat3::from_cols_array_2d(&a).transpose();
+        for &j in points {
+            b[j] = a * mean[j] + t;
+        }
+        b
+    };
+    let jaw_pts: Vec<usize> = (3..=13).chain(55..=59).chain(64..=67).collect();
+    let jaw = field(
+        &jaw_pts,
+        [[0.05, 0.0, 0.02], [0.0, 0.1, 0.1], [0.03, -0.15, 0.05]],
+        Vec3::new(0.0, 0.8, 0.2),
+    );
+    let mouth_pts: Vec<usize> = (48..=67).collect();
+    let smile = field(
+        &mouth_pts,
+        [[0.25, 0.02, 0.0], [0.05, -0.1, 0.05], [0.1, 0.0, 0.1]],
+        Vec3::new(0.0, -0.3, 0.2),
+    );
+    FaceModel3d {
+        mean,
+        bases: vec![jaw, smile],
+        variances: vec![0.5, 0.5],
+        provenance: "test".into(),
+    }
+}
+
+fn recovered_shapes(rec: &nrsfm::Reconstruction) -> Vec<Shape3> {
+    (0..rec.frames.len()).map(|i| rec.frame_shape(i)).collect()
+}
+
+#[test]
+fn rigid_shape_is_recovered_exactly_under_random_rotations() {
+    let model = rigid_model();
+    let syn = synthetic::sequence(&model, 40, 0, 0.0, 11);
+    let w = Measurements::from_shapes(&syn.shapes).unwrap();
+    for method in [Method::Paper, Method::Robust] {
+        let rec = nrsfm::factorize(&w, 0, method, &mut |_| {}).unwrap();
+        let s = nrsfm::score(&rec, &syn.truth, &syn.rotations);
+        // f32 input: numerical precision is about 1e-6 relative.
+        assert!(s.e3d < 1e-4, "{method}: e3D {}", s.e3d);
+        assert!(
+            s.rotation_deg < 0.01,
+            "{method}: pose error {}°",
+            s.rotation_deg
+        );
+        assert!(
+            rec.diagnostics.reprojection_rms_px < 1e-3,
+            "{method}: {:?}",
+            rec.diagnostics
+        );
+        // Metric scale: the (rigid) eye-corner distance is 9 cm.
+        let eye = rec.model.mean[36].distance(rec.model.mean[45]);
+        assert!((eye - 9.0).abs() < 1e-3, "{method}: eye distance {eye}");
+        // Facing the camera: the nose tip is nearer than the centroid.
+        assert!(
+            rec.model.mean[30].z < -1.0,
+            "{method}: nose z {}",
+            rec.model.mean[30].z
+        );
+    }
+}
+
+#[test]
+fn non_rigid_sequence_from_two_known_bases_is_recovered() {
+    let model = two_basis_model();
+    let syn = synthetic::sequence(&model, 200, 2, 0.0, 5);
+    let w = Measurements::from_shapes(&syn.shapes).unwrap();
+    let paper = nrsfm::factorize(&w, 2, Method::Paper, &mut |_| {}).unwrap();
+    let sp = nrsfm::score(&paper, &syn.truth, &syn.rotations);
+    assert!(sp.e3d < 1e-3 && sp.rotation_deg < 0.1, "paper: {sp:?}");
+    let robust = nrsfm::factorize(&w, 2, Method::Robust, &mut |_| {}).unwrap();
+    let sr = nrsfm::score(&robust, &syn.truth, &syn.rotations);
+    // EM converges slowly in the pose-versus-deformation direction: about 1.3° after the
+    // default 60 iterations on this sequence (see the report of issue 4).
+    assert!(sr.e3d < 0.01 && sr.rotation_deg < 2.0, "robust: {sr:?}");
+    // Without the bases the same data is clearly worse: the deformation is really there.
+    let rigid = nrsfm::factorize(&w, 0, Method::Robust, &mut |_| {}).unwrap();
+    let s0 = nrsfm::score(&rigid, &syn.truth, &syn.rotations);
+    assert!(
+        s0.e3d > 3.0 * sr.e3d.max(1e-3),
+        "rigid {s0:?} vs robust {sr:?}"
+    );
+    // Two bases span the deformation: the variance shares sum to 1, largest first.
+    for rec in [&paper, &robust] {
+        let share = &rec.diagnostics.variance_share;
+        assert_eq!(share.len(), 2);
+        assert!((share.iter().sum::<f64>() - 1.0).abs() < 1e-9 && share[0] >= share[1]);
+        assert!(rec.model.variances[0] >= rec.model.variances[1]);
+    }
+    // The per-frame shapes are a linear model: recovered shapes have the truth's e3D.
+    let e = facetrace::metrics::mean_e3d(syn.truth.iter().zip(recovered_shapes(&paper).iter()));
+    assert!((e - sp.e3d).abs() < 1e-6);
+}
+
+#[test]
+fn g_fit_residual_is_near_zero_on_noise_free_data() {
+    let model = two_basis_model();
+    let syn = synthetic::sequence(&model, 120, 2, 0.0, 9);
+    let w = Measurements::from_shapes(&syn.shapes).unwrap();
+    let rec = nrsfm::factorize(&w, 2, Method::Paper, &mut |_| {}).unwrap();
+    let d = &rec.diagnostics;
+    assert_eq!(d.rank, 9);
+    assert!(d.g_fit_residual < 1e-5, "{}", d.g_fit_residual);
+    // m + 1 = 3 null directions for the completion of G, then a clear gap.
+    assert_eq!(d.completion_eigenvalues.len(), 4);
+    assert!(
+        d.completion_eigenvalues[..3]
+            .iter()
+            .all(|&v| v.abs() < 1e-7),
+        "{:?}",
+        d.completion_eigenvalues
+    );
+    assert!(
+        d.completion_eigenvalues[3] > 1e-5,
+        "{:?}",
+        d.completion_eigenvalues
+    );
+    // Rank 9 exactly: singular value 10 is at the level of f32 rounding.
+    let sv = &d.singular_values;
+    assert!(sv[9] < 1e-5 * sv[0] && sv[8] > 1e-3 * sv[0], "{sv:?}");
+    // With noise the residual grows.
+    let noisy = synthetic::sequence(&model, 120, 2, 1.0, 9);
+    let wn = Measurements::from_shapes(&noisy.shapes).unwrap();
+    let rn = nrsfm::factorize(&wn, 2, Method::Paper, &mut |_| {}).unwrap();
+    assert!(rn.diagnostics.g_fit_residual > 10.0 * d.g_fit_residual);
+}
+
+fn expect_invalid(r: facetrace::Result<nrsfm::Reconstruction>, needle: &str) {
+    match r {
+        Err(Error::Invalid(msg)) => assert!(msg.contains(needle), "{msg}"),
+        Err(e) => panic!("expected Invalid containing {needle:?}, got {e}"),
+        Ok(_) => panic!("expected an error containing {needle:?}"),
+    }
+}
+
+fn expect_numeric(r: facetrace::Result<impl std::fmt::Debug>, needle: &str) {
+    match r {
+        Err(Error::Numeric { msg, .. }) => assert!(msg.contains(needle), "{msg}"),
+        Err(e) => panic!("expected Numeric containing {needle:?}, got {e}"),
+        Ok(v) => panic!("expected an error containing {needle:?}, got {v:?}"),
+    }
+}
+
+#[test]
+fn rank_and_input_size_errors_are_clear() {
+    let model = two_basis_model();
+    let syn = synthetic::sequence(&model, 30, 2, 0.0, 3);
+    let w = Measurements::from_shapes(&syn.shapes).unwrap();
+    // The paper's cap 3(m + 1) ≤ 67.
+    expect_invalid(
+        nrsfm::factorize(&w, 22, Method::Paper, &mut |_| {}),
+        "at most 21 bases",
+    );
+    // Fewer frames than the method needs.
+    expect_invalid(
+        nrsfm::factorize(&w, 10, Method::Paper, &mut |_| {}),
+        "needs at least 33 frames, got 30",
+    );
+    let short = Measurements::from_shapes(&syn.shapes[..3]).unwrap();
+    expect_invalid(
+        nrsfm::factorize(&short, 0, Method::Robust, &mut |_| {}),
+        "needs at least 4 frames, got 3",
+    );
+    expect_invalid(
+        nrsfm::factorize_shapes(&[None, None], 0, Method::Robust, &mut |_| {}),
+        "got 0",
+    );
+    // Rigid data cannot support bases in the paper's factorisation: W has rank 3.
+    let rigid = synthetic::sequence(&rigid_model(), 30, 0, 0.0, 3);
+    let wr = Measurements::from_shapes(&rigid.shapes).unwrap();
+    expect_numeric(
+        nrsfm::factorize(&wr, 2, Method::Paper, &mut |_| {}),
+        "rank below",
+    );
+    // One view repeated: depth is unobservable.
+    let same = vec![rigid.shapes[0]; 10];
+    let ws = Measurements::from_shapes(&same).unwrap();
+    expect_numeric(
+        nrsfm::factorize(&ws, 0, Method::Robust, &mut |_| {}),
+        "different head rotations",
+    );
+    // All points equal, NaN: named by frame.
+    let mut shapes = syn.shapes.clone();
+    shapes[4] = Some(Shape([Vec2::new(5.0, 5.0); N_POINTS]));
+    expect_numeric(
+        Measurements::from_shapes(&shapes),
+        "frame 4: all 68 points are at the same place",
+    );
+    let mut shapes = syn.shapes.clone();
+    shapes[7].as_mut().unwrap().0[12].y = f32::NAN;
+    expect_numeric(Measurements::from_shapes(&shapes), "frame 7: point 12");
+}
+
+#[test]
+fn lost_frames_are_skipped_and_indexed() {
+    let syn = synthetic::sequence(&rigid_model(), 20, 0, 0.0, 4);
+    let mut shapes = syn.shapes.clone();
+    shapes[3] = None;
+    shapes[10] = None;
+    let rec = nrsfm::factorize_shapes(&shapes, 0, Method::Robust, &mut |_| {}).unwrap();
+    assert_eq!(rec.frames.len(), 18);
+    assert!(!rec.frames.contains(&3) && !rec.frames.contains(&10) && rec.frames[3] == 4);
+    let s = nrsfm::score(&rec, &syn.truth, &syn.rotations);
+    assert!(s.e3d < 1e-4 && s.rotation_deg < 0.01, "{s:?}");
+}
+
+#[test]
+fn model_file_round_trips() {
+    let model = two_basis_model();
+    let bytes = model.to_bytes().unwrap();
+    assert_eq!(&bytes[..8], b"FTFACE3D");
+    assert_eq!(FaceModel3d::from_bytes(&bytes).unwrap(), model);
+    let dir = std::env::temp_dir().join(format!("facetrace-nrsfm-test-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("m.ftb");
+    model.save(&path).unwrap();
+    assert_eq!(FaceModel3d::load(&path).unwrap(), model);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+fn expect_model_error(bytes: &[u8], needle: &str) {
+    match FaceModel3d::from_bytes(bytes) {
+        Err(e @ Error::Model { .. }) => {
+            let msg = e.to_string();
+            assert!(msg.contains(needle), "{msg}");
+        }
+        Err(e) => panic!("expected a model error containing {needle:?}, got {e}"),
+        Ok(_) => panic!("expected a model error containing {needle:?}"),
+    }
+}
+
+#[test]
+fn corrupt_model_files_are_clear_errors() {
+    let model = two_basis_model();
+    let bytes = model.to_bytes().unwrap();
+    let mut b = bytes.clone();
+    b[0] = b'X';
+    expect_model_error(&b, "wrong magic");
+    let mut b = bytes.clone();
+    b[8] = 7; // version 7
+    expect_model_error(&b, "version 7");
+    expect_model_error(&bytes[..bytes.len() - 10], "truncated");
+    expect_model_error(&bytes[..5], "truncated");
+    let mut b = bytes.clone();
+    b.push(0);
+    expect_model_error(&b, "unexpected bytes");
+    // A flipped bit inside a number: still finite, caught by the checksum.
+    let mut b = bytes.clone();
+    let at = bytes.len() - 4 - 8 - 100;
+    b[at] ^= 0x01;
+    expect_model_error(&b, "checksum");
+    // A non-finite number.
+    let mut b = bytes.clone();
+    let first_float = 8 + 4 + 4 + 4 + 4 + model.provenance.len();
+    b[first_float..first_float + 4].copy_from_slice(&f32::NAN.to_le_bytes());
+    expect_model_error(&b, "non-finite");
+    // Inconsistent counts: a basis count that does not match the data.
+    let mut b = bytes.clone();
+    b[16] = 3;
+    expect_model_error(&b, "truncated");
+    // The writer refuses an inconsistent model.
+    let mut bad = model.clone();
+    bad.variances.pop();
+    assert!(matches!(bad.to_bytes(), Err(Error::Model { .. })));
+    let mut bad = model;
+    bad.variances[0] = f32::NAN;
+    assert!(matches!(bad.to_bytes(), Err(Error::Model { .. })));
+}
+
+#[test]
+fn embedded_default_model_loads() {
+    let m = default_model();
+    assert_eq!(m.num_bases(), 20);
+    assert_eq!(m.variances.len(), 20);
+    assert!(m.variances.windows(2).all(|v| v[0] >= v[1]) && m.variances[19] > 0.0);
+    assert!(m.provenance.contains("300-W"), "{}", m.provenance);
+    // cm, facing the camera, roughly an adult's proportions.
+    let eye = m.mean[36].distance(m.mean[45]);
+    assert!((eye - 9.0).abs() < 0.5, "{eye}");
+    assert!(m.mean[30].z < -2.0, "nose tip z {}", m.mean[30].z);
+    assert!(m.mean[8].y > 5.0, "chin y {}", m.mean[8].y);
+    for b in &m.bases {
+        let norm: f32 = b.iter().map(|p| p.length_squared()).sum::<f32>().sqrt();
+        assert!((norm - 1.0).abs() < 1e-3, "{norm}");
+    }
+    let reopened = FaceModel3d::from_bytes(&m.to_bytes().unwrap()).unwrap();
+    assert_eq!(reopened, m);
+}
+
+#[test]
+fn options_are_checked() {
+    let syn = synthetic::sequence(&rigid_model(), 10, 0, 0.0, 1);
+    let w = Measurements::from_shapes(&syn.shapes).unwrap();
+    let opts = Options {
+        eye_distance_cm: -1.0,
+        ..Options::default()
+    };
+    expect_invalid(
+        nrsfm::factorize_with(&w, 0, Method::Robust, &opts, &mut |_| {}),
+        "eye distance",
+    );
+}
