@@ -47,9 +47,18 @@ impl Default for Detector {
 
 impl Detector {
     pub fn new() -> Detector {
+        Detector::with_face_sizes(MIN_FACE, None)
+    }
+
+    /// A detector that only looks for faces between `min` and `max` pixels wide (in the image it
+    /// is given, after the downscaling to DETECT_MAX_SIDE): fewer scales, faster.
+    pub fn with_face_sizes(min: u32, max: Option<u32>) -> Detector {
         let model = rustface::read_model(SEETA_MODEL).expect("the embedded SeetaFace model is valid");
         let mut inner = rustface::create_detector_with_model(model);
-        inner.set_min_face_size(MIN_FACE);
+        inner.set_min_face_size(min.max(20));
+        if let Some(max) = max {
+            inner.set_max_face_size(max);
+        }
         inner.set_score_thresh(2.0);
         inner.set_pyramid_scale_factor(0.8);
         inner.set_slide_window_step(4, 4);

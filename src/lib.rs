@@ -12,11 +12,14 @@ pub mod fit;
 pub mod gray;
 pub mod ict;
 pub mod meanface;
+pub mod mesh;
 pub mod metrics;
 pub mod nrsfm;
 pub mod overlay;
+pub mod pipeline;
 pub mod plot;
 pub mod shape;
+pub mod track;
 pub mod track_csv;
 pub mod video;
 

@@ -156,38 +156,102 @@ pub fn parse_track(text: &str, path: &Path) -> Result<Track> {
     Ok(Track { rows })
 }
 
-/// Writes a track in the OpenFace-like dialect (`frame,timestamp,success,confidence,x_*,y_*`),
-/// `fps` giving the timestamps; lost frames get `success = 0` and empty landmarks.
-pub fn format_track(shapes: &[Option<Shape>], fps: f64) -> String {
-    let mut s = String::from("frame,timestamp,success,confidence");
-    for axis in ['x', 'y'] {
-        for i in 0..N_POINTS {
-            s.push_str(&format!(",{axis}_{i}"));
+/// The 3D columns of a row, present when the track was fitted with a 3D model.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FitColumns {
+    /// Rotation angles (α, β, γ) in degrees, R = R_z(γ) R_x(α) R_y(β).
+    pub angles_deg: [f32; 3],
+    pub translation_cm: [f32; 3],
+    /// The 68 fitted 3D landmarks in camera coordinates, cm.
+    pub landmarks: Vec<glam::Vec3>,
+    pub coeffs: Vec<f32>,
+    pub rms_px: f32,
+}
+
+/// Writes a track in the OpenFace-like dialect, one row at a time:
+/// `frame, timestamp, success, confidence, x_0..x_67, y_0..y_67`, then, with `k` = Some, the 3D
+/// columns `pose_Rx, pose_Ry, pose_Rz, pose_Tx, pose_Ty, pose_Tz, X_0..X_67, Y_0..Y_67,
+/// Z_0..Z_67, p_1..p_k, rms`. Lost frames get `success = 0` and empty values.
+pub struct TrackWriter<W: std::io::Write> {
+    out: W,
+    k: Option<usize>,
+}
+
+impl<W: std::io::Write> TrackWriter<W> {
+    pub fn new(mut out: W, k: Option<usize>) -> std::io::Result<Self> {
+        let mut h = String::from("frame,timestamp,success,confidence");
+        for axis in ['x', 'y'] {
+            for i in 0..N_POINTS {
+                h.push_str(&format!(",{axis}_{i}"));
+            }
         }
+        if let Some(k) = k {
+            h.push_str(",pose_Rx,pose_Ry,pose_Rz,pose_Tx,pose_Ty,pose_Tz");
+            for axis in ['X', 'Y', 'Z'] {
+                for i in 0..N_POINTS {
+                    h.push_str(&format!(",{axis}_{i}"));
+                }
+            }
+            for j in 1..=k {
+                h.push_str(&format!(",p_{j}"));
+            }
+            h.push_str(",rms");
+        }
+        writeln!(out, "{h}")?;
+        Ok(TrackWriter { out, k })
     }
-    s.push('\n');
-    for (f, shape) in shapes.iter().enumerate() {
-        let t = if fps > 0.0 { f as f64 / fps } else { 0.0 };
+
+    pub fn write(
+        &mut self,
+        frame: usize,
+        timestamp: f64,
+        shape: Option<&Shape>,
+        confidence: f32,
+        fit: Option<&FitColumns>,
+    ) -> std::io::Result<()> {
+        use std::fmt::Write as _;
+        let mut s = String::with_capacity(4096);
         match shape {
             Some(sh) => {
-                s.push_str(&format!("{f},{t:.4},1,1"));
+                let _ = write!(s, "{frame},{timestamp:.4},1,{confidence:.3}");
                 for p in sh.0.iter() {
-                    s.push_str(&format!(",{:.3}", p.x));
+                    let _ = write!(s, ",{:.3}", p.x);
                 }
                 for p in sh.0.iter() {
-                    s.push_str(&format!(",{:.3}", p.y));
+                    let _ = write!(s, ",{:.3}", p.y);
                 }
             }
             None => {
-                s.push_str(&format!("{f},{t:.4},0,0"));
-                for _ in 0..2 * N_POINTS {
-                    s.push_str(",0");
-                }
+                let _ = write!(s, "{frame},{timestamp:.4},0,0");
+                s.push_str(&",".repeat(2 * N_POINTS));
             }
         }
-        s.push('\n');
+        if let Some(k) = self.k {
+            match fit {
+                Some(f) => {
+                    for v in f.angles_deg.iter().chain(&f.translation_cm) {
+                        let _ = write!(s, ",{v:.4}");
+                    }
+                    for axis in 0..3 {
+                        for p in &f.landmarks {
+                            let _ = write!(s, ",{:.4}", p[axis]);
+                        }
+                    }
+                    for j in 0..k {
+                        let _ = write!(s, ",{:.5}", f.coeffs.get(j).copied().unwrap_or(0.0));
+                    }
+                    let _ = write!(s, ",{:.4}", f.rms_px);
+                }
+                None => s.push_str(&",".repeat(6 + 3 * N_POINTS + k + 1)),
+            }
+        }
+        writeln!(self.out, "{s}")
     }
-    s
+
+    pub fn finish(mut self) -> std::io::Result<W> {
+        self.out.flush()?;
+        Ok(self.out)
+    }
 }
 
 #[cfg(test)]
@@ -200,7 +264,10 @@ mod tests {
         for (i, p) in a.0.iter_mut().enumerate() {
             *p = Vec2::new(i as f32, 2.0 * i as f32 + 0.5);
         }
-        let text = format_track(&[Some(a), None], 25.0);
+        let mut w = TrackWriter::new(Vec::new(), None).unwrap();
+        w.write(0, 0.0, Some(&a), 1.0, None).unwrap();
+        w.write(1, 0.04, None, 0.0, None).unwrap();
+        let text = String::from_utf8(w.finish().unwrap()).unwrap();
         let t = parse_track(&text, Path::new("t.csv")).unwrap();
         assert_eq!(t.rows.len(), 2);
         assert_eq!(t.rows[0].shape, Some(a));

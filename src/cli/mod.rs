@@ -8,12 +8,14 @@ mod build_bases;
 mod eval_fit;
 mod build_mean_face;
 mod eval_landmarks;
+mod eval_track;
 mod eval_nrsfm;
 mod fit_common;
 mod landmarks;
 mod plots;
 pub mod progress;
 mod rms_vs_k;
+mod track;
 mod train_asm;
 mod video_info;
 
@@ -32,6 +34,10 @@ pub enum Command {
     TrainAsm(train_asm::Args),
     /// Find the 68 landmarks in one image.
     Landmarks(landmarks::Args),
+    /// Track the 68 landmarks through a video (and fit the 3D face with --k), writing a CSV.
+    Track(track::Args),
+    /// Tracking rate, agreement with a reference track, jitter and speed on a video.
+    EvalTrack(eval_track::Args),
     /// Landmark accuracy (300-W NME) and speed on folders of annotated faces.
     EvalLandmarks(eval_landmarks::Args),
     /// Format, size, frame rate and frame count of a video; `--decode` measures decode speed.
@@ -62,6 +68,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::TrainAsm(a) => train_asm::run(a),
         Command::Landmarks(a) => landmarks::run(a),
         Command::EvalLandmarks(a) => eval_landmarks::run(a),
+        Command::Track(a) => track::run(a),
+        Command::EvalTrack(a) => eval_track::run(a),
         Command::VideoInfo(a) => video_info::run(a),
         Command::EvalFit(a) => eval_fit::run(a),
         Command::RmsVsK(a) => rms_vs_k::run(a),

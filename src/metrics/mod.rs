@@ -90,3 +90,19 @@ mod tests {
         assert!((s.auc_08 - expected).abs() < 0.01, "{}", s.auc_08);
     }
 }
+
+/// Jitter (DESIGN.md §3): RMS, over points and over every run of three consecutive tracked
+/// frames, of the second difference ‖x(t+1) − 2x(t) + x(t−1)‖, in pixels. None when no run of
+/// three exists.
+pub fn jitter(track: &[Option<Shape>]) -> Option<f32> {
+    let (mut sum, mut n) = (0.0f64, 0usize);
+    for w in track.windows(3) {
+        if let [Some(a), Some(b), Some(c)] = w {
+            for i in 0..crate::shape::N_POINTS {
+                sum += (c[i] - 2.0 * b[i] + a[i]).length_squared() as f64;
+                n += 1;
+            }
+        }
+    }
+    (n > 0).then(|| (sum / n as f64).sqrt() as f32)
+}

@@ -62,6 +62,31 @@ pub fn procrustes_rotation(a: &[Vec3], b: &[Vec3]) -> Mat3 {
     procrustes_d(&ca, &cb).as_mat3()
 }
 
+/// The proper rotation nearest to `m` in the Frobenius norm (the rotation R maximising
+/// `tr(Rᵀ m)`); identity for a zero or non-finite `m`.
+pub fn polar_rotation(m: &DMat3) -> DMat3 {
+    let h = Matrix3::from_fn(|r, c| m.col(c)[r]);
+    if !h.iter().all(|v| v.is_finite()) || h.norm() == 0.0 {
+        return DMat3::IDENTITY;
+    }
+    let svd = h.svd(true, true);
+    let (Some(u), Some(vt)) = (svd.u, svd.v_t) else {
+        return DMat3::IDENTITY;
+    };
+    let d = (u * vt).determinant().signum();
+    let fix = Matrix3::from_diagonal(&nalgebra::Vector3::new(
+        1.0,
+        1.0,
+        if d == 0.0 { 1.0 } else { d },
+    ));
+    let r = u * fix * vt;
+    DMat3::from_cols(
+        DVec3::new(r[(0, 0)], r[(1, 0)], r[(2, 0)]),
+        DVec3::new(r[(0, 1)], r[(1, 1)], r[(2, 1)]),
+        DVec3::new(r[(0, 2)], r[(1, 2)], r[(2, 2)]),
+    )
+}
+
 /// Points centred on their centroid and scaled to unit RMS radius; None if degenerate.
 fn normalised(pts: &[Vec3]) -> Option<Vec<DVec3>> {
     if pts.is_empty() || pts.iter().any(|p| !p.is_finite()) {

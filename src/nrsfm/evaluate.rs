@@ -40,7 +40,10 @@ pub fn score(rec: &Reconstruction, truth: &[Shape3], rotations: &[Mat3]) -> Scor
         est_all.extend(centred(&est));
         true_all.extend(centred(t));
     }
-    let q = procrustes_rotation(&est_all, &true_all);
+    let q_shape = procrustes_rotation(&est_all, &true_all);
+    let q = rotation_gauge(rec, rotations);
+    if std::env::var_os("FT_SHAPE_GAUGE").is_some() { eprintln!("gauge diff {:.3}", rotation_error_deg(&q, &q_shape)); }
+    let q = if std::env::var_os("FT_SHAPE_GAUGE").is_some() { q_shape } else { q };
     let mut r_sum = 0.0f64;
     let mut rn = 0usize;
     for (i, &f) in rec.frames.iter().enumerate() {
@@ -62,4 +65,16 @@ pub fn score(rec: &Reconstruction, truth: &[Shape3], rotations: &[Mat3]) -> Scor
         },
         gauge: q,
     }
+}
+
+/// The single rotation Q minimising Σ_f ‖R_true,f Q − R_est,f‖²_F over the frames with truth:
+/// the polar factor of Σ_f R_true,fᵀ R_est,f.
+fn rotation_gauge(rec: &Reconstruction, rotations: &[Mat3]) -> Mat3 {
+    let mut sum = glam::DMat3::ZERO;
+    for (i, &f) in rec.frames.iter().enumerate() {
+        if let Some(rt) = rotations.get(f) {
+            sum += rt.as_dmat3().transpose() * rec.rotations[i].as_dmat3();
+        }
+    }
+    crate::metrics::polar_rotation(&sum).as_mat3()
 }

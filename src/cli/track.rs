@@ -1,0 +1,205 @@
+use facetrace::asm::AsmModel;
+use facetrace::face3d::FaceModel3d;
+use facetrace::fit::FitOptions;
+use facetrace::pipeline::{FitStage, FrameResult, Pipeline, Times};
+use facetrace::track::{Tracker, TrackerOptions};
+use facetrace::track_csv::{FitColumns, TrackWriter};
+use std::path::PathBuf;
+
+/// How to track, shared by `track`, `eval-track` and `rms-vs-k`.
+#[derive(clap::Args, Clone)]
+pub struct TrackerArgs {
+    /// `default`: the regression cascade restarted from the previous frame, smoothed;
+    /// `paper`: the paper's profile search from the previous frame's shape, unsmoothed.
+    #[arg(long, default_value = "default")]
+    pub mode: TrackMode,
+    /// Turn the One-Euro smoothing off (default mode only).
+    #[arg(long)]
+    pub no_smooth: bool,
+    /// Check the track with the face detector every N frames.
+    #[arg(long, default_value_t = 5)]
+    pub verify_every: usize,
+    /// An ASM model file (default: the embedded one).
+    #[arg(long)]
+    pub asm_model: Option<PathBuf>,
+}
+
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum TrackMode {
+    Default,
+    Paper,
+}
+
+impl TrackerArgs {
+    pub fn tracker(&self) -> anyhow::Result<Tracker> {
+        let model = match &self.asm_model {
+            Some(p) => AsmModel::load(p)?,
+            None => AsmModel::default_model(),
+        };
+        let mut opts = match self.mode {
+            TrackMode::Default => TrackerOptions::default(),
+            TrackMode::Paper => TrackerOptions::paper(),
+        };
+        if self.no_smooth {
+            opts.smoothing = None;
+        }
+        opts.verify_every = self.verify_every.max(1);
+        Ok(Tracker::new(model, opts))
+    }
+}
+
+#[derive(clap::Args)]
+pub struct Args {
+    /// The video (MP4/H.264, GIF, Y4M, a folder of images; anything FFmpeg reads in an
+    /// `ffmpeg` build).
+    video: PathBuf,
+    /// The per-frame CSV to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Also write one 300-W .pts per tracked frame into this folder.
+    #[arg(long)]
+    pts_dir: Option<PathBuf>,
+    /// Fit the 3D face with the first K bases and add the pose, 3D and coefficient columns.
+    #[arg(long)]
+    k: Option<usize>,
+    /// The 3D model (default: the embedded one).
+    #[arg(long)]
+    bases: Option<PathBuf>,
+    /// Tikhonov weight of the coefficient prior (0: the paper's unregularised fit).
+    #[arg(long, default_value_t = 0.0)]
+    lambda: f32,
+    /// Focal length in pixels (default: a 60° horizontal field of view).
+    #[arg(long)]
+    focal: Option<f32>,
+    /// Only the first N frames.
+    #[arg(long)]
+    frames: Option<usize>,
+    #[command(flatten)]
+    tracker: TrackerArgs,
+}
+
+/// Sums of per-stage times and counts over a run.
+#[derive(Default)]
+pub struct Tally {
+    pub frames: usize,
+    pub tracked: usize,
+    pub detections: usize,
+    pub fit_failures: usize,
+    pub times: Times,
+}
+
+impl Tally {
+    pub fn add(&mut self, r: &FrameResult) {
+        self.frames += 1;
+        self.tracked += r.track.shape.is_some() as usize;
+        self.detections += r.track.detected as usize;
+        self.fit_failures += r.fit_error.is_some() as usize;
+        self.times.decode_ms += r.times.decode_ms;
+        self.times.detect_ms += r.times.detect_ms;
+        self.times.asm_ms += r.times.asm_ms;
+        self.times.fit_ms += r.times.fit_ms;
+    }
+
+    /// Frames per second of a stage that took `ms` in all.
+    pub fn fps(&self, ms: f64) -> f64 {
+        self.frames as f64 / (ms / 1e3).max(1e-9)
+    }
+
+    pub fn print(&self) {
+        let t = &self.times;
+        println!(
+            "frames {}  tracked {} ({:.1} %)  detections {} (first frame and re-detections)",
+            self.frames,
+            self.tracked,
+            100.0 * self.tracked as f64 / self.frames.max(1) as f64,
+            self.detections
+        );
+        println!(
+            "per frame: decode {:.2} ms, detect {:.2} ms, asm {:.2} ms, fit {:.3} ms; tracking (detect + asm) {:.0} fps, decode {:.0} fps",
+            t.decode_ms / self.frames.max(1) as f64,
+            t.detect_ms / self.frames.max(1) as f64,
+            t.asm_ms / self.frames.max(1) as f64,
+            t.fit_ms / self.frames.max(1) as f64,
+            self.fps(t.detect_ms + t.asm_ms),
+            self.fps(t.decode_ms),
+        );
+        if self.fit_failures > 0 {
+            println!("3D fit failed on {} frames (previous pose kept)", self.fit_failures);
+        }
+    }
+}
+
+pub fn run(a: Args) -> anyhow::Result<()> {
+    let mut source = facetrace::video::open(&a.video)?;
+    let total = a.frames.or(source.frame_count()).unwrap_or(0);
+    let fit = match a.k {
+        Some(k) => {
+            let model = match &a.bases {
+                Some(p) => FaceModel3d::load(p)?,
+                None => facetrace::face3d::default_model(),
+            };
+            if k > model.num_bases() {
+                anyhow::bail!("--k {k}: the model has only {} bases", model.num_bases());
+            }
+            let options = FitOptions {
+                lambda: a.lambda,
+                ..FitOptions::default()
+            };
+            Some(FitStage::new(model, k, options, a.focal))
+        }
+        None => None,
+    };
+    let mut pipeline = Pipeline {
+        tracker: a.tracker.tracker()?,
+        fit,
+    };
+    if let Some(d) = &a.pts_dir {
+        std::fs::create_dir_all(d).map_err(|e| anyhow::anyhow!("{}: {e}", d.display()))?;
+    }
+    let file = std::fs::File::create(&a.out).map_err(|e| anyhow::anyhow!("{}: {e}", a.out.display()))?;
+    let mut writer = TrackWriter::new(std::io::BufWriter::new(file), a.k)?;
+    let mut tally = Tally::default();
+    let mut bar = super::progress::Progress::new("tracking");
+    let mut failure: Option<anyhow::Error> = None;
+    let summary = facetrace::pipeline::run(source.as_mut(), &mut pipeline, a.frames, &mut |r| {
+        tally.add(r);
+        bar.update(tally.frames, total);
+        let fit = r.fit.as_ref().map(|f| FitColumns {
+            angles_deg: f.pose.angles_deg,
+            translation_cm: f.pose.translation_cm.to_array(),
+            landmarks: f.landmarks_camera().to_vec(),
+            coeffs: f.coeffs.clone(),
+            rms_px: f.rms_px,
+        });
+        let written = writer
+            .write(r.index, r.timestamp_s, r.track.shape.as_ref(), r.track.confidence, fit.as_ref())
+            .map_err(|e| anyhow::anyhow!("{}: {e}", a.out.display()))
+            .and_then(|_| match (&a.pts_dir, &r.track.shape) {
+                (Some(d), Some(s)) => {
+                    facetrace::shape::write_pts(&d.join(format!("{:06}.pts", r.index)), s)?;
+                    Ok(())
+                }
+                _ => Ok(()),
+            });
+        match written {
+            Ok(()) => true,
+            Err(e) => {
+                failure = Some(e);
+                false
+            }
+        }
+    })?;
+    writer.finish()?;
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    if tally.frames > 0 && total > 0 && tally.frames < total {
+        eprintln!();
+    }
+    tally.print();
+    println!("wrote {}", a.out.display());
+    if let Some(e) = summary.error {
+        anyhow::bail!("stopped after {} frames: {e}", summary.frames);
+    }
+    Ok(())
+}
