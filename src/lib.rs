@@ -15,9 +15,13 @@ pub mod meanface;
 pub mod mesh;
 pub mod metrics;
 pub mod nrsfm;
+pub mod orbit;
 pub mod overlay;
 pub mod pipeline;
 pub mod plot;
+/// The wgpu renderer of the 3D face (feature `gui`).
+#[cfg(feature = "gui")]
+pub mod render;
 pub mod shape;
 pub mod track;
 pub mod track_csv;

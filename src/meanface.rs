@@ -75,3 +75,60 @@ pub fn build(
         .collect();
     Ok((out, mean_shape(&aligned)))
 }
+
+static MEAN_FACE_PNG: &[u8] = include_bytes!("../assets/meanface.png");
+static MEAN_FACE_PTS: &str = include_str!("../assets/meanface.pts");
+
+/// The shipped mean face (built by `facetrace build-mean-face` from the 300-W training faces)
+/// and its 68 landmarks.
+pub fn embedded() -> (RgbImage, Shape) {
+    let img = image::load_from_memory(MEAN_FACE_PNG)
+        .expect("the embedded mean face is a valid PNG")
+        .to_rgb8();
+    let shape = crate::shape::parse_pts(MEAN_FACE_PTS, std::path::Path::new("<embedded meanface.pts>"))
+        .expect("the embedded mean-face landmarks are valid");
+    (img, shape)
+}
+
+/// One frame of a clip made from the mean face: the face moved by a similarity (scale, in-plane
+/// rotation, translation of its centre) over a soft textured background, or the background
+/// alone. Returns the frame and, when the face is shown, its exact landmarks.
+pub fn moved_frame(
+    face: &RgbImage,
+    shape: &Shape,
+    size: (u32, u32),
+    placement: Option<(f32, f32, Vec2)>,
+) -> (RgbImage, Option<Shape>) {
+    let (w, h) = size;
+    let c = Vec2::new(face.width() as f32, face.height() as f32) * 0.5;
+    let mut out = RgbImage::from_fn(w, h, |x, y| {
+        let v = 110.0 + 25.0 * ((x as f32 * 0.05).sin() * (y as f32 * 0.07).cos());
+        image::Rgb([v as u8, (v * 0.95) as u8, (v * 0.9) as u8])
+    });
+    let Some((scale, angle, centre)) = placement else {
+        return (out, None);
+    };
+    let rot = Vec2::from_angle(angle);
+    let inv = Vec2::from_angle(-angle);
+    for y in 0..h {
+        for x in 0..w {
+            // Output pixel -> mean-face pixel; a soft edge blends the tile into the background.
+            let q = inv.rotate(Vec2::new(x as f32, y as f32) - centre) / scale + c;
+            let edge = (q.min_element().min(face.width() as f32 - 1.0 - q.x).min(face.height() as f32 - 1.0 - q.y) / 16.0)
+                .clamp(0.0, 1.0);
+            if edge <= 0.0 {
+                continue;
+            }
+            let src = face.get_pixel(q.x as u32, q.y as u32);
+            let dst = out.get_pixel_mut(x, y);
+            for k in 0..3 {
+                dst[k] = (dst[k] as f32 * (1.0 - edge) + src[k] as f32 * edge).round() as u8;
+            }
+        }
+    }
+    let mut truth = *shape;
+    for p in truth.0.iter_mut() {
+        *p = rot.rotate(*p - c) * scale + centre;
+    }
+    (out, Some(truth))
+}

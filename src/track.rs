@@ -19,6 +19,12 @@ pub struct TrackerOptions {
     pub search: SearchOptions,
     /// Verify the track with the detector every this many frames (1: every frame).
     pub verify_every: usize,
+    /// Verify at once when the fit's profile cost exceeds this (a converged face is at about
+    /// 1.4, 2.0 for the worst 5 %; a search on background at about 2.5).
+    pub verify_above_cost: f32,
+    /// Verify at once when the fit's shape cost (mean b²/λ) exceeds this (converged faces on
+    /// 300-W: 0.45 typical, 1.04 for the worst 1 %; a fit drifting on background grows past 2).
+    pub verify_above_shape_cost: f32,
     /// Temporal smoothing of the output landmarks; None: raw search results.
     pub smoothing: Option<OneEuroParams>,
     /// Start each frame from the mean shape placed on the previous result (what the regression
@@ -31,6 +37,8 @@ impl Default for TrackerOptions {
         TrackerOptions {
             search: SearchOptions::default(),
             verify_every: 5,
+            verify_above_cost: 1.9,
+            verify_above_shape_cost: 1.3,
             smoothing: Some(OneEuroParams::default()),
             restart_from_mean: true,
         }
@@ -137,7 +145,9 @@ impl Tracker {
         // Verify: periodically, or at once if the fit left the image or degenerated.
         self.since_verify += 1;
         let sane = plausible(&found.shape, img);
-        if !detected && (!sane || self.since_verify >= self.opts.verify_every) {
+        let suspicious = found.profile_cost > self.opts.verify_above_cost
+            || found.shape_cost > self.opts.verify_above_shape_cost;
+        if !detected && (!sane || suspicious || self.since_verify >= self.opts.verify_every) {
             self.since_verify = 0;
             let t = Instant::now();
             let ok = sane && self.verifier.verify(img, &found.shape).is_some();

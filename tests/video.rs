@@ -769,7 +769,12 @@ fn mutated_mp4_headers_never_panic() {
     let mut rng = XorShift(0xdead_beef);
     let p = dir.join("m.mp4");
     let mut opened = 0;
-    for _ in 0..300 {
+    // FACETRACE_MUTANTS=5000 for a longer run by hand.
+    let n: usize = std::env::var("FACETRACE_MUTANTS")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(300);
+    for _ in 0..n {
         let mut m = full.clone();
         for _ in 0..1 + rng.next() % 4 {
             let at = (rng.next() % header_end as u64) as usize;
@@ -783,5 +788,5 @@ fn mutated_mp4_headers_never_panic() {
         }
     }
     // Most single-bit flips land in fields that do not matter; the test must exercise decoding.
-    assert!(opened > 50, "only {opened} of 300 mutants opened");
+    assert!(opened > n / 6, "only {opened} of {n} mutants opened");
 }

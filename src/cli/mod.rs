@@ -7,6 +7,7 @@ mod bench_nrsfm;
 mod build_bases;
 mod eval_fit;
 mod build_mean_face;
+mod demo;
 mod eval_landmarks;
 mod eval_track;
 mod eval_nrsfm;
@@ -28,6 +29,8 @@ pub struct Cli {
 
 #[derive(Subcommand)]
 pub enum Command {
+    /// The whole method on a clip made from the embedded mean face, truth known (the default).
+    Demo(demo::Args),
     /// Average annotated faces into a statistical mean face (PNG + .pts).
     BuildMeanFace(build_mean_face::Args),
     /// Train the Active Shape Model on folders of annotated faces (.pts + image).
@@ -59,11 +62,15 @@ pub enum Command {
 
 /// Runs the chosen subcommand; errors are printed by `main`.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
-    let Some(command) = cli.command else {
-        println!("facetrace: no command given; see `facetrace --help`");
-        return Ok(());
+    // No command: the demo with its defaults, as if `facetrace demo` had been typed.
+    let command = match cli.command {
+        Some(c) => c,
+        None => Cli::parse_from(["facetrace", "demo"])
+            .command
+            .expect("`demo` parses as a command"),
     };
     match command {
+        Command::Demo(a) => demo::run(a),
         Command::BuildMeanFace(a) => build_mean_face::run(a),
         Command::TrainAsm(a) => train_asm::run(a),
         Command::Landmarks(a) => landmarks::run(a),

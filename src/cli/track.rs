@@ -114,14 +114,19 @@ impl Tally {
             100.0 * self.tracked as f64 / self.frames.max(1) as f64,
             self.detections
         );
+        let n = self.frames.max(1) as f64;
+        let decode = if t.decode_ms > 0.0 {
+            format!(", decode {:.0} fps", self.fps(t.decode_ms))
+        } else {
+            String::new()
+        };
         println!(
-            "per frame: decode {:.2} ms, detect {:.2} ms, asm {:.2} ms, fit {:.3} ms; tracking (detect + asm) {:.0} fps, decode {:.0} fps",
-            t.decode_ms / self.frames.max(1) as f64,
-            t.detect_ms / self.frames.max(1) as f64,
-            t.asm_ms / self.frames.max(1) as f64,
-            t.fit_ms / self.frames.max(1) as f64,
+            "per frame: decode {:.2} ms, detect {:.2} ms, asm {:.2} ms, fit {:.3} ms; tracking (detect + asm) {:.0} fps{decode}",
+            t.decode_ms / n,
+            t.detect_ms / n,
+            t.asm_ms / n,
+            t.fit_ms / n,
             self.fps(t.detect_ms + t.asm_ms),
-            self.fps(t.decode_ms),
         );
         if self.fit_failures > 0 {
             println!("3D fit failed on {} frames (previous pose kept)", self.fit_failures);

@@ -143,12 +143,13 @@ pub(super) fn factorize(
     }
     let mut iterations = 0;
     let mut prev = st.sigma2;
-    let max_iter = opts.max_iterations.max(1);
+    let max_iter = std::env::var("FT_MAXIT").ok().and_then(|v| v.parse().ok()).unwrap_or(opts.max_iterations).max(1);
     if m > 0 {
         for it in 0..max_iter {
             iterations = it + 1;
             iterate(&mut st)?;
             let rel = (prev - st.sigma2).abs() / prev.max(f64::MIN_POSITIVE);
+            if std::env::var_os("FT_TRACE").is_some() { eprintln!("it {it} sigma {:.5} rel {:.2e}", st.sigma2.sqrt(), rel); }
             prev = st.sigma2;
             progress(Progress {
                 stage: format!(
@@ -366,8 +367,10 @@ fn iterate(st: &mut State) -> Result<()> {
         }
     }
     let ridge = 1e-10 * big.trace() / dim as f64;
+    let kappa: f64 = std::env::var("FT_KAPPA").ok().and_then(|v| v.parse().ok()).unwrap_or(0.0);
+    let bridge = kappa * big.trace() / dim as f64;
     for d in 0..dim {
-        big[(d, d)] += ridge;
+        big[(d, d)] += ridge + if d >= 3 { bridge } else { 0.0 };
     }
     let ch = big.cholesky().ok_or_else(|| Error::Numeric {
         stage: "nrsfm robust method",
@@ -385,8 +388,45 @@ fn iterate(st: &mut State) -> Result<()> {
     let x = ch.solve(&b);
     st.mean = component(&x, 0);
     st.bases = (1..size).map(|a| component(&x, a)).collect();
+    if std::env::var_os("FT_NO_RIGID_GAUGE").is_none() { remove_rigid_rotation(&st.mean, &mut st.bases); }
     normalise_scale(st);
     Ok(())
+}
+
+/// The points whose shape defines the head's rotation: brows, nose and eyes (17-47). The
+/// deformations are kept free of any rotation of these points, so that an expression (a jaw
+/// opening, a smile) does not turn the head: a basis `ω × S₀` and a small turn of the camera
+/// give the same images, and the likelihood cannot tell them apart.
+const RIGID_POINTS: std::ops::Range<usize> = 17..48;
+
+/// Removes from each basis its infinitesimal rotation of the rigid points about S₀: the ω
+/// minimising `Σ_{j rigid} ‖(Sₖ[j] − c̄ₖ) − ω × (S₀[j] − c̄₀)‖²` (c̄ the rigid points'
+/// centroids), then `Sₖ ← Sₖ − ω × (S₀ − centroid of S₀)`, which leaves each basis' centroid
+/// unchanged. The frames' rotations take the turn up in the next motion step.
+fn remove_rigid_rotation(mean: &Shape, bases: &mut [Shape]) {
+    let n = RIGID_POINTS.len() as f64;
+    let c0 = RIGID_POINTS.map(|j| mean[j]).sum::<DVec3>() / n;
+    let call = mean.iter().copied().sum::<DVec3>() / N as f64;
+    let mut a_mat = DMat3::ZERO;
+    for j in RIGID_POINTS {
+        let a = mean[j] - c0;
+        a_mat += DMat3::from_diagonal(DVec3::splat(a.length_squared())) - outer(a, a);
+    }
+    if a_mat.determinant().abs() <= f64::MIN_POSITIVE {
+        return;
+    }
+    let a_inv = a_mat.inverse();
+    for b in bases.iter_mut() {
+        let ck = RIGID_POINTS.map(|j| b[j]).sum::<DVec3>() / n;
+        let mut rhs = DVec3::ZERO;
+        for j in RIGID_POINTS {
+            rhs += (mean[j] - c0).cross(b[j] - ck);
+        }
+        let omega = a_inv * rhs;
+        for (p, q) in b.iter_mut().zip(mean.iter()) {
+            *p -= omega.cross(*q - call);
+        }
+    }
 }
 
 /// Component a (0 = S₀) of the shape solution, three rows per component.
@@ -463,7 +503,25 @@ fn motion_step(st: &mut State, mom: &Moments, f: usize) -> f64 {
             }
         }
     }
-    let (r, s) = update_motion(st.rot[f], st.scale[f], au, av, phi);
+    let wlo: f64 = std::env::var("FT_WLO").ok().and_then(|v| v.parse().ok()).unwrap_or(1.0);
+    let (wau, wav, wphi) = if wlo != 1.0 {
+        let wt = |j: usize| if RIGID_POINTS.contains(&j) { 1.0 } else { wlo };
+        let sw: f64 = (0..N).map(wt).sum();
+        let oc = (0..N).map(|j| wt(j) * st.obs[f][j]).sum::<DVec2>() / sw;
+        let pc = (0..N).map(|j| wt(j) * sh[j]).sum::<DVec3>() / sw;
+        let (mut a1, mut a2, mut ph) = (DVec3::ZERO, DVec3::ZERO, DMat3::ZERO);
+        for j in 0..N {
+            let o = st.obs[f][j] - oc;
+            let p = sh[j] - pc;
+            a1 += wt(j) * o.x * p;
+            a2 += wt(j) * o.y * p;
+            ph += outer(p, p) * wt(j);
+        }
+        let mut pcov = phi;
+        for p in sh.iter() { pcov -= outer(*p, *p); }
+        (a1, a2, ph + pcov * (sw / N as f64))
+    } else { (au, av, phi) };
+    let (r, s) = update_motion(st.rot[f], st.scale[f], wau, wav, wphi);
     st.rot[f] = r;
     st.scale[f] = s;
     let (r1, r2) = (r.row(0), r.row(1));

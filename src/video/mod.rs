@@ -189,7 +189,10 @@ pub fn sniff_bytes(h: &[u8]) -> Detected {
     // HEIF/AVIF stills are ISO-BMFF too; their ftyp brand tells them apart.
     if h.len() >= 12
         && &h[4..8] == b"ftyp"
-        && matches!(&h[8..12], b"heic" | b"heix" | b"mif1" | b"msf1" | b"avif" | b"avis")
+        && matches!(
+            &h[8..12],
+            b"heic" | b"heix" | b"mif1" | b"msf1" | b"avif" | b"avis"
+        )
     {
         return Detected::Other("HEIF/AVIF image");
     }

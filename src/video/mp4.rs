@@ -626,8 +626,10 @@ fn walk_boxes(
         let b = &data[pos..];
         let typ = [b[4], b[5], b[6], b[7]];
         let (size, hlen) = match be_u32(b) {
-            0 => (b.len() as u64, 8usize),
-            1 if b.len() >= 16 => (be_u64(&b[8..]), 16),
+            // "To the end of the file" is only meaningful at the top level; inside a container
+            // re_mp4 would skip zero bytes and loop forever.
+            0 => return Err(format!("box '{}' at byte {at} has size 0", fourcc(&typ))),
+            1 if b.len() >= 16 => (be_u64(&b[8..]), 16usize),
             1 => return Err(format!("box header at byte {at} is cut short")),
             s => (s as u64, 8),
         };
@@ -642,7 +644,12 @@ fn walk_boxes(
         let body_at = at + hlen as u64;
         match &typ {
             b"moov" | b"trak" | b"mdia" | b"minf" | b"stbl" | b"dinf" | b"edts" | b"mvex"
-            | b"moof" | b"traf" => walk_boxes(body, body_at, depth + 1, samples)?,
+            | b"moof" | b"traf" | b"udta" => walk_boxes(body, body_at, depth + 1, samples)?,
+            // ISO meta has version/flags before its children, QuickTime's does not.
+            b"meta" if body.len() >= 8 => {
+                let skip = if &body[4..8] == b"hdlr" { 0 } else { 4 };
+                walk_boxes(&body[skip..], body_at + skip as u64, depth + 1, samples)?
+            }
             // Sample descriptions: 8 bytes of header fields, then entries.
             b"stsd" if body.len() >= 8 => walk_boxes(&body[8..], body_at + 8, depth + 1, samples)?,
             // Visual sample entries: 78 bytes of fixed fields, then child boxes (avcC, ...).
