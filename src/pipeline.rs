@@ -6,7 +6,6 @@ use crate::camera::Camera;
 use crate::error::Result;
 use crate::face3d::FaceModel3d;
 use crate::fit::{pose_and_coeffs, FitOptions, FrameFit};
-use crate::gray::GrayImage;
 use crate::track::{TrackedFrame, Tracker};
 use crate::video::{Frame, FrameSource};
 use std::time::Instant;
@@ -76,7 +75,7 @@ impl Pipeline {
     }
 
     pub fn process(&mut self, frame: &Frame, decode_ms: f64) -> FrameResult {
-        let gray = GrayImage::from_rgb(&frame.rgb);
+        let gray = frame.gray();
         let track = self.tracker.process(&gray, frame.timestamp_s);
         let mut times = Times {
             decode_ms,

@@ -596,10 +596,10 @@ fn grey_conversion_for_the_asm() {
         timestamp_s: 0.0,
         rgb: img,
     };
-    let (w, h, g) = f.to_gray_f32();
-    assert_eq!((w, h), (2, 1));
-    assert!((g[0] - 255.0).abs() < 1e-3);
-    assert!((g[1] - 29.9).abs() < 1e-3);
+    let g = f.gray();
+    assert_eq!((g.width, g.height), (2, 1));
+    assert!((g.data[0] - 255.0).abs() < 1e-3);
+    assert!((g.data[1] - 29.9).abs() < 1e-3);
 }
 
 // ---------- FFmpeg path ----------

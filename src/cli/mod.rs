@@ -4,16 +4,22 @@ use clap::{Parser, Subcommand};
 
 mod bench_fit;
 mod bench_nrsfm;
+#[cfg(feature = "gui")]
+mod bench_render;
 mod build_bases;
 mod eval_fit;
 mod build_mean_face;
 mod demo;
 mod eval_landmarks;
 mod eval_track;
+mod export_mesh;
+mod face_input;
 mod eval_nrsfm;
 mod fit_common;
 mod landmarks;
 mod plots;
+#[cfg(feature = "gui")]
+mod render;
 pub mod progress;
 mod rms_vs_k;
 mod track;
@@ -58,6 +64,15 @@ pub enum Command {
     EvalNrsfm(eval_nrsfm::Args),
     /// Time of NRSfM on synthetic data (default 5000 frames, 20 bases).
     BenchNrsfm(bench_nrsfm::Args),
+    /// One frame's textured 3D face as OBJ + MTL + PNG and a coloured PLY (headless).
+    ExportMesh(export_mesh::Args),
+    /// One frame's 3D face rendered offscreen (wgpu) to PNG: orbit or camera view, textured,
+    /// shaded, wireframe or a basis colour map.
+    #[cfg(feature = "gui")]
+    Render(render::Args),
+    /// Time of an offscreen 3D face render + read-back (wgpu).
+    #[cfg(feature = "gui")]
+    BenchRender(bench_render::Args),
 }
 
 /// Runs the chosen subcommand; errors are printed by `main`.
@@ -84,5 +99,10 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::BuildBases(a) => build_bases::run(a),
         Command::EvalNrsfm(a) => eval_nrsfm::run(a),
         Command::BenchNrsfm(a) => bench_nrsfm::run(a),
+        Command::ExportMesh(a) => export_mesh::run(a),
+        #[cfg(feature = "gui")]
+        Command::Render(a) => render::run(a),
+        #[cfg(feature = "gui")]
+        Command::BenchRender(a) => bench_render::run(a),
     }
 }

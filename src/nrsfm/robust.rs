@@ -49,8 +49,9 @@ struct State {
 /// Second moments of the shape model: for components a, b (0 = S₀, k = basis k),
 /// `C_ab = Σ_j X_a[j] X_b[j]ᵀ`.
 struct Moments {
-    size: usize,
-    full: Vec<DMat3>,
+    /// For bases k ≤ l (m x m, upper triangle): `C_kl + C_lk`, or `C_kk` on the diagonal, so
+    /// that `Σ_kl Σ_kl C_kl = Σ_{k≤l} Σ_kl sym_kl` for a symmetric Σ.
+    sym: Vec<DMat3>,
     /// `[tr C, S00, S11, S22, 2 S01, 2 S02, 2 S12]` with S the symmetric part of C, so that
     /// `tr(C (I − n nᵀ)) = tr C − nᵀ S n` costs seven products.
     packed: Vec<[f64; 7]>,
@@ -84,7 +85,15 @@ impl Moments {
                 packed[b * size + a] = p;
             }
         }
-        Moments { size, full, packed }
+        let m = size - 1;
+        let mut sym = vec![DMat3::ZERO; m * m];
+        for k in 0..m {
+            for l in k..m {
+                let c = full[(k + 1) * size + l + 1];
+                sym[k * m + l] = if k == l { c } else { c + c.transpose() };
+            }
+        }
+        Moments { packed, sym }
     }
 
     /// `tr(C_ab (I − n nᵀ))`: the inner product of components a and b seen through a camera
@@ -466,13 +475,89 @@ fn posterior(st: &mut State, mom: &Moments, f: usize) -> Result<()> {
         a[(k, k)] += st.sigma2;
     }
     // (G + σ² I) μ = y and Σ = σ² (G + σ² I)⁻¹: stable as σ² → 0.
-    let ch = a.cholesky().ok_or_else(|| Error::Numeric {
-        stage: "nrsfm robust method",
-        msg: format!("frame {f}: the coefficient posterior is not positive definite"),
-    })?;
-    st.mu[f] = ch.solve(&y);
-    st.cov[f] = ch.inverse() * st.sigma2;
+    if !solve_spd(&mut a, &mut y, &mut st.mu[f], &mut st.cov[f], st.sigma2) {
+        return Err(Error::Numeric {
+            stage: "nrsfm robust method",
+            msg: format!("frame {f}: the coefficient posterior is not positive definite"),
+        });
+    }
     Ok(())
+}
+
+/// With `A = L Lᵀ` (Cholesky, in place in `a`, lower triangle): `x = A⁻¹ y` and
+/// `inv = c A⁻¹`, from `L⁻¹` (`A⁻¹ = L⁻ᵀ L⁻¹`). Uses `y` as scratch. False if A is not
+/// positive definite.
+fn solve_spd(
+    a: &mut DMatrix<f64>,
+    y: &mut DVector<f64>,
+    x: &mut DVector<f64>,
+    inv: &mut DMatrix<f64>,
+    c: f64,
+) -> bool {
+    let m = a.nrows();
+    for j in 0..m {
+        let mut d = a[(j, j)];
+        for k in 0..j {
+            d -= a[(j, k)] * a[(j, k)];
+        }
+        if !(d > 0.0) {
+            return false;
+        }
+        let d = d.sqrt();
+        a[(j, j)] = d;
+        for i in j + 1..m {
+            let mut v = a[(i, j)];
+            for k in 0..j {
+                v -= a[(i, k)] * a[(j, k)];
+            }
+            a[(i, j)] = v / d;
+        }
+    }
+    // L⁻¹ into the upper triangle of `inv` transposed: li(i, j) = inv[(j, i)] for i ≥ j.
+    for j in 0..m {
+        inv[(j, j)] = 1.0 / a[(j, j)];
+        for i in j + 1..m {
+            let mut v = 0.0;
+            for k in j..i {
+                v += a[(i, k)] * inv[(j, k)];
+            }
+            inv[(j, i)] = -v / a[(i, i)];
+        }
+    }
+    // x = L⁻ᵀ (L⁻¹ y).
+    for i in (0..m).rev() {
+        let mut v = 0.0;
+        for k in 0..=i {
+            v += inv[(k, i)] * y[k];
+        }
+        y[i] = v;
+    }
+    for k in 0..m {
+        let mut v = 0.0;
+        for i in k..m {
+            v += inv[(k, i)] * y[i];
+        }
+        x[k] = v;
+    }
+    // (A⁻¹)_kl = Σ_{i ≥ max(k, l)} li(i, k) li(i, l), into `a` (L is no longer needed), then
+    // mirrored into `inv`.
+    for k in 0..m {
+        for l in 0..=k {
+            let mut v = 0.0;
+            for i in k..m {
+                v += inv[(l, i)] * inv[(k, i)];
+            }
+            a[(k, l)] = c * v;
+        }
+    }
+    for k in 0..m {
+        for l in 0..=k {
+            let v = a[(k, l)];
+            inv[(k, l)] = v;
+            inv[(l, k)] = v;
+        }
+    }
+    true
 }
 
 /// The motion M-step for frame f: its rotation and scale minimising the expected squared
@@ -495,33 +580,13 @@ fn motion_step(st: &mut State, mom: &Moments, f: usize) -> f64 {
         phi += outer(*p, *p);
         ww += o.length_squared();
     }
+    let cov = &st.cov[f];
     for k in 0..m {
-        for l in 0..m {
-            let c = st.cov[f][(k, l)];
-            if c != 0.0 {
-                phi += mom.full[(k + 1) * mom.size + l + 1] * c;
-            }
+        for l in k..m {
+            phi += mom.sym[k * m + l] * cov[(k, l)];
         }
     }
-    let wlo: f64 = std::env::var("FT_WLO").ok().and_then(|v| v.parse().ok()).unwrap_or(1.0);
-    let (wau, wav, wphi) = if wlo != 1.0 {
-        let wt = |j: usize| if RIGID_POINTS.contains(&j) { 1.0 } else { wlo };
-        let sw: f64 = (0..N).map(wt).sum();
-        let oc = (0..N).map(|j| wt(j) * st.obs[f][j]).sum::<DVec2>() / sw;
-        let pc = (0..N).map(|j| wt(j) * sh[j]).sum::<DVec3>() / sw;
-        let (mut a1, mut a2, mut ph) = (DVec3::ZERO, DVec3::ZERO, DMat3::ZERO);
-        for j in 0..N {
-            let o = st.obs[f][j] - oc;
-            let p = sh[j] - pc;
-            a1 += wt(j) * o.x * p;
-            a2 += wt(j) * o.y * p;
-            ph += outer(p, p) * wt(j);
-        }
-        let mut pcov = phi;
-        for p in sh.iter() { pcov -= outer(*p, *p); }
-        (a1, a2, ph + pcov * (sw / N as f64))
-    } else { (au, av, phi) };
-    let (r, s) = update_motion(st.rot[f], st.scale[f], wau, wav, wphi);
+    let (r, s) = update_motion(st.rot[f], st.scale[f], au, av, phi);
     st.rot[f] = r;
     st.scale[f] = s;
     let (r1, r2) = (r.row(0), r.row(1));

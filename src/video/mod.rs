@@ -41,21 +41,10 @@ pub struct Frame {
 }
 
 impl Frame {
-    /// Grey levels as the ASM consumes them: (width, height, row-major f32 on 0..255).
-    pub fn to_gray_f32(&self) -> (u32, u32, Vec<f32>) {
-        rgb_to_gray_f32(&self.rgb)
+    /// Grey levels as the ASM consumes them.
+    pub fn gray(&self) -> crate::gray::GrayImage {
+        crate::gray::GrayImage::from_rgb(&self.rgb)
     }
-}
-
-/// Rec. 601 luma of an RGB image as f32 on 0..255 (same weights as `gray::GrayImage::from_rgb`).
-pub fn rgb_to_gray_f32(img: &image::RgbImage) -> (u32, u32, Vec<f32>) {
-    let (w, h) = img.dimensions();
-    let data = img
-        .as_raw()
-        .chunks_exact(3)
-        .map(|p| 0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32)
-        .collect();
-    (w, h, data)
 }
 
 /// Which decoder serves a source.

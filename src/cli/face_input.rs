@@ -1,0 +1,175 @@
+//! The one face that `export-mesh` and `render` show: a video frame tracked and fitted, or a
+//! still image (detect, ASM, fit), through the same pipeline as `track`.
+
+use anyhow::{bail, Context};
+use facetrace::asm::AsmModel;
+use facetrace::camera::Camera;
+use facetrace::face3d::{self, FaceModel3d};
+use facetrace::fit::{FitOptions, FrameFit};
+use facetrace::pipeline::{FitStage, Pipeline};
+use facetrace::shape::Shape;
+use facetrace::track::{Tracker, TrackerOptions};
+use facetrace::video::Frame;
+use image::RgbImage;
+use std::path::PathBuf;
+
+#[derive(clap::Args, Clone)]
+pub struct FaceInput {
+    /// The video (MP4/H.264, GIF, Y4M, a folder of images; anything FFmpeg reads in an
+    /// `ffmpeg` build). Give this or --image.
+    #[arg(required_unless_present = "image", conflicts_with = "image")]
+    pub video: Option<PathBuf>,
+    /// A still image instead of a video: the face is detected, searched and fitted in it.
+    #[arg(long)]
+    pub image: Option<PathBuf>,
+    /// The video frame to show (0-based).
+    #[arg(long, default_value_t = 0)]
+    pub frame: usize,
+    /// Start tracking this many frames before --frame (default: track from frame 0).
+    #[arg(long)]
+    pub warmup: Option<usize>,
+    /// Bases to fit (default: 10, or all the model has if fewer).
+    #[arg(long)]
+    pub k: Option<usize>,
+    /// The 3D model (default: the embedded one).
+    #[arg(long)]
+    pub bases: Option<PathBuf>,
+    /// Tikhonov weight of the coefficient prior (0: the paper's unregularised fit).
+    #[arg(long, default_value_t = 0.0)]
+    pub lambda: f32,
+    /// Focal length in pixels (default: a 60° horizontal field of view).
+    #[arg(long)]
+    pub focal: Option<f32>,
+    /// An ASM model file (default: the embedded one).
+    #[arg(long)]
+    pub asm_model: Option<PathBuf>,
+}
+
+/// A frame with its tracked landmarks and 3D fit.
+pub struct FaceFrame {
+    /// "VIDEO frame N" or "IMAGE".
+    pub name: String,
+    pub rgb: RgbImage,
+    pub shape: Shape,
+    pub fit: FrameFit,
+    pub camera: Camera,
+    pub model: FaceModel3d,
+}
+
+impl FaceInput {
+    pub fn load(&self) -> anyhow::Result<FaceFrame> {
+        let model = match &self.bases {
+            Some(p) => FaceModel3d::load(p)?,
+            None => face3d::default_model(),
+        };
+        let k = self.k.unwrap_or(10.min(model.num_bases()));
+        if k > model.num_bases() {
+            bail!("--k {k}: the 3D model has {} bases", model.num_bases());
+        }
+        let asm = match &self.asm_model {
+            Some(p) => AsmModel::load(p)?,
+            None => AsmModel::default_model(),
+        };
+        let opts = FitOptions {
+            lambda: self.lambda,
+            ..FitOptions::default()
+        };
+        let mut pipeline = Pipeline {
+            tracker: Tracker::new(asm, TrackerOptions::default()),
+            fit: Some(FitStage::new(model.clone(), k, opts, self.focal)),
+        };
+        let (name, frame, result) = if let Some(path) = &self.image {
+            let rgb = image::open(path)
+                .with_context(|| format!("{}: cannot read the image", path.display()))?
+                .to_rgb8();
+            let frame = Frame {
+                index: 0,
+                timestamp_s: 0.0,
+                rgb,
+            };
+            let r = pipeline.process(&frame, 0.0);
+            (path.display().to_string(), frame, r)
+        } else {
+            let path = self.video.as_ref().expect("clap requires VIDEO or --image");
+            let mut source = facetrace::video::open(path)?;
+            if let Some(n) = source.frame_count() {
+                if self.frame >= n {
+                    bail!("{}: --frame {} but the video has {n} frames", path.display(), self.frame);
+                }
+            }
+            let start = self.warmup.map_or(0, |w| self.frame.saturating_sub(w));
+            source.seek(start)?;
+            let mut bar = super::progress::Progress::new("tracking");
+            let total = self.frame + 1 - start;
+            let mut last = None;
+            for done in 1..=total {
+                let Some(frame) = source.next_frame()? else {
+                    bail!("{}: the video ended before frame {}", path.display(), self.frame);
+                };
+                let r = pipeline.process(&frame, 0.0);
+                bar.update(done, total);
+                last = Some((frame, r));
+            }
+            let (frame, r) = last.expect("at least one frame is tracked");
+            (format!("{} frame {}", path.display(), frame.index), frame, r)
+        };
+        let Some(shape) = result.track.shape else {
+            bail!("{name}: no face found");
+        };
+        let Some(fit) = result.fit else {
+            bail!(
+                "{name}: the 3D fit failed: {}",
+                result.fit_error.unwrap_or_default()
+            );
+        };
+        let camera = pipeline
+            .fit
+            .as_mut()
+            .expect("the fit stage is set")
+            .camera(frame.rgb.width(), frame.rgb.height());
+        println!(
+            "{name}: face tracked (confidence {:.2}); fit k = {k}: RMS {:.2} px, pose ({:.1}°, {:.1}°, {:.1}°), T ({:.1}, {:.1}, {:.1}) cm",
+            result.track.confidence,
+            fit.rms_px,
+            fit.pose.angles_deg[0],
+            fit.pose.angles_deg[1],
+            fit.pose.angles_deg[2],
+            fit.pose.translation_cm.x,
+            fit.pose.translation_cm.y,
+            fit.pose.translation_cm.z,
+        );
+        Ok(FaceFrame {
+            name,
+            rgb: frame.rgb,
+            shape,
+            fit,
+            camera,
+            model,
+        })
+    }
+}
+
+/// Mesh-building options on the command line.
+#[derive(clap::Args, Clone)]
+pub struct MeshArgs {
+    /// Levels of midpoint subdivision (0-4).
+    #[arg(long, default_value_t = 2)]
+    pub subdivisions: u32,
+    /// Fill the mouth opening (for a face with closed lips).
+    #[arg(long)]
+    pub closed_lips: bool,
+    /// Flat midpoints instead of rounded (PN-triangle) ones.
+    #[arg(long)]
+    pub flat: bool,
+}
+
+impl MeshArgs {
+    pub fn options(&self) -> facetrace::mesh::MeshOptions {
+        facetrace::mesh::MeshOptions {
+            subdivisions: self.subdivisions,
+            closed_lips: self.closed_lips,
+            curved: !self.flat,
+            ..Default::default()
+        }
+    }
+}
