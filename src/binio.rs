@@ -9,7 +9,9 @@ pub struct Writer {
 impl Writer {
     /// Starts a file with its 8-byte magic and a format version.
     pub fn new(magic: &[u8; 8], version: u32) -> Writer {
-        let mut w = Writer { bytes: magic.to_vec() };
+        let mut w = Writer {
+            bytes: magic.to_vec(),
+        };
         w.u32(version);
         w
     }
@@ -51,7 +53,9 @@ impl<'a> Reader<'a> {
         let mut r = Reader { bytes, pos: 8 };
         let v = r.u32()?;
         if v != version {
-            return Err(format!("format version {v}, this build reads version {version}"));
+            return Err(format!(
+                "format version {v}, this build reads version {version}"
+            ));
         }
         Ok(r)
     }

@@ -53,7 +53,8 @@ impl Detector {
     /// A detector that only looks for faces between `min` and `max` pixels wide (in the image it
     /// is given, after the downscaling to DETECT_MAX_SIDE): fewer scales, faster.
     pub fn with_face_sizes(min: u32, max: Option<u32>) -> Detector {
-        let model = rustface::read_model(SEETA_MODEL).expect("the embedded SeetaFace model is valid");
+        let model =
+            rustface::read_model(SEETA_MODEL).expect("the embedded SeetaFace model is valid");
         let mut inner = rustface::create_detector_with_model(model);
         inner.set_min_face_size(min.max(20));
         if let Some(max) = max {
@@ -84,7 +85,8 @@ impl Detector {
             img.clone()
         };
         let bytes = small.to_luma8();
-        let data = rustface::ImageData::new(bytes.as_raw(), small.width as u32, small.height as u32);
+        let data =
+            rustface::ImageData::new(bytes.as_raw(), small.width as u32, small.height as u32);
         let mut faces: Vec<FaceBox> = self
             .inner
             .detect(&data)

@@ -44,7 +44,11 @@ impl GrayImage {
     }
 
     pub fn to_luma8(&self) -> ::image::GrayImage {
-        let raw = self.data.iter().map(|v| v.round().clamp(0.0, 255.0) as u8).collect();
+        let raw = self
+            .data
+            .iter()
+            .map(|v| v.round().clamp(0.0, 255.0) as u8)
+            .collect();
         ::image::GrayImage::from_raw(self.width as u32, self.height as u32, raw)
             .expect("buffer size matches dimensions")
     }
@@ -126,7 +130,9 @@ impl GrayImage {
     /// Downscaling by more than 2 first halves the source so the crop does not alias.
     pub fn resampled(&self, origin: Vec2, scale: f32, width: usize, height: usize) -> GrayImage {
         if scale < 0.5 && self.width > 2 && self.height > 2 {
-            return self.half().resampled(origin * 0.5, scale * 2.0, width, height);
+            return self
+                .half()
+                .resampled(origin * 0.5, scale * 2.0, width, height);
         }
         let mut out = GrayImage::new(width, height);
         let inv = 1.0 / scale;

@@ -25,7 +25,11 @@ pub fn build(
     }
     let shapes: Vec<Shape> = faces.iter().map(|f| f.shape).collect();
     let (_, mean) = procrustes(&shapes);
-    let target = mean.transformed(radius / mean.rms_radius(), 0.0, Vec2::splat(0.5 * size as f32));
+    let target = mean.transformed(
+        radius / mean.rms_radius(),
+        0.0,
+        Vec2::splat(0.5 * size as f32),
+    );
     let n = (size * size) as usize;
     let mut sum = vec![[0.0f32; 3]; n];
     let mut weight = vec![0.0f32; n];
@@ -85,8 +89,11 @@ pub fn embedded() -> (RgbImage, Shape) {
     let img = image::load_from_memory(MEAN_FACE_PNG)
         .expect("the embedded mean face is a valid PNG")
         .to_rgb8();
-    let shape = crate::shape::parse_pts(MEAN_FACE_PTS, std::path::Path::new("<embedded meanface.pts>"))
-        .expect("the embedded mean-face landmarks are valid");
+    let shape = crate::shape::parse_pts(
+        MEAN_FACE_PTS,
+        std::path::Path::new("<embedded meanface.pts>"),
+    )
+    .expect("the embedded mean-face landmarks are valid");
     (img, shape)
 }
 
@@ -114,7 +121,11 @@ pub fn moved_frame(
         for x in 0..w {
             // Output pixel -> mean-face pixel; a soft edge blends the tile into the background.
             let q = inv.rotate(Vec2::new(x as f32, y as f32) - centre) / scale + c;
-            let edge = (q.min_element().min(face.width() as f32 - 1.0 - q.x).min(face.height() as f32 - 1.0 - q.y) / 16.0)
+            let edge = (q
+                .min_element()
+                .min(face.width() as f32 - 1.0 - q.x)
+                .min(face.height() as f32 - 1.0 - q.y)
+                / 16.0)
                 .clamp(0.0, 1.0);
             if edge <= 0.0 {
                 continue;

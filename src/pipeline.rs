@@ -22,7 +22,12 @@ pub struct FitStage {
 }
 
 impl FitStage {
-    pub fn new(model: FaceModel3d, k: usize, options: FitOptions, focal_px: Option<f32>) -> FitStage {
+    pub fn new(
+        model: FaceModel3d,
+        k: usize,
+        options: FitOptions,
+        focal_px: Option<f32>,
+    ) -> FitStage {
         FitStage {
             model,
             k,
@@ -88,7 +93,11 @@ impl Pipeline {
             let camera = stage.camera(frame.rgb.width(), frame.rgb.height());
             let t = Instant::now();
             // A frame after a loss or a re-detection starts cold: the old pose may be far off.
-            let warm = if track.detected { None } else { stage.last.as_ref() };
+            let warm = if track.detected {
+                None
+            } else {
+                stage.last.as_ref()
+            };
             match pose_and_coeffs(&stage.model, &camera, shape, stage.k, &stage.options, warm) {
                 Ok(f) => {
                     stage.last = Some(f.clone());

@@ -30,15 +30,60 @@ impl Contour {
 
 /// The contours of the iBUG 68 scheme, in point order; every point lies on exactly one.
 pub const CONTOURS: [Contour; 9] = [
-    Contour { name: "jaw", first: 0, last: 16, closed: false },
-    Contour { name: "right brow", first: 17, last: 21, closed: false },
-    Contour { name: "left brow", first: 22, last: 26, closed: false },
-    Contour { name: "nose bridge", first: 27, last: 30, closed: false },
-    Contour { name: "nostrils", first: 31, last: 35, closed: false },
-    Contour { name: "right eye", first: 36, last: 41, closed: true },
-    Contour { name: "left eye", first: 42, last: 47, closed: true },
-    Contour { name: "outer lip", first: 48, last: 59, closed: true },
-    Contour { name: "inner lip", first: 60, last: 67, closed: true },
+    Contour {
+        name: "jaw",
+        first: 0,
+        last: 16,
+        closed: false,
+    },
+    Contour {
+        name: "right brow",
+        first: 17,
+        last: 21,
+        closed: false,
+    },
+    Contour {
+        name: "left brow",
+        first: 22,
+        last: 26,
+        closed: false,
+    },
+    Contour {
+        name: "nose bridge",
+        first: 27,
+        last: 30,
+        closed: false,
+    },
+    Contour {
+        name: "nostrils",
+        first: 31,
+        last: 35,
+        closed: false,
+    },
+    Contour {
+        name: "right eye",
+        first: 36,
+        last: 41,
+        closed: true,
+    },
+    Contour {
+        name: "left eye",
+        first: 42,
+        last: 47,
+        closed: true,
+    },
+    Contour {
+        name: "outer lip",
+        first: 48,
+        last: 59,
+        closed: true,
+    },
+    Contour {
+        name: "inner lip",
+        first: 60,
+        last: 67,
+        closed: true,
+    },
 ];
 
 /// For each point, its partner in a left-right mirrored face.
@@ -138,13 +183,27 @@ impl Shape {
     /// Root mean square distance of the points from their centroid.
     pub fn rms_radius(&self) -> f32 {
         let c = self.centroid();
-        (self.0.iter().map(|p| (*p - c).length_squared()).sum::<f32>() / N_POINTS as f32).sqrt()
+        (self
+            .0
+            .iter()
+            .map(|p| (*p - c).length_squared())
+            .sum::<f32>()
+            / N_POINTS as f32)
+            .sqrt()
     }
 
     /// (min, max) corners of the bounding box.
     pub fn bbox(&self) -> (Vec2, Vec2) {
-        let min = self.0.iter().copied().fold(Vec2::splat(f32::INFINITY), Vec2::min);
-        let max = self.0.iter().copied().fold(Vec2::splat(f32::NEG_INFINITY), Vec2::max);
+        let min = self
+            .0
+            .iter()
+            .copied()
+            .fold(Vec2::splat(f32::INFINITY), Vec2::min);
+        let max = self
+            .0
+            .iter()
+            .copied()
+            .fold(Vec2::splat(f32::NEG_INFINITY), Vec2::max);
         (min, max)
     }
 
@@ -207,13 +266,19 @@ pub fn parse_pts(text: &str, path: &Path) -> Result<Shape> {
     // Header: key: value lines until the opening brace.
     loop {
         let Some((n, l)) = lines.next() else {
-            return Err(err(text.lines().count(), "missing '{' before the points".into()));
+            return Err(err(
+                text.lines().count(),
+                "missing '{' before the points".into(),
+            ));
         };
         if l == "{" {
             break;
         }
         let Some((key, value)) = l.split_once(':') else {
-            return Err(err(n, format!("expected a 'key: value' header line or '{{', found {l:?}")));
+            return Err(err(
+                n,
+                format!("expected a 'key: value' header line or '{{', found {l:?}"),
+            ));
         };
         match key.trim() {
             "version" => {}
@@ -255,14 +320,20 @@ pub fn parse_pts(text: &str, path: &Path) -> Result<Shape> {
                 .parse()
                 .map_err(|_| err(n, format!("point {count}: {what} is not a number: {tok:?}")))?;
             if !v.is_finite() || v.abs() > 1.0e6 {
-                return Err(err(n, format!("point {count}: {what} = {tok} is not a usable coordinate")));
+                return Err(err(
+                    n,
+                    format!("point {count}: {what} = {tok} is not a usable coordinate"),
+                ));
             }
             Ok(v)
         };
         let x = coord("x")?;
         let y = coord("y")?;
         if let Some(extra) = it.next() {
-            return Err(err(n, format!("point {count}: unexpected third value {extra:?}")));
+            return Err(err(
+                n,
+                format!("point {count}: unexpected third value {extra:?}"),
+            ));
         }
         shape.0[count] = Vec2::new(x - 1.0, y - 1.0);
         count += 1;
@@ -271,7 +342,10 @@ pub fn parse_pts(text: &str, path: &Path) -> Result<Shape> {
         return Err(err(last_line.max(1), "missing closing '}'".into()));
     }
     if count != N_POINTS {
-        return Err(err(last_line, format!("found {count} points, expected {N_POINTS}")));
+        return Err(err(
+            last_line,
+            format!("found {count} points, expected {N_POINTS}"),
+        ));
     }
     if let Some((n, l)) = lines.next() {
         return Err(err(n, format!("unexpected text after '}}': {l:?}")));

@@ -164,7 +164,12 @@ impl Tracker {
                     return lost(times);
                 };
                 let t = Instant::now();
-                found = search(&self.model, img, &self.model.shape_in_box(&b), &self.opts.search);
+                found = search(
+                    &self.model,
+                    img,
+                    &self.model.shape_in_box(&b),
+                    &self.opts.search,
+                );
                 times.asm_ms += ms(t);
             }
         }

@@ -37,7 +37,13 @@ fn procrustes_is_invariant_to_a_similarity_transform() {
     let moved: Vec<Shape> = shapes
         .iter()
         .enumerate()
-        .map(|(k, s)| s.transformed(0.5 + 0.2 * k as f32, 0.3 * k as f32 - 1.0, Vec2::new(40.0 * k as f32, -7.0)))
+        .map(|(k, s)| {
+            s.transformed(
+                0.5 + 0.2 * k as f32,
+                0.3 * k as f32 - 1.0,
+                Vec2::new(40.0 * k as f32, -7.0),
+            )
+        })
         .collect();
     let (a, mean_a) = procrustes(&shapes);
     let (b, mean_b) = procrustes(&moved);
@@ -69,12 +75,20 @@ fn pca_reconstructs_a_training_shape() {
         .collect();
     let (aligned, mean) = procrustes(&shapes);
     let (pca, shares) = ShapeModel::train(&aligned, &mean, 0.999);
-    assert!(pca.modes.len() <= 4, "two modes of variation need few PCA modes, got {}", pca.modes.len());
+    assert!(
+        pca.modes.len() <= 4,
+        "two modes of variation need few PCA modes, got {}",
+        pca.modes.len()
+    );
     assert!(shares[0] > 0.3);
     let x = aligned[7];
     let b = pca.parameters(&x);
     let back = pca.instance(&b);
-    assert!(back.mean_distance(&x) < 1e-3 * x.rms_radius(), "{}", back.mean_distance(&x));
+    assert!(
+        back.mean_distance(&x) < 1e-3 * x.rms_radius(),
+        "{}",
+        back.mean_distance(&x)
+    );
 }
 
 #[test]
@@ -137,7 +151,11 @@ fn moved_mean_face(scale: f32, angle: f32, shift: Vec2) -> (GrayImage, Shape) {
 #[test]
 fn search_converges_on_a_moved_mean_face_from_a_displaced_start() {
     let model = AsmModel::default_model();
-    for (scale, angle, shift) in [(1.0, 0.0, Vec2::ZERO), (0.9, 0.12, Vec2::new(6.0, -4.0)), (1.1, -0.1, Vec2::new(-5.0, 3.0))] {
+    for (scale, angle, shift) in [
+        (1.0, 0.0, Vec2::ZERO),
+        (0.9, 0.12, Vec2::new(6.0, -4.0)),
+        (1.1, -0.1, Vec2::new(-5.0, 3.0)),
+    ] {
         let (img, truth) = moved_mean_face(scale, angle, shift);
         // Start from the mean shape displaced by 6 % of the face size and 5 % in scale.
         let r = truth.rms_radius();
@@ -157,7 +175,10 @@ fn search_converges_on_a_moved_mean_face_from_a_displaced_start() {
         ] {
             let found = search(&model, &img, &init, &opts);
             let after = nme(&found.shape, &truth);
-            assert!(after < ratio * before && after < bound, "{name}: NME {before:.3} -> {after:.3}");
+            assert!(
+                after < ratio * before && after < bound,
+                "{name}: NME {before:.3} -> {after:.3}"
+            );
         }
     }
 }

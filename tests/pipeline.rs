@@ -18,7 +18,11 @@ fn clip_is_decoded_tracked_fitted_and_written() {
     let mut truths = Vec::new();
     for t in 0..30 {
         let s = t as f32 / 25.0;
-        let placement = (0.95, 0.1 * (2.0 * s).sin(), Vec2::new(170.0 + 30.0 * s, 145.0));
+        let placement = (
+            0.95,
+            0.1 * (2.0 * s).sin(),
+            Vec2::new(170.0 + 30.0 * s, 145.0),
+        );
         let (rgb, truth) = moved_frame(&face, &shape, (360, 288), Some(placement));
         rgb.save(dir.join(format!("frame{t}.png"))).unwrap();
         truths.push(truth.unwrap());
@@ -27,8 +31,16 @@ fn clip_is_decoded_tracked_fitted_and_written() {
     assert_eq!(source.frame_count(), Some(30));
     let k = 10;
     let mut pipeline = Pipeline {
-        tracker: Tracker::new(facetrace::asm::AsmModel::default_model(), TrackerOptions::default()),
-        fit: Some(FitStage::new(facetrace::face3d::default_model(), k, FitOptions::default(), None)),
+        tracker: Tracker::new(
+            facetrace::asm::AsmModel::default_model(),
+            TrackerOptions::default(),
+        ),
+        fit: Some(FitStage::new(
+            facetrace::face3d::default_model(),
+            k,
+            FitOptions::default(),
+            None,
+        )),
     };
     let mut writer = TrackWriter::new(Vec::new(), Some(k)).unwrap();
     let mut results = Vec::new();
@@ -41,7 +53,13 @@ fn clip_is_decoded_tracked_fitted_and_written() {
             rms_px: f.rms_px,
         });
         writer
-            .write(r.index, r.timestamp_s, r.track.shape.as_ref(), r.track.confidence, fit.as_ref())
+            .write(
+                r.index,
+                r.timestamp_s,
+                r.track.shape.as_ref(),
+                r.track.confidence,
+                fit.as_ref(),
+            )
             .unwrap();
         results.push(r.clone());
         true
@@ -51,10 +69,20 @@ fn clip_is_decoded_tracked_fitted_and_written() {
     assert!(summary.error.is_none());
     for (r, truth) in results.iter().zip(&truths) {
         let found = r.track.shape.expect("every frame shows the face");
-        assert!(nme(&found, truth) < 0.06, "frame {}: NME {:.3}", r.index, nme(&found, truth));
+        assert!(
+            nme(&found, truth) < 0.06,
+            "frame {}: NME {:.3}",
+            r.index,
+            nme(&found, truth)
+        );
         let fit = r.fit.as_ref().expect("every tracked frame is fitted");
         // Measured: 1.8-2.0 px with the shipped model (a 256 px mean face at 60° field of view).
-        assert!(fit.rms_px.is_finite() && fit.rms_px < 3.0, "frame {}: RMS {}", r.index, fit.rms_px);
+        assert!(
+            fit.rms_px.is_finite() && fit.rms_px < 3.0,
+            "frame {}: RMS {}",
+            r.index,
+            fit.rms_px
+        );
     }
     // Only the first frame needed the full-frame detector.
     assert!(results[0].track.detected);
@@ -63,7 +91,10 @@ fn clip_is_decoded_tracked_fitted_and_written() {
     let text = String::from_utf8(writer.finish().unwrap()).unwrap();
     let header: Vec<&str> = text.lines().next().unwrap().split(',').collect();
     assert_eq!(header.len(), 4 + 2 * 68 + 6 + 3 * 68 + k + 1);
-    assert_eq!(&header[4 + 136..4 + 136 + 3], &["pose_Rx", "pose_Ry", "pose_Rz"]);
+    assert_eq!(
+        &header[4 + 136..4 + 136 + 3],
+        &["pose_Rx", "pose_Ry", "pose_Rz"]
+    );
     assert_eq!(*header.last().unwrap(), "rms");
     let track = parse_track(&text, Path::new("track.csv")).unwrap();
     assert_eq!(track.rows.len(), 30);

@@ -21,7 +21,8 @@ fn frame(face: &GrayImage, offset: Option<Vec2>) -> GrayImage {
     for y in 0..H {
         for x in 0..W {
             // A soft, non-uniform background so the face is not on a flat field.
-            img.data[y * W + x] = 110.0 + 25.0 * ((x as f32 * 0.05).sin() * (y as f32 * 0.07).cos());
+            img.data[y * W + x] =
+                110.0 + 25.0 * ((x as f32 * 0.05).sin() * (y as f32 * 0.07).cos());
         }
     }
     if let Some(o) = offset {
@@ -43,7 +44,10 @@ fn offset_at(t: usize) -> Vec2 {
 
 fn mean_face() -> (GrayImage, Shape) {
     let img = image::load_from_memory(MEAN_FACE_PNG).unwrap().to_luma8();
-    (GrayImage::from_luma8(&img), parse_pts(MEAN_FACE_PTS, Path::new("meanface.pts")).unwrap())
+    (
+        GrayImage::from_luma8(&img),
+        parse_pts(MEAN_FACE_PTS, Path::new("meanface.pts")).unwrap(),
+    )
 }
 
 #[test]
@@ -66,7 +70,11 @@ fn tracker_follows_a_moving_face_and_redetects_after_it_vanishes() {
             let truth = shape.transformed(1.0, 0.0, offset_at(t));
             match r.shape {
                 Some(s) => {
-                    assert!(nme(&s, &truth) < 0.06, "frame {t}: NME {:.3}", nme(&s, &truth));
+                    assert!(
+                        nme(&s, &truth) < 0.06,
+                        "frame {t}: NME {:.3}",
+                        nme(&s, &truth)
+                    );
                     if t >= absent.end && redetected_at.is_none() {
                         redetected_at = Some(t);
                     }
@@ -74,14 +82,21 @@ fn tracker_follows_a_moving_face_and_redetects_after_it_vanishes() {
                 None => assert!(t >= absent.end, "frame {t}: face present but not tracked"),
             }
         } else {
-            assert!(r.shape.is_none(), "frame {t}: no face, yet a track was reported");
+            assert!(
+                r.shape.is_none(),
+                "frame {t}: no face, yet a track was reported"
+            );
         }
         if t == 0 {
             assert!(r.detected && r.face_box.is_some());
         }
     }
     let back = redetected_at.expect("the face was never re-acquired");
-    assert!(back <= absent.end + 1, "re-acquired at frame {back}, the face returned at {}", absent.end);
+    assert!(
+        back <= absent.end + 1,
+        "re-acquired at frame {back}, the face returned at {}",
+        absent.end
+    );
 }
 
 #[test]

@@ -95,8 +95,11 @@ static DEFAULT_MODEL: &[u8] = include_bytes!("../../assets/asm68.ftasm");
 impl AsmModel {
     /// The model shipped in `assets/`, embedded in the binary.
     pub fn default_model() -> AsmModel {
-        AsmModel::from_bytes(DEFAULT_MODEL, std::path::Path::new("<embedded asm68.ftasm>"))
-            .expect("the embedded ASM model is valid")
+        AsmModel::from_bytes(
+            DEFAULT_MODEL,
+            std::path::Path::new("<embedded asm68.ftasm>"),
+        )
+        .expect("the embedded ASM model is valid")
     }
 
     /// The mean shape placed in a detector box.

@@ -77,7 +77,9 @@ fn parse(bytes: &[u8]) -> std::result::Result<AsmModel, String> {
     let frame_radius = r.f32()?;
     let crop = r.count("crop size", 4096, false)?;
     if frame_radius <= 0.0 || frame_radius * 2.0 > crop as f32 {
-        return Err(format!("frame radius {frame_radius} does not fit a crop of {crop}"));
+        return Err(format!(
+            "frame radius {frame_radius} does not fit a crop of {crop}"
+        ));
     }
     let n_modes = r.count("shape modes", 2 * N_POINTS as u32, false)?;
     let mean = Shape::from_flat(&r.f32s(2 * N_POINTS)?);
@@ -118,7 +120,9 @@ fn parse(bytes: &[u8]) -> std::result::Result<AsmModel, String> {
         for _ in 0..n_stages {
             let spacing = r.f32()?;
             if spacing <= 0.0 {
-                return Err(format!("regression stage spacing {spacing} is not positive"));
+                return Err(format!(
+                    "regression stage spacing {spacing} is not positive"
+                ));
             }
             stages.push(Stage {
                 spacing,

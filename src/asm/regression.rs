@@ -28,7 +28,8 @@ mod tests {
             let a = (k as f32 * 0.5).to_radians();
             let (y, x) = (a.sin() * 3.0, a.cos() * 3.0);
             let d = super::fast_atan2(y, x) - y.atan2(x);
-            let d = (d + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU) - std::f32::consts::PI;
+            let d =
+                (d + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU) - std::f32::consts::PI;
             assert!(d.abs() < 0.006, "{a}: {d}");
         }
     }
@@ -75,7 +76,13 @@ pub fn frame_of(shape: &Shape, reference: &Shape) -> Similarity {
 }
 
 /// Writes the descriptors of every landmark of `shape` into `out` (length FEATURES).
-pub fn features(pyr: &Pyramid, shape: &Shape, to_frame: &Similarity, spacing: f32, out: &mut [f32]) {
+pub fn features(
+    pyr: &Pyramid,
+    shape: &Shape,
+    to_frame: &Similarity,
+    spacing: f32,
+    out: &mut [f32],
+) {
     debug_assert_eq!(out.len(), FEATURES);
     let to_image = to_frame.inverse();
     // Pick the pyramid level whose pixels are closest to (not smaller than) the sample spacing.
@@ -284,7 +291,9 @@ pub fn train(
     let mut err = 0.0;
     for s in samples.iter() {
         let to_frame = frame_of(&s.current, &reference);
-        err += to_frame.apply_shape(&s.current).mean_distance(&to_frame.apply_shape(&s.truth));
+        err += to_frame
+            .apply_shape(&s.current)
+            .mean_distance(&to_frame.apply_shape(&s.truth));
     }
     errors.push(err / n as f32);
     (Cascade { reference, stages }, errors)

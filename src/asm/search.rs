@@ -75,7 +75,12 @@ pub struct SearchResult {
 }
 
 /// Fits the model to `img` starting from `init` (image pixels).
-pub fn search(model: &AsmModel, img: &GrayImage, init: &Shape, opts: &SearchOptions) -> SearchResult {
+pub fn search(
+    model: &AsmModel,
+    img: &GrayImage,
+    init: &Shape,
+    opts: &SearchOptions,
+) -> SearchResult {
     match (&model.cascade, opts.regression) {
         (Some(cascade), true) => {
             let shape = cascade.run(img, init);
@@ -117,7 +122,12 @@ fn shape_cost(model: &AsmModel, b: &[f32]) -> f32 {
         / b.len().max(1) as f32
 }
 
-fn profile_search(model: &AsmModel, img: &GrayImage, init: &Shape, opts: &SearchOptions) -> SearchResult {
+fn profile_search(
+    model: &AsmModel,
+    img: &GrayImage,
+    init: &Shape,
+    opts: &SearchOptions,
+) -> SearchResult {
     let config = &model.config;
     let frame = FaceFrame::for_shape(init, config);
     let pyr = frame.pyramid(img, config);

@@ -63,7 +63,10 @@ pub fn align(from: &Shape, to: &Shape, weights: Option<&[f32; N_POINTS]>) -> Sim
         };
     }
     let a = Vec2::new(dot, cross) / norm;
-    Similarity { a, t: ct - a.rotate(cf) }
+    Similarity {
+        a,
+        t: ct - a.rotate(cf),
+    }
 }
 
 /// The shape centred on its centroid and scaled to unit Frobenius norm.
@@ -131,7 +134,9 @@ impl ShapeModel {
             let flat = s.to_flat();
             let x = nalgebra::DVector::from_iterator(
                 d,
-                flat.iter().zip(mean_flat.iter()).map(|(a, m)| (a - m) as f64),
+                flat.iter()
+                    .zip(mean_flat.iter())
+                    .map(|(a, m)| (a - m) as f64),
             );
             cov.ger(1.0, &x, &x, 1.0);
         }
@@ -217,7 +222,11 @@ impl ShapeModel {
             for p in yt.0.iter_mut() {
                 *p -= yc;
             }
-            let dot: f32 = yt.0.iter().zip(self.mean.0.iter()).map(|(a, m)| a.dot(*m)).sum();
+            let dot: f32 =
+                yt.0.iter()
+                    .zip(self.mean.0.iter())
+                    .map(|(a, m)| a.dot(*m))
+                    .sum();
             if dot.abs() > 1e-9 {
                 for p in yt.0.iter_mut() {
                     *p /= dot;

@@ -1,7 +1,9 @@
 //! ASM training: Procrustes + PCA shape model, per-level per-landmark profile Gaussians, and the
 //! placement of the mean shape in the detector's boxes.
 
-use super::{profile, regression, AsmConfig, AsmModel, BoxPlacement, FaceFrame, ProfileModel, ShapeModel};
+use super::{
+    profile, regression, AsmConfig, AsmModel, BoxPlacement, FaceFrame, ProfileModel, ShapeModel,
+};
 use crate::detect::{Detector, FaceBox};
 use crate::error::{Error, Result};
 use crate::gray::GrayImage;
@@ -45,7 +47,10 @@ pub fn list_faces(dirs: &[PathBuf]) -> Result<Vec<AnnotatedFace>> {
     if out.is_empty() {
         return Err(Error::Invalid(format!(
             "no annotated faces (.pts + image) in {}",
-            dirs.iter().map(|d| d.display().to_string()).collect::<Vec<_>>().join(", ")
+            dirs.iter()
+                .map(|d| d.display().to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
         )));
     }
     Ok(out)
@@ -225,7 +230,13 @@ pub fn train(
                 }
                 let normals = profile::normals(&ls);
                 for i in 0..N_POINTS {
-                    profile::derivatives(limg, ls[i], normals[i], config.profile_half, &mut profile_buf);
+                    profile::derivatives(
+                        limg,
+                        ls[i],
+                        normals[i],
+                        config.profile_half,
+                        &mut profile_buf,
+                    );
                     profile::normalise(&mut profile_buf);
                     stats[level][i].add(&profile_buf);
                 }

@@ -20,11 +20,17 @@ pub struct Args {
 pub fn run(a: Args) -> anyhow::Result<()> {
     let faces = list_faces(&a.dirs)?;
     let mut bar = super::progress::Progress::new("averaging");
-    let (img, shape) = facetrace::meanface::build(&faces, a.size, a.radius, &mut |d, t| bar.update(d, t))?;
+    let (img, shape) =
+        facetrace::meanface::build(&faces, a.size, a.radius, &mut |d, t| bar.update(d, t))?;
     img.save(&a.out)
         .map_err(|e| anyhow::anyhow!("{}: {e}", a.out.display()))?;
     let pts = a.out.with_extension("pts");
     facetrace::shape::write_pts(&pts, &shape)?;
-    println!("averaged {} faces into {} and {}", faces.len(), a.out.display(), pts.display());
+    println!(
+        "averaged {} faces into {} and {}",
+        faces.len(),
+        a.out.display(),
+        pts.display()
+    );
     Ok(())
 }

@@ -31,8 +31,16 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let frames = a.frames;
     let (face, shape) = embedded();
     let mut pipeline = Pipeline {
-        tracker: Tracker::new(facetrace::asm::AsmModel::default_model(), TrackerOptions::default()),
-        fit: Some(FitStage::new(facetrace::face3d::default_model(), a.k, FitOptions::default(), None)),
+        tracker: Tracker::new(
+            facetrace::asm::AsmModel::default_model(),
+            TrackerOptions::default(),
+        ),
+        fit: Some(FitStage::new(
+            facetrace::face3d::default_model(),
+            a.k,
+            FitOptions::default(),
+            None,
+        )),
     };
     if let Some(d) = &a.out {
         std::fs::create_dir_all(d).map_err(|e| anyhow::anyhow!("{}: {e}", d.display()))?;
@@ -43,7 +51,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     for t in 0..frames {
         let s = t as f32 / 25.0;
         let placement = (!ABSENT.contains(&t)).then(|| {
-            let centre = Vec2::new(180.0 + 40.0 * (0.9 * s).sin(), 150.0 + 15.0 * (1.3 * s).cos());
+            let centre = Vec2::new(
+                180.0 + 40.0 * (0.9 * s).sin(),
+                150.0 + 15.0 * (1.3 * s).cos(),
+            );
             (0.9 + 0.1 * (0.7 * s).sin(), 0.15 * (1.1 * s).sin(), centre)
         });
         let (rgb, truth) = moved_frame(&face, &shape, (360, 288), placement);
@@ -73,7 +84,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 facetrace::overlay::draw_shape(&mut canvas, s, [0, 255, 0]);
             }
             let p = d.join(format!("{t:04}.png"));
-            canvas.save(&p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+            canvas
+                .save(&p)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
         }
     }
     tally.print();
@@ -91,7 +104,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         reacquired.map_or("never".to_string(), |d| format!("{d} frame(s)"))
     );
     let mean_rms = rms.iter().sum::<f32>() / rms.len().max(1) as f32;
-    println!("3D fit: mean RMS reprojection error {mean_rms:.2} px over {} frames", rms.len());
-    println!("(the desktop app arrives with the GUI issue; `facetrace --help` lists every command)");
+    println!(
+        "3D fit: mean RMS reprojection error {mean_rms:.2} px over {} frames",
+        rms.len()
+    );
+    println!(
+        "(the desktop app arrives with the GUI issue; `facetrace --help` lists every command)"
+    );
     Ok(())
 }

@@ -143,7 +143,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         ms_detect_search: 1e3 * (t_search + t_detect) / n,
     };
     if let Some(p) = &a.ced_png {
-        super::plots::cumulative_error_png(p, &[(format!("facetrace ({:?})", a.mode), errors.clone())])?;
+        super::plots::cumulative_error_png(
+            p,
+            &[(format!("facetrace ({:?})", a.mode), errors.clone())],
+        )?;
     }
     if a.json {
         println!("{}", serde_json::to_string(&summary)?);

@@ -84,7 +84,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         nme_median: s.as_ref().map(|s| s.median),
         nme_p95: s.as_ref().map(|s| s.p95),
         jitter_px: jitter(&raw),
-        jitter_px_smoothed: pipeline.tracker_smoothing().then(|| jitter(&smoothed)).flatten(),
+        jitter_px_smoothed: pipeline
+            .tracker_smoothing()
+            .then(|| jitter(&smoothed))
+            .flatten(),
         reference_jitter_px: reference
             .as_ref()
             .and_then(|r| jitter(&r[..r.len().min(tally.frames)])),

@@ -7,27 +7,31 @@ mod bench_nrsfm;
 #[cfg(feature = "gui")]
 mod bench_render;
 mod build_bases;
-mod eval_fit;
 mod build_mean_face;
 mod demo;
+mod eval_fit;
 mod eval_landmarks;
+mod eval_nrsfm;
 mod eval_track;
 mod export_mesh;
 mod face_input;
-mod eval_nrsfm;
 mod fit_common;
 mod landmarks;
 mod plots;
+pub mod progress;
 #[cfg(feature = "gui")]
 mod render;
-pub mod progress;
 mod rms_vs_k;
 mod track;
 mod train_asm;
 mod video_info;
 
 #[derive(Parser)]
-#[command(name = "facetrace", version, about = "Recover a 3D face from monocular video (Sun & Yao 2009)")]
+#[command(
+    name = "facetrace",
+    version,
+    about = "Recover a 3D face from monocular video (Sun & Yao 2009)"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Option<Command>,

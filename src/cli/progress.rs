@@ -26,7 +26,11 @@ impl Progress {
         if !finished && !std::io::stderr().is_terminal() {
             return;
         }
-        if !finished && self.last.is_some_and(|t| now - t < Duration::from_millis(100)) {
+        if !finished
+            && self
+                .last
+                .is_some_and(|t| now - t < Duration::from_millis(100))
+        {
             return;
         }
         self.last = Some(now);

@@ -129,7 +129,10 @@ impl Tally {
             self.fps(t.detect_ms + t.asm_ms),
         );
         if self.fit_failures > 0 {
-            println!("3D fit failed on {} frames (previous pose kept)", self.fit_failures);
+            println!(
+                "3D fit failed on {} frames (previous pose kept)",
+                self.fit_failures
+            );
         }
     }
 }
@@ -161,7 +164,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if let Some(d) = &a.pts_dir {
         std::fs::create_dir_all(d).map_err(|e| anyhow::anyhow!("{}: {e}", d.display()))?;
     }
-    let file = std::fs::File::create(&a.out).map_err(|e| anyhow::anyhow!("{}: {e}", a.out.display()))?;
+    let file =
+        std::fs::File::create(&a.out).map_err(|e| anyhow::anyhow!("{}: {e}", a.out.display()))?;
     let mut writer = TrackWriter::new(std::io::BufWriter::new(file), a.k)?;
     let mut tally = Tally::default();
     let mut bar = super::progress::Progress::new("tracking");
@@ -177,7 +181,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             rms_px: f.rms_px,
         });
         let written = writer
-            .write(r.index, r.timestamp_s, r.track.shape.as_ref(), r.track.confidence, fit.as_ref())
+            .write(
+                r.index,
+                r.timestamp_s,
+                r.track.shape.as_ref(),
+                r.track.confidence,
+                fit.as_ref(),
+            )
             .map_err(|e| anyhow::anyhow!("{}: {e}", a.out.display()))
             .and_then(|_| match (&a.pts_dir, &r.track.shape) {
                 (Some(d), Some(s)) => {

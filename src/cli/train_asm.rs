@@ -43,7 +43,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             .map(|d| d.display().to_string())
             .collect::<Vec<_>>()
             .join(", "),
-        if opts.mirror { " (and their mirror images)" } else { "" }
+        if opts.mirror {
+            " (and their mirror images)"
+        } else {
+            ""
+        }
     );
     let mut bar = super::progress::Progress::new("training");
     let (model, report) = train(&faces, &opts, &provenance, &mut |d, t| bar.update(d, t))?;
@@ -60,15 +64,35 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         model.placement.radius, model.placement.offset.x, model.placement.offset.y
     );
     let mut cumulative = 0.0;
-    println!("shape modes kept: {} (98 % target {:.0} %)", report.mode_shares.len(), 100.0 * a.keep_variance);
+    println!(
+        "shape modes kept: {} (98 % target {:.0} %)",
+        report.mode_shares.len(),
+        100.0 * a.keep_variance
+    );
     for (j, s) in report.mode_shares.iter().enumerate() {
         cumulative += s;
-        println!("  mode {:2}: {:5.2} %  (cumulative {:5.2} %)", j + 1, 100.0 * s, 100.0 * cumulative);
+        println!(
+            "  mode {:2}: {:5.2} %  (cumulative {:5.2} %)",
+            j + 1,
+            100.0 * s,
+            100.0 * cumulative
+        );
     }
     if !report.regression_errors.is_empty() {
-        let e: Vec<String> = report.regression_errors.iter().map(|v| format!("{v:.2}")).collect();
-        println!("regression cascade: mean training error per stage (frame px, radius 50): {}", e.join(" -> "));
+        let e: Vec<String> = report
+            .regression_errors
+            .iter()
+            .map(|v| format!("{v:.2}"))
+            .collect();
+        println!(
+            "regression cascade: mean training error per stage (frame px, radius 50): {}",
+            e.join(" -> ")
+        );
     }
-    println!("wrote {} in {:.1} s", a.out.display(), start.elapsed().as_secs_f64());
+    println!(
+        "wrote {} in {:.1} s",
+        a.out.display(),
+        start.elapsed().as_secs_f64()
+    );
     Ok(())
 }

@@ -76,21 +76,6 @@ pub fn cumulative_curve(errors: &[f32], max_error: f32, steps: usize) -> Vec<(f6
         .collect()
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn summary_of_known_errors() {
-        let s = summarise(&[0.01, 0.02, 0.03, 0.10]);
-        assert!((s.mean - 0.04).abs() < 1e-6);
-        assert!((s.failure_rate - 0.25).abs() < 1e-6);
-        // Three faces of four below 8 %: 0.75 minus the ramps up to 1, 2 and 3 %.
-        let expected = 0.75 - (0.01 + 0.02 + 0.03) / 4.0 / 0.08;
-        assert!((s.auc_08 - expected).abs() < 0.01, "{}", s.auc_08);
-    }
-}
-
 /// Jitter (DESIGN.md §3): RMS, over points and over every run of three consecutive tracked
 /// frames, of the second difference ‖x(t+1) − 2x(t) + x(t−1)‖, in pixels. None when no run of
 /// three exists.
@@ -105,4 +90,19 @@ pub fn jitter(track: &[Option<Shape>]) -> Option<f32> {
         }
     }
     (n > 0).then(|| (sum / n as f64).sqrt() as f32)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn summary_of_known_errors() {
+        let s = summarise(&[0.01, 0.02, 0.03, 0.10]);
+        assert!((s.mean - 0.04).abs() < 1e-6);
+        assert!((s.failure_rate - 0.25).abs() < 1e-6);
+        // Three faces of four below 8 %: 0.75 minus the ramps up to 1, 2 and 3 %.
+        let expected = 0.75 - (0.01 + 0.02 + 0.03) / 4.0 / 0.08;
+        assert!((s.auc_08 - expected).abs() < 0.01, "{}", s.auc_08);
+    }
 }
