@@ -115,6 +115,9 @@ pub struct TrainReport {
     /// Mean landmark error of the regression's training starts before each stage and after the
     /// last, in frame pixels (shape RMS radius 50 px).
     pub regression_errors: Vec<f32>,
+    /// Seconds spent reading the faces (detection, profiles) and training the regression.
+    pub seconds_faces: f64,
+    pub seconds_regression: f64,
 }
 
 /// Running sums for one profile Gaussian.
@@ -175,6 +178,7 @@ pub fn train(
     provenance: &str,
     progress: &mut dyn FnMut(usize, usize),
 ) -> Result<(AsmModel, TrainReport)> {
+    let start = std::time::Instant::now();
     let config = opts.config;
     let len = 2 * config.profile_half + 1;
     let mut stats: Vec<Vec<ProfileStats>> = (0..config.levels)
@@ -271,6 +275,7 @@ pub fn train(
         cascade: None,
         provenance: provenance.to_string(),
     };
+    let seconds_faces = start.elapsed().as_secs_f64();
     let mut regression_errors = Vec::new();
     if !opts.regression_spacings.is_empty() {
         let (cascade, errors) = train_regression(&model, &kept, opts, progress);
@@ -287,6 +292,8 @@ pub fn train(
         detected: radii.len(),
         mode_shares,
         regression_errors,
+        seconds_faces,
+        seconds_regression: start.elapsed().as_secs_f64() - seconds_faces,
     };
     Ok((model, report))
 }

@@ -90,6 +90,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         );
     }
     println!(
+        "time: {:.1} s reading faces (detection, profiles), {:.1} s training the regression",
+        report.seconds_faces, report.seconds_regression
+    );
+    println!(
         "wrote {} in {:.1} s",
         a.out.display(),
         start.elapsed().as_secs_f64()
