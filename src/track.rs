@@ -281,7 +281,9 @@ impl Default for OneEuroParams {
     fn default() -> Self {
         OneEuroParams {
             min_cutoff: 1.5,
-            beta: 0.02,
+            // Measured on franck.webm: beta 0.02 gives jitter 0.35 px but lags (NME against
+            // dlib 2.57 %); 0.1 gives 0.46 px and 2.36 % (unsmoothed: 0.82 px, 2.27 %).
+            beta: 0.1,
             d_cutoff: 1.0,
         }
     }

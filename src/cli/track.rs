@@ -2,7 +2,7 @@ use facetrace::asm::AsmModel;
 use facetrace::face3d::FaceModel3d;
 use facetrace::fit::FitOptions;
 use facetrace::pipeline::{FitStage, FrameResult, Pipeline, Times};
-use facetrace::track::{Tracker, TrackerOptions};
+use facetrace::track::{OneEuroParams, Tracker, TrackerOptions};
 use facetrace::track_csv::{FitColumns, TrackWriter};
 use std::path::PathBuf;
 
@@ -16,6 +16,12 @@ pub struct TrackerArgs {
     /// Turn the One-Euro smoothing off (default mode only).
     #[arg(long)]
     pub no_smooth: bool,
+    /// One-Euro smoothing: the cutoff at rest, Hz.
+    #[arg(long, default_value_t = OneEuroParams::default().min_cutoff)]
+    pub smooth_cutoff: f32,
+    /// One-Euro smoothing: how fast the cutoff rises with speed, per px/s.
+    #[arg(long, default_value_t = OneEuroParams::default().beta)]
+    pub smooth_beta: f32,
     /// Check the track with the face detector every N frames.
     #[arg(long, default_value_t = 5)]
     pub verify_every: usize,
@@ -42,6 +48,9 @@ impl TrackerArgs {
         };
         if self.no_smooth {
             opts.smoothing = None;
+        } else if let Some(p) = opts.smoothing.as_mut() {
+            p.min_cutoff = self.smooth_cutoff;
+            p.beta = self.smooth_beta;
         }
         opts.verify_every = self.verify_every.max(1);
         Ok(Tracker::new(model, opts))
