@@ -19,7 +19,7 @@ pub mod orbit;
 pub mod overlay;
 pub mod pipeline;
 pub mod plot;
-/// The wgpu renderer of the 3D face (feature `gui`).
+// The wgpu renderer of the 3D face (feature `gui`).
 #[cfg(feature = "gui")]
 pub mod render;
 pub mod shape;

@@ -20,6 +20,9 @@
 //!    through them.
 //! 4. Area-weighted per-vertex normals.
 //!
+//! [`FrontalTexture`] accumulates a frontal texture over frames, weighted by how squarely each
+//! frame sees each triangle, for when the current frame does not see the whole face.
+//!
 //! Axes are the 3D shape's (camera style: x right, y down, z away from the camera, cm); triangles
 //! are wound so that `(b − a) × (c − a)` points toward the camera (−z) on a frontal face.
 
@@ -32,6 +35,9 @@ use std::collections::HashMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
+
+mod frontal;
+pub use frontal::FrontalTexture;
 
 /// The brow points (right brow 17..21, left brow 22..26) that each get a forehead vertex above.
 pub const BROW_POINTS: std::ops::RangeInclusive<usize> = 17..=26;
@@ -46,23 +52,74 @@ const CHIN: usize = 8;
 /// shape S₀, symmetrised and rounded. Fixed here so that the mesh's topology does not change
 /// when the 3D model is rebuilt.
 pub const REFERENCE_LAYOUT: [[f32; 2]; N_POINTS] = [
-    [-7.22, -4.17], [-7.13, -2.29], [-6.91, -0.45], [-6.53, 1.34], [-5.82, 3.04],
-    [-4.69, 4.58], [-3.27, 5.94], [-1.73, 7.06], [0.00, 7.39], [1.73, 7.06],
-    [3.27, 5.94], [4.69, 4.58], [5.82, 3.04], [6.53, 1.34], [6.91, -0.45],
-    [7.13, -2.29], [7.22, -4.17], // jaw
-    [-5.98, -4.99], [-5.08, -5.69], [-3.78, -5.87], [-2.44, -5.64], [-1.18, -5.16],
-    [1.18, -5.16], [2.44, -5.64], [3.78, -5.87], [5.08, -5.69], [5.98, -4.99], // brows
-    [0.00, -3.66], [0.00, -2.39], [0.00, -1.14], [0.00, 0.15], // nose bridge
-    [-1.50, 0.78], [-0.77, 1.06], [0.00, 1.30], [0.77, 1.06], [1.50, 0.78], // nostrils
-    [-4.49, -3.70], [-3.68, -4.08], [-2.73, -4.05], [-1.89, -3.46], [-2.78, -3.30],
+    [-7.22, -4.17],
+    [-7.13, -2.29],
+    [-6.91, -0.45],
+    [-6.53, 1.34],
+    [-5.82, 3.04],
+    [-4.69, 4.58],
+    [-3.27, 5.94],
+    [-1.73, 7.06],
+    [0.00, 7.39],
+    [1.73, 7.06],
+    [3.27, 5.94],
+    [4.69, 4.58],
+    [5.82, 3.04],
+    [6.53, 1.34],
+    [6.91, -0.45],
+    [7.13, -2.29],
+    [7.22, -4.17], // jaw
+    [-5.98, -4.99],
+    [-5.08, -5.69],
+    [-3.78, -5.87],
+    [-2.44, -5.64],
+    [-1.18, -5.16],
+    [1.18, -5.16],
+    [2.44, -5.64],
+    [3.78, -5.87],
+    [5.08, -5.69],
+    [5.98, -4.99], // brows
+    [0.00, -3.66],
+    [0.00, -2.39],
+    [0.00, -1.14],
+    [0.00, 0.15], // nose bridge
+    [-1.50, 0.78],
+    [-0.77, 1.06],
+    [0.00, 1.30],
+    [0.77, 1.06],
+    [1.50, 0.78], // nostrils
+    [-4.49, -3.70],
+    [-3.68, -4.08],
+    [-2.73, -4.05],
+    [-1.89, -3.46],
+    [-2.78, -3.30],
     [-3.74, -3.33], // right eye
-    [1.89, -3.46], [2.73, -4.05], [3.68, -4.08], [4.49, -3.70], [3.74, -3.33],
+    [1.89, -3.46],
+    [2.73, -4.05],
+    [3.68, -4.08],
+    [4.49, -3.70],
+    [3.74, -3.33],
     [2.78, -3.30], // left eye
-    [-2.84, 2.72], [-1.79, 2.47], [-0.73, 2.35], [0.00, 2.52], [0.73, 2.35], [1.79, 2.47],
-    [2.84, 2.72], [1.83, 3.83], [0.79, 4.34], [0.00, 4.42], [-0.79, 4.34],
+    [-2.84, 2.72],
+    [-1.79, 2.47],
+    [-0.73, 2.35],
+    [0.00, 2.52],
+    [0.73, 2.35],
+    [1.79, 2.47],
+    [2.84, 2.72],
+    [1.83, 3.83],
+    [0.79, 4.34],
+    [0.00, 4.42],
+    [-0.79, 4.34],
     [-1.83, 3.83], // outer lip
-    [-2.41, 2.79], [-0.74, 2.89], [0.00, 2.97], [0.74, 2.89], [2.41, 2.79], [0.76, 3.44],
-    [0.00, 3.54], [-0.76, 3.44], // inner lip
+    [-2.41, 2.79],
+    [-0.74, 2.89],
+    [0.00, 2.97],
+    [0.74, 2.89],
+    [2.41, 2.79],
+    [0.76, 3.44],
+    [0.00, 3.54],
+    [-0.76, 3.44], // inner lip
 ];
 
 /// The openings the mesh leaves empty: right eye, left eye, and the mouth (inner lip).
@@ -177,7 +234,13 @@ pub fn build(
     let mut triangles = topo.triangles.clone();
     for _ in 0..opts.subdivisions {
         let normals = vertex_normals(&positions, &triangles);
-        subdivide(&mut positions, &mut uvs, &mut triangles, &normals, opts.curved);
+        subdivide(
+            &mut positions,
+            &mut uvs,
+            &mut triangles,
+            &normals,
+            opts.curved,
+        );
     }
     let normals = vertex_normals(&positions, &triangles);
     Ok(Mesh {
@@ -291,8 +354,16 @@ impl Mesh {
 
     /// The centre and radius of a sphere around every vertex (centre: the bounding box's).
     pub fn bounding_sphere(&self) -> (Vec3, f32) {
-        let min = self.positions.iter().copied().fold(Vec3::INFINITY, Vec3::min);
-        let max = self.positions.iter().copied().fold(Vec3::NEG_INFINITY, Vec3::max);
+        let min = self
+            .positions
+            .iter()
+            .copied()
+            .fold(Vec3::INFINITY, Vec3::min);
+        let max = self
+            .positions
+            .iter()
+            .copied()
+            .fold(Vec3::NEG_INFINITY, Vec3::max);
         let c = 0.5 * (min + max);
         let r = self
             .positions
@@ -550,10 +621,7 @@ fn segments_cross(a: Vec2, b: Vec2, c: Vec2, d: Vec2) -> bool {
 
 /// Makes a-b an edge of the triangulation by flipping the edges that cross it.
 fn force_edge(pts: &[Vec2], tris: &mut [[u32; 3]], a: u32, b: u32) {
-    let has_edge = |tris: &[[u32; 3]]| {
-        tris.iter()
-            .any(|t| t.contains(&a) && t.contains(&b))
-    };
+    let has_edge = |tris: &[[u32; 3]]| tris.iter().any(|t| t.contains(&a) && t.contains(&b));
     let p = |i: u32| pts[i as usize];
     for _ in 0..10_000 {
         if has_edge(tris) {

@@ -123,11 +123,19 @@ fn no_triangle_spans_the_eyes_or_the_mouth_unless_lips_are_closed() {
         };
         let m = mesh::build(&s3, &s2, FRAME, &opts).unwrap();
         for k in 0..3 {
-            assert_eq!(triangles_in_opening(&m, &s2, k), 0, "opening {k}, level {level}");
+            assert_eq!(
+                triangles_in_opening(&m, &s2, k),
+                0,
+                "opening {k}, level {level}"
+            );
         }
         // No triangle joins an upper and a lower point of an eye or of the inner lip.
         for t in &m.triangles {
-            let lm: Vec<usize> = t.iter().map(|&i| i as usize).filter(|&i| i < N_POINTS).collect();
+            let lm: Vec<usize> = t
+                .iter()
+                .map(|&i| i as usize)
+                .filter(|&i| i < N_POINTS)
+                .collect();
             for o in OPENINGS {
                 let on: Vec<usize> = lm.iter().copied().filter(|i| o.contains(i)).collect();
                 assert!(on.len() < 3, "triangle {t:?} lies on an opening's contour");
@@ -210,11 +218,25 @@ fn texture_coordinates_land_on_the_tracked_landmarks() {
 fn basis_displacement_is_the_basis_length_at_the_landmarks() {
     let model = face3d::default_model();
     let d = mesh::basis_displacement(&model, 0, &MeshOptions::default()).unwrap();
-    assert_eq!(d.len(), mesh::build(&model.mean, &Shape(model.mean.map(|p| p.truncate())), (1, 1), &MeshOptions::default()).unwrap().positions.len());
+    assert_eq!(
+        d.len(),
+        mesh::build(
+            &model.mean,
+            &Shape(model.mean.map(|p| p.truncate())),
+            (1, 1),
+            &MeshOptions::default()
+        )
+        .unwrap()
+        .positions
+        .len()
+    );
     let sigma = model.variances[0].sqrt();
-    for i in 0..N_POINTS {
-        let want = sigma * model.bases[0][i].length();
-        assert!((d[i] - want).abs() < 1e-4 * (1.0 + want), "point {i}: {} vs {want}", d[i]);
+    for (i, (got, b)) in d.iter().zip(&model.bases[0]).enumerate() {
+        let want = sigma * b.length();
+        assert!(
+            (got - want).abs() < 1e-4 * (1.0 + want),
+            "point {i}: {got} vs {want}"
+        );
     }
     assert!(d.iter().all(|x| x.is_finite() && *x >= 0.0));
     assert!(mesh::basis_displacement(&model, model.num_bases(), &MeshOptions::default()).is_err());
@@ -233,7 +255,9 @@ fn assets() -> PathBuf {
 #[test]
 fn obj_and_ply_exports_reread_with_the_right_counts_and_colours() {
     let model = face3d::default_model();
-    let texture = image::open(assets().join("meanface.png")).unwrap().to_rgb8();
+    let texture = image::open(assets().join("meanface.png"))
+        .unwrap()
+        .to_rgb8();
     let shape2 = read_pts(&assets().join("meanface.pts")).unwrap();
     let m = mesh::build(
         &model.mean,
@@ -322,4 +346,69 @@ fn bad_options_and_inputs_are_refused() {
     let mut nan = s2;
     nan[3].x = f32::NAN;
     assert!(mesh::build(&s3, &nan, FRAME, &MeshOptions::default()).is_err());
+}
+
+#[test]
+fn frontal_texture_keeps_what_frontal_frames_saw() {
+    let model = face3d::default_model();
+    let (texture, shape2) = facetrace::meanface::embedded();
+    let opts = MeshOptions::default();
+    let mut ft = mesh::FrontalTexture::new(128, &opts).unwrap();
+    assert_eq!(
+        ft.uvs().len(),
+        mesh::build(&model.mean, &shape2, texture.dimensions(), &opts)
+            .unwrap()
+            .positions
+            .len()
+    );
+    // A frontal frame: the mean face, its 3D shape 50 cm in front of the camera.
+    let frontal = model.mean.map(|p| p + Vec3::new(0.0, 0.0, 50.0));
+    let m = mesh::build(&frontal, &shape2, texture.dimensions(), &opts).unwrap();
+    ft.add(&texture, &m).unwrap();
+    let img = ft.image([0, 0, 0]);
+    let seen = ft.weights().iter().filter(|&&w| w > 0.0).count();
+    assert!(seen > 128 * 128 / 3, "{seen} texels seen");
+    // The atlas texel of a landmark holds the frame's colour there.
+    for i in [30usize, 8, 19, 33] {
+        let a = ft.landmark_pixel(i);
+        let got = img.get_pixel(a.x.round() as u32, a.y.round() as u32).0;
+        let p = shape2[i];
+        let want = texture.get_pixel(p.x.round() as u32, p.y.round() as u32).0;
+        for c in 0..3 {
+            assert!(
+                (got[c] as i32 - want[c] as i32).abs() <= 12,
+                "landmark {i}: {got:?} vs {want:?}"
+            );
+        }
+    }
+    // A frame of pure blue seen with the head turned 80°: almost nothing faces that camera, so
+    // the atlas stays the frontal frame's.
+    let blue = image::RgbImage::from_pixel(256, 256, image::Rgb([0, 0, 255]));
+    let pose = Pose {
+        angles_deg: [0.0, 80.0, 0.0],
+        translation_cm: Vec3::new(0.0, 0.0, 50.0),
+    };
+    let turned = model.mean.map(|p| pose.apply(p));
+    let m2 = mesh::build(&turned, &shape2, texture.dimensions(), &opts).unwrap();
+    ft.add(&blue, &m2).unwrap();
+    let after = ft.image([0, 0, 0]);
+    let a = ft.landmark_pixel(30);
+    let nose = after.get_pixel(a.x.round() as u32, a.y.round() as u32).0;
+    assert!(
+        nose[2] < nose[0] + 20,
+        "the turned frame took over the nose: {nose:?}"
+    );
+    assert_eq!(ft.frames(), 2);
+    // A mesh built with other options is refused.
+    let coarse = mesh::build(
+        &frontal,
+        &shape2,
+        texture.dimensions(),
+        &MeshOptions {
+            subdivisions: 0,
+            ..opts
+        },
+    )
+    .unwrap();
+    assert!(ft.add(&texture, &coarse).is_err());
 }

@@ -8,7 +8,9 @@ use facetrace::camera::Camera;
 use facetrace::face3d;
 use facetrace::fit::{project_shape, Pose};
 use facetrace::mesh::{self, Mesh, MeshOptions};
-use facetrace::render::{Backend, FaceRenderer, Gpu, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT};
+use facetrace::render::{
+    Backend, FaceRenderer, Gpu, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT,
+};
 use facetrace::shape::read_pts;
 use glam::{Vec2, Vec3};
 use image::{Rgb, RgbImage, RgbaImage};
@@ -24,7 +26,9 @@ fn gpu() -> Option<Gpu> {
             if std::env::var("FACETRACE_REQUIRE_GPU").as_deref() == Ok("1") {
                 panic!("FACETRACE_REQUIRE_GPU=1 but no Vulkan adapter: {e}");
             }
-            eprintln!("SKIPPED: no Vulkan adapter ({e}); set FACETRACE_REQUIRE_GPU=1 to fail instead");
+            eprintln!(
+                "SKIPPED: no Vulkan adapter ({e}); set FACETRACE_REQUIRE_GPU=1 to fail instead"
+            );
             None
         }
     }
@@ -37,9 +41,17 @@ fn root() -> PathBuf {
 /// The shipped mean shape in model space, textured with the mean face image.
 fn known_mesh() -> (Mesh, RgbImage) {
     let model = face3d::default_model();
-    let texture = image::open(root().join("assets/meanface.png")).unwrap().to_rgb8();
+    let texture = image::open(root().join("assets/meanface.png"))
+        .unwrap()
+        .to_rgb8();
     let shape2 = read_pts(&root().join("assets/meanface.pts")).unwrap();
-    let m = mesh::build(&model.mean, &shape2, texture.dimensions(), &MeshOptions::default()).unwrap();
+    let m = mesh::build(
+        &model.mean,
+        &shape2,
+        texture.dimensions(),
+        &MeshOptions::default(),
+    )
+    .unwrap();
     (m, texture)
 }
 
@@ -61,21 +73,29 @@ fn check_snapshot(name: &str, img: &RgbaImage) {
     }
     let reference = match image::open(&path) {
         Ok(r) => r.to_rgba8(),
-        Err(e) => panic!("{}: {e} (run with UPDATE_SNAPSHOTS=1 to create it)", path.display()),
+        Err(e) => panic!(
+            "{}: {e} (run with UPDATE_SNAPSHOTS=1 to create it)",
+            path.display()
+        ),
     };
     assert_eq!(reference.dimensions(), img.dimensions(), "{name}: size");
     let mut bad = 0usize;
     let mut sum = 0u64;
     for (a, b) in reference.pixels().zip(img.pixels()) {
-        let d = (0..4).map(|c| (a[c] as i32 - b[c] as i32).unsigned_abs()).max().unwrap();
-        sum += (0..3).map(|c| (a[c] as i32 - b[c] as i32).unsigned_abs() as u64).sum::<u64>();
+        let d = (0..4)
+            .map(|c| (a[c] as i32 - b[c] as i32).unsigned_abs())
+            .max()
+            .unwrap();
+        sum += (0..3)
+            .map(|c| (a[c] as i32 - b[c] as i32).unsigned_abs() as u64)
+            .sum::<u64>();
         if d > 24 {
             bad += 1;
         }
     }
     let n = (img.width() * img.height()) as usize;
     let mean = sum as f64 / (3 * n) as f64;
-    let out = root().join("target").join(format!("snapshot-{name}.png"));
+    let out = PathBuf::from(env!("CARGO_TARGET_TMPDIR")).join(format!("snapshot-{name}.png"));
     if bad * 200 > n || mean > 1.5 {
         img.save(&out).unwrap();
     }
@@ -101,7 +121,10 @@ fn offscreen_renders_match_the_reference_snapshots() {
     let mut r = FaceRenderer::new(&gpu.device, OFFSCREEN_FORMAT);
     let target = Offscreen::new(&gpu, 256, 256).unwrap();
     let cases: Vec<(&str, Scene)> = vec![
-        ("textured_frontal", Scene::new(&m, Some(&tex), View::orbit_around(&m, 0.0, 0.0))),
+        (
+            "textured_frontal",
+            Scene::new(&m, Some(&tex), View::orbit_around(&m, 0.0, 0.0)),
+        ),
         (
             "shaded_yaw30_pitch10",
             Scene {
@@ -137,7 +160,10 @@ fn offscreen_renders_match_the_reference_snapshots() {
         let img = target.render(&gpu, &mut r, scene).unwrap();
         // Every render shows a face-sized blob, not an empty or a full frame.
         let c = coverage(&img).iter().filter(|&&x| x).count();
-        assert!(c > 256 * 256 / 8 && c < 256 * 256 * 3 / 4, "{name}: {c} pixels covered");
+        assert!(
+            c > 256 * 256 / 8 && c < 256 * 256 * 3 / 4,
+            "{name}: {c} pixels covered"
+        );
         check_snapshot(name, &img);
     }
 }
@@ -172,7 +198,10 @@ fn yaw_plus_and_minus_30_give_mirrored_coverage() {
     let moved = iou(&|x, y| (at(&plus, x, y), at(&front, x, y)));
     println!("IoU mirrored {mirrored:.4}, unmirrored {unmirrored:.4}, +30 vs 0 {moved:.4}");
     assert!(mirrored > 0.97, "mirrored IoU {mirrored}");
-    assert!(unmirrored < mirrored - 0.05, "the silhouette did not change: {unmirrored}");
+    assert!(
+        unmirrored < mirrored - 0.05,
+        "the silhouette did not change: {unmirrored}"
+    );
     assert!(moved < 0.97, "yaw 30 looks like yaw 0: {moved}");
     // The frontal view is itself symmetric.
     let sym = iou(&|x, y| (at(&front, x, y), at(&front, w - 1 - x, y)));
@@ -218,19 +247,33 @@ fn the_texture_lookup_puts_a_frame_pixel_where_the_camera_sees_it() {
     let img = render(&gpu, &scene, w, h);
     let px = |p: Vec2| img.get_pixel(p.x.round() as u32, p.y.round() as u32).0;
     let red = px(red_at);
-    assert!(red[0] > 100 && red[0] > 3 * red[1] && red[0] > 3 * red[2], "nose tip {red:?}");
+    assert!(
+        red[0] > 100 && red[0] > 3 * red[1] && red[0] > 3 * red[2],
+        "nose tip {red:?}"
+    );
     let green = px(green_at);
     assert!(green[1] > 100 && green[1] > 3 * green[0], "cheek {green:?}");
     // Away from the patches the face shows the grey frame, lit.
     let grey = px(0.5 * (shape2[30] + shape2[2]));
-    assert!((grey[0] as i32 - grey[1] as i32).abs() < 4 && grey[0] > 30, "{grey:?}");
+    assert!(
+        (grey[0] as i32 - grey[1] as i32).abs() < 4 && grey[0] > 30,
+        "{grey:?}"
+    );
     // The same render at twice the size puts the patch at twice the coordinates.
     let big = render(&gpu, &scene, 2 * w, 2 * h);
     let p = (red_at + 0.5) * 2.0 - 0.5;
     let r2 = big.get_pixel(p.x.round() as u32, p.y.round() as u32).0;
     assert!(r2[0] > 3 * r2[1], "scaled render {r2:?}");
     // With the frame as background, pixels off the face show the frame.
-    let with_bg = render(&gpu, &Scene { background: true, ..scene }, w, h);
+    let with_bg = render(
+        &gpu,
+        &Scene {
+            background: true,
+            ..scene
+        },
+        w,
+        h,
+    );
     assert_eq!(&with_bg.get_pixel(3, 3).0[..3], &[90, 90, 90]);
 }
 

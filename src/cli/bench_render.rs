@@ -2,7 +2,9 @@
 
 use facetrace::face3d;
 use facetrace::mesh::{self, MeshOptions};
-use facetrace::render::{Backend, FaceRenderer, Gpu, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT};
+use facetrace::render::{
+    Backend, FaceRenderer, Gpu, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT,
+};
 use std::time::Instant;
 
 #[derive(clap::Args)]

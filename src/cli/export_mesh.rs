@@ -8,7 +8,8 @@ use std::path::PathBuf;
 pub struct Args {
     #[command(flatten)]
     input: FaceInput,
-    /// The folder to write <stem>.obj, .mtl, .png (the frame, the texture), .ply and .pts into.
+    /// The folder to write <stem>.obj, .mtl, .png (the texture), .ply (coloured), .pts (the
+    /// 2D landmarks) and .json (pose, coefficients, camera) into.
     #[arg(long)]
     out: PathBuf,
     /// File name stem.
@@ -18,25 +19,53 @@ pub struct Args {
     /// model's pose-free frame.
     #[arg(long)]
     camera_frame: bool,
+    /// Texture the mesh with a SIZE x SIZE frontal texture accumulated over the tracked frames
+    /// (each triangle weighted by how squarely the camera saw it) instead of the frame itself.
+    #[arg(long, value_name = "SIZE")]
+    frontal_texture: Option<u32>,
     #[command(flatten)]
     mesh: MeshArgs,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let face = a.input.load()?;
+    let opts = a.mesh.options();
+    let (face, frontal) = a.input.load_frontal(a.frontal_texture, &opts)?;
     let shape3 = if a.camera_frame {
         face.fit.landmarks_camera()
     } else {
         face.fit.landmarks3d
     };
-    let m = mesh::build(&shape3, &face.shape, face.rgb.dimensions(), &a.mesh.options())?;
-    let obj = mesh::write_obj(&a.out, &a.stem, &m, &face.rgb)?;
+    let mut m = mesh::build(&shape3, &face.shape, face.rgb.dimensions(), &opts)?;
+    let texture = match &frontal {
+        Some(ft) => {
+            m.uvs = ft.uvs().to_vec();
+            ft.image([128, 128, 128])
+        }
+        None => face.rgb.clone(),
+    };
+    let obj = mesh::write_obj(&a.out, &a.stem, &m, &texture)?;
     let ply = a.out.join(format!("{}.ply", a.stem));
-    mesh::write_ply(&ply, &m, &m.sample_colors(&face.rgb))?;
+    mesh::write_ply(&ply, &m, &m.sample_colors(&texture))?;
     let pts = a.out.join(format!("{}.pts", a.stem));
     facetrace::shape::write_pts(&pts, &face.shape)?;
+    // What reproduces the mesh: the fit, the camera it was fitted under and the model.
+    let json = a.out.join(format!("{}.json", a.stem));
+    let record = serde_json::json!({
+        "source": face.name,
+        "frame_size": [face.rgb.width(), face.rgb.height()],
+        "camera": face.camera,
+        "pose_angles_deg": face.fit.pose.angles_deg,
+        "translation_cm": face.fit.pose.translation_cm.to_array(),
+        "coeffs": face.fit.coeffs,
+        "rms_px": face.fit.rms_px,
+        "positions": if a.camera_frame { "camera frame" } else { "model space" },
+        "texture": if frontal.is_some() { "frontal atlas" } else { "frame" },
+        "model": face.model.provenance,
+    });
+    std::fs::write(&json, serde_json::to_string_pretty(&record)?)
+        .map_err(|e| facetrace::Error::io(&json, e))?;
     println!(
-        "{}: {} vertices, {} triangles -> {} (+ .mtl, .png), {}, {}",
+        "{}: {} vertices, {} triangles -> {} (+ .mtl, .png), {}, {} (+ .json)",
         face.name,
         m.positions.len(),
         m.triangles.len(),

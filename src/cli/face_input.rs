@@ -6,7 +6,8 @@ use facetrace::asm::AsmModel;
 use facetrace::camera::Camera;
 use facetrace::face3d::{self, FaceModel3d};
 use facetrace::fit::{FitOptions, FrameFit};
-use facetrace::pipeline::{FitStage, Pipeline};
+use facetrace::mesh::{self, FrontalTexture, MeshOptions};
+use facetrace::pipeline::{FitStage, FrameResult, Pipeline};
 use facetrace::shape::Shape;
 use facetrace::track::{Tracker, TrackerOptions};
 use facetrace::video::Frame;
@@ -57,7 +58,12 @@ pub struct FaceFrame {
 }
 
 impl FaceInput {
-    pub fn load(&self) -> anyhow::Result<FaceFrame> {
+    /// Tracks and fits the chosen frame (video) or the still, handing every processed frame (the warm-up ones and the last)
+    /// to `on_frame` with the camera.
+    pub fn load_with(
+        &self,
+        on_frame: &mut dyn FnMut(&Frame, &FrameResult, &Camera),
+    ) -> anyhow::Result<FaceFrame> {
         let model = match &self.bases {
             Some(p) => FaceModel3d::load(p)?,
             None => face3d::default_model(),
@@ -88,13 +94,18 @@ impl FaceInput {
                 rgb,
             };
             let r = pipeline.process(&frame, 0.0);
+            on_frame(&frame, &r, &camera_of(&mut pipeline, &frame));
             (path.display().to_string(), frame, r)
         } else {
             let path = self.video.as_ref().expect("clap requires VIDEO or --image");
             let mut source = facetrace::video::open(path)?;
             if let Some(n) = source.frame_count() {
                 if self.frame >= n {
-                    bail!("{}: --frame {} but the video has {n} frames", path.display(), self.frame);
+                    bail!(
+                        "{}: --frame {} but the video has {n} frames",
+                        path.display(),
+                        self.frame
+                    );
                 }
             }
             let start = self.warmup.map_or(0, |w| self.frame.saturating_sub(w));
@@ -104,14 +115,23 @@ impl FaceInput {
             let mut last = None;
             for done in 1..=total {
                 let Some(frame) = source.next_frame()? else {
-                    bail!("{}: the video ended before frame {}", path.display(), self.frame);
+                    bail!(
+                        "{}: the video ended before frame {}",
+                        path.display(),
+                        self.frame
+                    );
                 };
                 let r = pipeline.process(&frame, 0.0);
+                on_frame(&frame, &r, &camera_of(&mut pipeline, &frame));
                 bar.update(done, total);
                 last = Some((frame, r));
             }
             let (frame, r) = last.expect("at least one frame is tracked");
-            (format!("{} frame {}", path.display(), frame.index), frame, r)
+            (
+                format!("{} frame {}", path.display(), frame.index),
+                frame,
+                r,
+            )
         };
         let Some(shape) = result.track.shape else {
             bail!("{name}: no face found");
@@ -122,11 +142,7 @@ impl FaceInput {
                 result.fit_error.unwrap_or_default()
             );
         };
-        let camera = pipeline
-            .fit
-            .as_mut()
-            .expect("the fit stage is set")
-            .camera(frame.rgb.width(), frame.rgb.height());
+        let camera = camera_of(&mut pipeline, &frame);
         println!(
             "{name}: face tracked (confidence {:.2}); fit k = {k}: RMS {:.2} px, pose ({:.1}°, {:.1}°, {:.1}°), T ({:.1}, {:.1}, {:.1}) cm",
             result.track.confidence,
@@ -147,6 +163,47 @@ impl FaceInput {
             model,
         })
     }
+}
+
+impl FaceInput {
+    /// [`FaceInput::load_with`], and with `frontal_size` a frontal texture of that size accumulated
+    /// over every tracked frame (meshes built with `opts`).
+    pub fn load_frontal(
+        &self,
+        frontal_size: Option<u32>,
+        opts: &MeshOptions,
+    ) -> anyhow::Result<(FaceFrame, Option<FrontalTexture>)> {
+        let mut frontal = frontal_size
+            .map(|size| FrontalTexture::new(size, opts))
+            .transpose()?;
+        let mut add_error = None;
+        let face = self.load_with(&mut |frame, r, _camera| {
+            let (Some(ft), Some(shape), Some(fit)) = (frontal.as_mut(), &r.track.shape, &r.fit)
+            else {
+                return;
+            };
+            let added = mesh::build(&fit.landmarks_camera(), shape, frame.rgb.dimensions(), opts)
+                .and_then(|m| ft.add(&frame.rgb, &m));
+            if let Err(e) = added {
+                add_error.get_or_insert(e);
+            }
+        })?;
+        if let Some(e) = add_error {
+            return Err(e.into());
+        }
+        if let Some(ft) = &frontal {
+            println!("frontal texture accumulated over {} frames", ft.frames());
+        }
+        Ok((face, frontal))
+    }
+}
+
+fn camera_of(pipeline: &mut Pipeline, frame: &Frame) -> Camera {
+    pipeline
+        .fit
+        .as_mut()
+        .expect("the fit stage is set")
+        .camera(frame.rgb.width(), frame.rgb.height())
 }
 
 /// Mesh-building options on the command line.

@@ -3,7 +3,9 @@
 use super::face_input::{FaceInput, MeshArgs};
 use anyhow::Context;
 use facetrace::mesh;
-use facetrace::render::{Backend, FaceRenderer, Gpu, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT};
+use facetrace::render::{
+    Backend, FaceRenderer, Gpu, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT,
+};
 use std::path::PathBuf;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -48,13 +50,17 @@ pub struct Args {
     /// auto (Vulkan, then GL), vulkan or gl.
     #[arg(long, default_value = "auto")]
     backend: Backend,
+    /// Texture the face with a SIZE x SIZE frontal texture accumulated over the tracked frames
+    /// instead of the current frame (for orbit views of a turned head).
+    #[arg(long, value_name = "SIZE")]
+    frontal_texture: Option<u32>,
     #[command(flatten)]
     mesh: MeshArgs,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let face = a.input.load()?;
     let opts = a.mesh.options();
+    let (face, frontal) = a.input.load_frontal(a.frontal_texture, &opts)?;
     let frame_size = face.rgb.dimensions();
     let (shape3, view, size) = match a.view {
         ViewKind::Orbit => (face.fit.landmarks3d, None, {
@@ -83,7 +89,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             )
         }
     };
-    let m = mesh::build(&shape3, &face.shape, frame_size, &opts)?;
+    let mut m = mesh::build(&shape3, &face.shape, frame_size, &opts)?;
+    let texture = match &frontal {
+        Some(ft) => {
+            m.uvs = ft.uvs().to_vec();
+            ft.image([128, 128, 128])
+        }
+        None => face.rgb.clone(),
+    };
     let view = view.unwrap_or_else(|| View::orbit_around(&m, a.yaw, a.pitch));
     let scalars = match a.mode {
         Mode::Basis(i) => Some(mesh::basis_displacement(&face.model, i, &opts)?),
@@ -97,8 +110,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         mode: a.mode,
         wireframe: a.wireframe,
         landmarks: a.landmarks,
-        background: a.view == ViewKind::Camera && !a.no_background,
-        ..Scene::new(&m, Some(&face.rgb), view)
+        // The renderer holds one texture: with the frontal atlas bound there is no frame to show.
+        background: a.view == ViewKind::Camera && !a.no_background && frontal.is_none(),
+        ..Scene::new(&m, Some(&texture), view)
     };
     let t = std::time::Instant::now();
     let img = target.render(&gpu, &mut renderer, &scene)?;

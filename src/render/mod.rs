@@ -75,33 +75,31 @@ impl Gpu {
             let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
             desc.backends = backends;
             let instance = wgpu::Instance::new(desc);
-            let adapter = match pollster::block_on(instance.request_adapter(
-                &wgpu::RequestAdapterOptions {
+            let adapter =
+                match pollster::block_on(instance.request_adapter(&wgpu::RequestAdapterOptions {
                     power_preference: wgpu::PowerPreference::HighPerformance,
                     ..Default::default()
-                },
-            )) {
-                Ok(a) => a,
-                Err(e) => {
-                    tried.push(format!("{backends:?}: {e}"));
-                    continue;
-                }
-            };
+                })) {
+                    Ok(a) => a,
+                    Err(e) => {
+                        tried.push(format!("{backends:?}: {e}"));
+                        continue;
+                    }
+                };
             let info = adapter.get_info();
-            let (device, queue) = pollster::block_on(adapter.request_device(
-                &wgpu::DeviceDescriptor {
+            let (device, queue) =
+                pollster::block_on(adapter.request_device(&wgpu::DeviceDescriptor {
                     label: Some("facetrace"),
-                    required_limits: wgpu::Limits::downlevel_defaults()
-                        .using_resolution(adapter.limits()),
+                    required_limits:
+                        wgpu::Limits::downlevel_defaults().using_resolution(adapter.limits()),
                     ..Default::default()
-                },
-            ))
-            .map_err(|e| {
-                Error::Invalid(format!(
-                    "GPU: cannot open a device on {} ({:?}): {e}",
-                    info.name, info.backend
-                ))
-            })?;
+                }))
+                .map_err(|e| {
+                    Error::Invalid(format!(
+                        "GPU: cannot open a device on {} ({:?}): {e}",
+                        info.name, info.backend
+                    ))
+                })?;
             return Ok(Gpu {
                 device,
                 queue,

@@ -172,7 +172,9 @@ impl Offscreen {
             .map_err(|e| gpu_err(e.to_string()))?;
         let mut out = Vec::with_capacity((4 * self.width * self.height) as usize);
         {
-            let view = slice.get_mapped_range().map_err(|e| gpu_err(e.to_string()))?;
+            let view = slice
+                .get_mapped_range()
+                .map_err(|e| gpu_err(e.to_string()))?;
             for row in view.chunks_exact(self.padded_row as usize) {
                 out.extend_from_slice(&row[..(4 * self.width) as usize]);
             }

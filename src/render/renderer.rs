@@ -268,7 +268,9 @@ impl FaceRenderer {
             ));
         }
         if width == 0 || height == 0 {
-            return Err(Error::Invalid(format!("render: empty target {width} x {height}")));
+            return Err(Error::Invalid(format!(
+                "render: empty target {width} x {height}"
+            )));
         }
 
         // Vertices.
@@ -346,7 +348,11 @@ impl FaceRenderer {
         g.extend_from_slice(&[light.x, light.y, light.z, 0.0]);
         g.extend_from_slice(&[
             mode,
-            if max_scalar > 0.0 { 1.0 / max_scalar } else { 0.0 },
+            if max_scalar > 0.0 {
+                1.0 / max_scalar
+            } else {
+                0.0
+            },
             st.point_radius_px,
             OVERLAY_OFFSET_CM,
         ]);
