@@ -19,7 +19,8 @@ use ffmpeg_next as ff;
 use image::RgbImage;
 
 use super::{
-    check_dimensions, fps_from_timestamps, video_err, Backend, Frame, FrameSource, VideoInfo,
+    check_dimensions, check_seek, fps_from_timestamps, video_err, Backend, Frame, FrameSource,
+    VideoInfo,
 };
 use crate::error::Result;
 
@@ -392,12 +393,7 @@ impl FrameSource for FfmpegSource {
 
     fn seek(&mut self, index: usize) -> Result<()> {
         let n = self.pts.len();
-        if index > n {
-            return Err(video_err(
-                &self.info.path,
-                format!("cannot seek to frame {index}: the video has {n} frames"),
-            ));
-        }
+        check_seek(&self.info.path, index, n)?;
         self.pos = index;
         self.skip_until = index;
         if index == n {

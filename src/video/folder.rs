@@ -5,7 +5,9 @@
 
 use std::path::{Path, PathBuf};
 
-use super::{check_dimensions, natural_cmp, video_err, Backend, Frame, FrameSource, VideoInfo};
+use super::{
+    check_dimensions, check_seek, natural_cmp, video_err, Backend, Frame, FrameSource, VideoInfo,
+};
 use crate::error::{Error, Result};
 
 /// Frame rate assumed for image folders.
@@ -165,12 +167,7 @@ impl FrameSource for ImageFolderSource {
 
     fn seek(&mut self, index: usize) -> Result<()> {
         let n = self.files.len();
-        if index > n {
-            return Err(video_err(
-                &self.info.path,
-                format!("cannot seek to frame {index}: the video has {n} frames"),
-            ));
-        }
+        check_seek(&self.info.path, index, n)?;
         self.pos = index;
         Ok(())
     }

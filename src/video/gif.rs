@@ -12,7 +12,8 @@ use gif::{ColorOutput, DecodeOptions, DisposalMethod};
 use image::RgbImage;
 
 use super::{
-    check_dimensions, fps_from_timestamps, video_err, Backend, Frame, FrameSource, VideoInfo,
+    check_dimensions, check_seek, fps_from_timestamps, video_err, Backend, Frame, FrameSource,
+    VideoInfo,
 };
 use crate::error::{Error, Result};
 
@@ -232,12 +233,7 @@ impl FrameSource for GifSource {
 
     fn seek(&mut self, index: usize) -> Result<()> {
         let n = self.timestamps.len();
-        if index > n {
-            return Err(video_err(
-                &self.info.path,
-                format!("cannot seek to frame {index}: the video has {n} frames"),
-            ));
-        }
+        check_seek(&self.info.path, index, n)?;
         // Compositing depends on every earlier frame: going back means starting over.
         if index < self.decoded || self.failed {
             self.restart()?;

@@ -288,6 +288,17 @@ fn open_other(path: &Path, found: &str) -> Result<Box<dyn FrameSource>> {
     ))
 }
 
+/// Seeking may go to any frame up to `n` (the end): anything past it is an error.
+pub(crate) fn check_seek(path: &Path, index: usize, n: usize) -> Result<()> {
+    if index > n {
+        return Err(video_err(
+            path,
+            format!("cannot seek to frame {index}: the video has {n} frames"),
+        ));
+    }
+    Ok(())
+}
+
 pub(crate) fn video_err(path: &Path, msg: impl Into<String>) -> Error {
     Error::Video {
         path: path.to_path_buf(),

@@ -18,7 +18,8 @@ use openh264::formats::YUVSource;
 use openh264::OpenH264API;
 
 use super::{
-    check_dimensions, fps_from_timestamps, video_err, Backend, Frame, FrameSource, VideoInfo,
+    check_dimensions, check_seek, fps_from_timestamps, video_err, Backend, Frame, FrameSource,
+    VideoInfo,
 };
 use crate::error::{Error, Result};
 
@@ -423,12 +424,7 @@ impl FrameSource for Mp4Source {
 
     fn seek(&mut self, index: usize) -> Result<()> {
         let n = self.samples.len();
-        if index > n {
-            return Err(video_err(
-                &self.info.path,
-                format!("cannot seek to frame {index}: the video has {n} frames"),
-            ));
-        }
+        check_seek(&self.info.path, index, n)?;
         self.decoder = None;
         self.pending.clear();
         self.pending_err = None;

@@ -11,7 +11,8 @@ use std::path::{Path, PathBuf};
 use image::RgbImage;
 
 use super::{
-    check_dimensions, rgb_to_yuv_f32, video_err, yuv_to_rgb, Backend, Frame, FrameSource, VideoInfo,
+    check_dimensions, check_seek, rgb_to_yuv_f32, video_err, yuv_to_rgb, Backend, Frame,
+    FrameSource, VideoInfo,
 };
 use crate::error::{Error, Result};
 
@@ -254,12 +255,7 @@ impl FrameSource for Y4mSource {
 
     fn seek(&mut self, index: usize) -> Result<()> {
         let n = self.offsets.len();
-        if index > n {
-            return Err(video_err(
-                &self.info.path,
-                format!("cannot seek to frame {index}: the video has {n} frames"),
-            ));
-        }
+        check_seek(&self.info.path, index, n)?;
         self.pos = index;
         Ok(())
     }
