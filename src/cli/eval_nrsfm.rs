@@ -1,6 +1,7 @@
 //! `facetrace eval-nrsfm`: NRSfM against 3D truth nobody here designed. Sequences sampled from
 //! the ICT face model (one person, smooth expressions and head motion) are projected, noised,
-//! reconstructed by each method for each m, and scored by e3D and pose error (DESIGN.md §3).
+//! reconstructed by each method for each m, and scored by e3D and pose error (DESIGN.md §3;
+//! the gauge rotation is fitted once per sequence, see `nrsfm::score`).
 
 use facetrace::ict::{sample_sequence, IctModel, Projection, SequenceConfig};
 use facetrace::nrsfm::{self, Measurements, Method};
@@ -43,6 +44,9 @@ struct Row {
     projection: String,
     e3d: Option<f32>,
     rotation_deg: Option<f32>,
+    /// The pose error under the gauge fitted to the shapes instead of the rotations (see
+    /// `nrsfm::score`), for comparison.
+    rotation_shape_gauge_deg: Option<f32>,
     seconds: f64,
     /// Why there is no result (an error of the method), else absent.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -62,8 +66,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut rows = Vec::new();
     if !a.json {
         println!(
-            "{:<7} {:>6} {:>4} {:>6} {:<12} {:>8} {:>8} {:>8}",
-            "method", "frames", "m", "noise", "projection", "e3D", "rot°", "seconds"
+            "{:<7} {:>6} {:>4} {:>6} {:<12} {:>8} {:>8} {:>9} {:>8}",
+            "method", "frames", "m", "noise", "projection", "e3D", "rot°", "rot°shape", "seconds"
         );
     }
     let mut cell = 0u64;
@@ -93,12 +97,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                         let t = std::time::Instant::now();
                         let result = nrsfm::factorize(&w, m, method, &mut |_| {});
                         let seconds = t.elapsed().as_secs_f64();
-                        let (e3d, rotation_deg, error) = match result {
+                        let (e3d, rotation_deg, rotation_shape_gauge_deg, error) = match result {
                             Ok(rec) => {
                                 let s = nrsfm::score(&rec, &truth, &rots);
-                                (Some(s.e3d), Some(s.rotation_deg), None)
+                                (
+                                    Some(s.e3d),
+                                    Some(s.rotation_deg),
+                                    Some(s.rotation_shape_gauge_deg),
+                                    None,
+                                )
                             }
-                            Err(e) => (None, None, Some(e.to_string())),
+                            Err(e) => (None, None, None, Some(e.to_string())),
                         };
                         let row = Row {
                             method: method.name().into(),
@@ -108,6 +117,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                             projection: proj.name().into(),
                             e3d,
                             rotation_deg,
+                            rotation_shape_gauge_deg,
                             seconds,
                             error,
                         };
@@ -117,7 +127,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                             };
                             eprint!("\r");
                             println!(
-                                "{:<7} {:>6} {:>4} {:>6.1} {:<12} {:>8} {:>8} {:>8.3}{}",
+                                "{:<7} {:>6} {:>4} {:>6.1} {:<12} {:>8} {:>8} {:>9} {:>8.3}{}",
                                 row.method,
                                 frames,
                                 m,
@@ -125,6 +135,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                                 row.projection,
                                 f(e3d, 4),
                                 f(rotation_deg, 2),
+                                f(rotation_shape_gauge_deg, 2),
                                 seconds,
                                 row.error
                                     .as_ref()

@@ -9,8 +9,7 @@ use facetrace::camera::Camera;
 use facetrace::face3d::FaceModel3d;
 use facetrace::fit::{self, FitOptions, SequenceFit};
 use facetrace::plot::{LinePlot, Series};
-use facetrace::shape::{Shape, N_POINTS};
-use glam::Vec2;
+use facetrace::shape::Shape;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
@@ -357,87 +356,26 @@ fn figure(track: &Track, runs: &[Run], lambda: f32) -> LinePlot {
     }
 }
 
-/// Reads a 2D track CSV in either of the two layouts (see [`Args::track`]). Frames missing from
-/// the file, and rows with `success` 0 or non-finite coordinates, become `None`; the times come
-/// from `timestamp` when present, else from the frame number and `fps`.
+/// Reads a 2D track CSV in either of the two layouts (see [`Args::track`]) with the shared
+/// reader ([`facetrace::track_csv::read_track`]) and lays it out by frame number: frames
+/// missing from the file, and rows with `success` 0, become `None`; the times come from
+/// `timestamp` when present, else from the frame number and `fps`.
 pub fn read_track(path: &Path, fps: f64) -> anyhow::Result<Track> {
-    let text =
-        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
-    let mut lines = text.lines().enumerate();
-    let Some((_, header)) = lines.next() else {
-        bail!("{}: empty file", path.display());
-    };
-    let cols: Vec<&str> = header.split(',').map(|c| c.trim()).collect();
-    let find = |name: &str| cols.iter().position(|c| *c == name);
-    let frame_col =
-        find("frame").with_context(|| format!("{}: no 'frame' column", path.display()))?;
-    let (xs, ys): (Vec<usize>, Vec<usize>) = {
-        let pick = |fmt: &dyn Fn(usize) -> String| {
-            (0..N_POINTS)
-                .map(|i| find(&fmt(i)))
-                .collect::<Option<Vec<_>>>()
-        };
-        match (pick(&|i| format!("x{i}")), pick(&|i| format!("y{i}"))) {
-            (Some(x), Some(y)) => (x, y),
-            _ => match (pick(&|i| format!("x_{i}")), pick(&|i| format!("y_{i}"))) {
-                (Some(x), Some(y)) => (x, y),
-                _ => bail!(
-                    "{}: expected columns x0..x67, y0..y67 or x_0..x_67, y_0..y_67",
-                    path.display()
-                ),
-            },
-        }
-    };
-    let success_col = find("success");
-    let time_col = find("timestamp");
-    let mut rows: Vec<(usize, Option<f64>, Option<Shape>)> = Vec::new();
-    for (n, line) in lines {
-        if line.trim().is_empty() {
-            continue;
-        }
-        let cells: Vec<&str> = line.split(',').collect();
-        let num = |c: usize| -> anyhow::Result<f64> {
-            let cell = cells.get(c).map(|s| s.trim()).unwrap_or("");
-            cell.parse::<f64>().with_context(|| {
-                format!(
-                    "{}:{}: column {} is not a number: {cell:?}",
-                    path.display(),
-                    n + 1,
-                    c + 1
-                )
-            })
-        };
-        let frame = num(frame_col)?;
-        if !(frame >= 0.0 && frame.fract() == 0.0) {
-            bail!(
-                "{}:{}: frame {frame} is not a frame number",
-                path.display(),
-                n + 1
-            );
-        }
-        let ok = match success_col {
-            Some(c) => num(c)? != 0.0,
-            None => true,
-        };
-        let time = time_col.map(num).transpose()?;
-        let mut shape = Shape::default();
-        for i in 0..N_POINTS {
-            shape[i] = Vec2::new(num(xs[i])? as f32, num(ys[i])? as f32);
-        }
-        rows.push((
-            frame as usize,
-            time,
-            (ok && shape.is_finite()).then_some(shape),
-        ));
-    }
-    let frames = rows.iter().map(|r| r.0 + 1).max().unwrap_or(0);
+    let file = facetrace::track_csv::read_track(path)?;
+    let frames = file
+        .rows
+        .iter()
+        .map(|r| r.frame as usize + 1)
+        .max()
+        .unwrap_or(0);
     let mut track = Track {
         shapes: vec![None; frames],
         times: (0..frames).map(|f| f as f64 / fps).collect(),
     };
-    for (f, t, s) in rows {
-        track.shapes[f] = s;
-        if let Some(t) = t {
+    for row in file.rows {
+        let f = row.frame as usize;
+        track.shapes[f] = row.shape;
+        if let Some(t) = row.timestamp {
             track.times[f] = t;
         }
     }

@@ -98,7 +98,8 @@ impl Measurements {
 /// condition number only blurs values near the noise floor, which is not what they are used for).
 pub(crate) fn right_singular(w: &DMatrix<f64>) -> (Vec<f64>, DMatrix<f64>) {
     let n = w.ncols();
-    let gram = w.tr_mul(w);
+    let mut gram = DMatrix::<f64>::zeros(n, n);
+    gram.gemm(1.0, &w.transpose(), w, 0.0);
     let eig = SymmetricEigen::new(gram);
     let mut order: Vec<usize> = (0..n).collect();
     order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));

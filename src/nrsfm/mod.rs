@@ -91,9 +91,16 @@ impl std::fmt::Display for Method {
 pub struct Options {
     /// The most iterations of the robust method's EM (and of the paper's G fit).
     pub max_iterations: usize,
-    /// The robust method stops when the noise variance changes by less than this fraction
-    /// between iterations.
+    /// The robust method stops when an EM iteration turns the frames' rotations by less than
+    /// this many degrees on average (after removing the turn common to all frames, which is a
+    /// gauge).
     pub tolerance: f64,
+    /// Robust method: weight of the zero-mean Gaussian prior on the bases' entries (a ridge on
+    /// the bases in the shape M-step), as a fraction of the mean diagonal of that step's
+    /// system (so it is relative to the data's weight, whatever F and the image scale).
+    /// Without it EM overfits depth: more iterations raise the reprojection fit and the 3D
+    /// error together. 0 turns it off.
+    pub basis_prior: f64,
     /// Mean outer-eye-corner distance (points 36 and 45) the result is scaled to, cm.
     pub eye_distance_cm: f64,
     /// Provenance text for the model; empty for a generic one naming the method and data size.
@@ -104,7 +111,8 @@ impl Default for Options {
     fn default() -> Self {
         Options {
             max_iterations: 60,
-            tolerance: 1e-4,
+            tolerance: 0.02,
+            basis_prior: 0.2,
             eye_distance_cm: 9.0,
             provenance: String::new(),
         }

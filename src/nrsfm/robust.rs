@@ -14,6 +14,20 @@
 //! The Gaussian prior is what keeps the bases from fitting noise and makes the problem well
 //! posed where the paper's closed form is not. The bases start from a PCA of the rigid fit's
 //! residuals lifted to 3D through each frame's rotation.
+//!
+//! Two additions to the plain EM, both measured on ICT sequences (`eval-nrsfm`):
+//! - a zero-mean Gaussian prior on the bases' entries (`Options::basis_prior`, a ridge in the
+//!   shape M-step): without it the EM's fixed point overfits depth, and more iterations lower
+//!   the reprojection error while raising e3D and the pose error;
+//! - a gauge for the trade between pose and deformation: a basis that is an infinitesimal
+//!   turn of S₀ (`ω × S₀`) gives the same images as turning the camera, so after each shape
+//!   M-step each basis loses its turn of the upper face ([`RIGID_POINTS`], brows, nose and
+//!   eyes), and the rotations take it up. The head's rotation is then that of its most rigid
+//!   part rather than of the whole face with its jaw.
+//!
+//! It stops when an iteration turns the frames by less than `Options::tolerance` degrees on
+//! average. Cost per iteration: the O(F·m·N) parts are matrix products, the per-frame m x m
+//! posteriors are solved four frames at a time in SIMD lanes, nothing is allocated per frame.
 
 use super::measurement::{right_singular, Measurements};
 use super::rigid::{metric_upgrade, nearest_scaled_rotation, orthonormality_residual2};
@@ -44,17 +58,86 @@ struct State {
     sigma2: f64,
     /// Floor of σ² (noise-free data would drive it to 0).
     sigma2_floor: f64,
+    /// Weight of the Gaussian prior on the bases' entries, relative to the mean diagonal of
+    /// the shape M-step's system.
+    basis_prior: f64,
+    /// Work space reused by every iteration, so that an iteration allocates nothing per frame.
+    work: Work,
+}
+
+/// Per-iteration work space: the batched products of the E- and M-steps.
+#[derive(Default)]
+struct Work {
+    /// 3N x F: column f is frame f's observation lifted to 3D, `Rᵀ₂ w_f`, point-major.
+    lifted: DMatrix<f64>,
+    /// `lifted` was computed with the current rotations.
+    lifted_valid: bool,
+    /// m x 3N and 3N x m: the bases, one per row and one per column.
+    bases_rows: DMatrix<f64>,
+    bases_cols: DMatrix<f64>,
+    /// m x F: column f is `B e_f`, then (after the E-step) the posterior means' shapes are
+    /// built from `mu_mat`.
+    proj: DMatrix<f64>,
+    /// m x F: the posterior means.
+    mu_mat: DMatrix<f64>,
+    /// 3N x F: column f is frame f's expected deformation `Σₖ μₖ Sₖ`.
+    deform: DMatrix<f64>,
+    /// F x (m + 1): row f is `s_f (1, μ_f)`.
+    zs: DMatrix<f64>,
+    /// 3N x (m + 1): `Σ_f s_f z̃_f ⊗ e_f`.
+    rhs: DMatrix<f64>,
+    /// Scratch of the lane-parallel posterior (m x m and m, per lane).
+    a4: Vec<Lanes>,
+    u4: Vec<Lanes>,
+    y4: Vec<Lanes>,
+    x4: Vec<Lanes>,
+    inv4: Vec<Lanes>,
+    /// 7 x F: column f is `(1, −n n ᵀ packed)` of frame f's viewing direction n.
+    nnx: DMatrix<f64>,
+    /// P x F (P = (m+1)(m+2)/2 pairs a ≤ b): column f is `tr(C_ab (I − n nᵀ))` for frame f.
+    gproj: DMatrix<f64>,
+    /// m(m+1)/2 x F: column f is frame f's posterior covariance, pairs k ≤ l.
+    covp: DMatrix<f64>,
+    /// 9 x F: column f is `Σ_kl Σ_kl C_kl` (the covariance's share of `E[S Sᵀ]`), by columns.
+    phicov: DMatrix<f64>,
+    /// P x F: column f is `s² E[z̃_a z̃_b]`.
+    eab: DMatrix<f64>,
+    /// F x 7: row f is `(n n ᵀ packed, 1)`.
+    nnf: DMatrix<f64>,
+    /// P x 7: `Σ_f s² E[z̃_a z̃_b] (n nᵀ packed, 1)`.
+    enn: DMatrix<f64>,
+}
+
+/// Column c of a (column-major) matrix as a slice.
+fn col_mut(mat: &mut DMatrix<f64>, c: usize) -> &mut [f64] {
+    let r = mat.nrows();
+    &mut mat.as_mut_slice()[c * r..(c + 1) * r]
+}
+
+/// Index of the pair a ≤ b among the pairs of `size` components, row by row.
+#[inline]
+fn pair(size: usize, a: usize, b: usize) -> usize {
+    a * size - a * (a + 1) / 2 + b
+}
+
+/// Resizes `mat` to `r` x `c` (contents unspecified) without reallocating when it fits.
+fn ensure(mat: &mut DMatrix<f64>, r: usize, c: usize) {
+    if mat.nrows() != r || mat.ncols() != c {
+        *mat = DMatrix::zeros(r, c);
+    }
 }
 
 /// Second moments of the shape model: for components a, b (0 = S₀, k = basis k),
 /// `C_ab = Σ_j X_a[j] X_b[j]ᵀ`.
 struct Moments {
-    /// For bases k ≤ l (m x m, upper triangle): `C_kl + C_lk`, or `C_kk` on the diagonal, so
-    /// that `Σ_kl Σ_kl C_kl = Σ_{k≤l} Σ_kl sym_kl` for a symmetric Σ.
-    sym: Vec<DMat3>,
-    /// `[tr C, S00, S11, S22, 2 S01, 2 S02, 2 S12]` with S the symmetric part of C, so that
-    /// `tr(C (I − n nᵀ)) = tr C − nᵀ S n` costs seven products.
-    packed: Vec<[f64; 7]>,
+    /// Row `pair(a, b)`: `[tr C, S00, S11, S22, 2 S01, 2 S02, 2 S12]` with S the symmetric
+    /// part of `C_ab`, so that `pmat · (1, −n nᵀ packed)` is `tr(C_ab (I − n nᵀ)) =
+    /// tr C − nᵀ S n` (the components' inner product seen through a camera looking along n)
+    /// for every pair at once.
+    pmat: DMatrix<f64>,
+    /// Column `pair(k, l)` of the bases (k ≤ l): `C_kl + C_lk`, or `C_kk` on the diagonal
+    /// (by columns), so that `Σ_kl Σ_kl C_kl = Σ_{k≤l} Σ_kl sym_kl` for a symmetric Σ.
+    symmat: DMatrix<f64>,
 }
 
 impl Moments {
@@ -93,20 +176,26 @@ impl Moments {
                 sym[k * m + l] = if k == l { c } else { c + c.transpose() };
             }
         }
-        Moments { packed, sym }
-    }
-
-    /// `tr(C_ab (I − n nᵀ))`: the inner product of components a and b seen through a camera
-    /// whose viewing direction is n.
-    #[inline]
-    fn projected(&self, a: usize, b: usize, nn: &[f64; 6]) -> f64 {
-        let p = &self.packed[a * self.size + b];
-        p[0] - (p[1] * nn[0]
-            + p[2] * nn[1]
-            + p[3] * nn[2]
-            + p[4] * nn[3]
-            + p[5] * nn[4]
-            + p[6] * nn[5])
+        let pairs = size * (size + 1) / 2;
+        let mut pmat = DMatrix::<f64>::zeros(pairs, 7);
+        for a in 0..size {
+            for b in a..size {
+                let p = &packed[a * size + b];
+                for (c, v) in p.iter().enumerate() {
+                    pmat[(pair(size, a, b), c)] = *v;
+                }
+            }
+        }
+        let mut symmat = DMatrix::<f64>::zeros(9, m * (m + 1) / 2);
+        for k in 0..m {
+            for l in k..m {
+                let c = sym[k * m + l].to_cols_array();
+                for (r, v) in c.iter().enumerate() {
+                    symmat[(r, pair(m, k, l))] = *v;
+                }
+            }
+        }
+        Moments { pmat, symmat }
     }
 }
 
@@ -136,6 +225,7 @@ pub(super) fn factorize(
     let frames = w.num_frames();
     let obs: Vec<[DVec2; N]> = (0..frames).map(|f| w.frame(f)).collect();
     let mut st = rigid_start(w, obs, diag)?;
+    st.basis_prior = opts.basis_prior.max(0.0);
     progress(Progress {
         stage: format!(
             "robust: rigid start, orthonormality residual {:.2e}",
@@ -151,24 +241,23 @@ pub(super) fn factorize(
         init_bases(&mut st, m);
     }
     let mut iterations = 0;
-    let mut prev = st.sigma2;
-    let max_iter = std::env::var("FT_MAXIT").ok().and_then(|v| v.parse().ok()).unwrap_or(opts.max_iterations).max(1);
+    let max_iter = opts.max_iterations.max(1);
     if m > 0 {
         for it in 0..max_iter {
             iterations = it + 1;
+            let before = st.rot.clone();
             iterate(&mut st)?;
-            let rel = (prev - st.sigma2).abs() / prev.max(f64::MIN_POSITIVE);
-            if std::env::var_os("FT_TRACE").is_some() { eprintln!("it {it} sigma {:.5} rel {:.2e}", st.sigma2.sqrt(), rel); }
-            prev = st.sigma2;
+            let turn = mean_turn_deg(&before, &st.rot);
             progress(Progress {
                 stage: format!(
-                    "robust: EM iteration {}, noise {:.3} px",
+                    "robust: EM iteration {}, noise {:.3} px, frames turned {:.3}°",
                     it + 1,
-                    st.sigma2.sqrt()
+                    st.sigma2.sqrt(),
+                    turn
                 ),
                 fraction: 0.1 + 0.85 * (it + 1) as f64 / max_iter as f64,
             });
-            if it >= 2 && (rel < opts.tolerance || st.sigma2 <= st.sigma2_floor * 1.0001) {
+            if it >= 2 && (turn < opts.tolerance || st.sigma2 <= st.sigma2_floor * 1.0001) {
                 break;
             }
         }
@@ -187,6 +276,27 @@ pub(super) fn factorize(
         coeffs: st.mu.iter().map(|v| v.iter().copied().collect()).collect(),
         coeff_cov: Some(mean_cov),
     })
+}
+
+/// Mean over the frames of the angle between two rotations of each, degrees.
+fn mean_turn_deg(a: &[DMat3], b: &[DMat3]) -> f64 {
+    let mut acc = DMat3::ZERO;
+    for (p, q) in a.iter().zip(b) {
+        acc += p.transpose() * *q;
+    }
+    let g = crate::metrics::polar_rotation(&acc);
+    let mut sum = 0.0;
+    for (p, q) in a.iter().zip(b) {
+        let d = *p * g - *q;
+        let chord =
+            (d.x_axis.length_squared() + d.y_axis.length_squared() + d.z_axis.length_squared())
+                .sqrt();
+        sum += 2.0
+            * (chord / (2.0 * std::f64::consts::SQRT_2))
+                .clamp(0.0, 1.0)
+                .asin();
+    }
+    (sum / a.len().max(1) as f64).to_degrees()
 }
 
 /// Tomasi–Kanade on the leading three singular vectors: rotations, scales and a rigid S₀.
@@ -240,6 +350,8 @@ fn rigid_start(w: &Measurements, obs: Vec<[DVec2; N]>, diag: &mut Diagnostics) -
         cov: vec![DMatrix::zeros(0, 0); frames],
         sigma2: total / (2 * N * frames) as f64,
         sigma2_floor: 1e-14 * total / (2 * N * frames) as f64,
+        basis_prior: 0.0,
+        work: Work::default(),
     };
     normalise_scale(&mut st);
     Ok(st)
@@ -263,7 +375,9 @@ fn init_bases(st: &mut State, m: usize) {
             lifted[(f, 3 * j + 2)] = l.z;
         }
     }
-    let gram = lifted.tr_mul(&lifted) / frames as f64;
+    // Gram matrix by one (cache-blocked) product rather than column dot products.
+    let mut gram = DMatrix::<f64>::zeros(3 * N, 3 * N);
+    gram.gemm(1.0 / frames as f64, &lifted.transpose(), &lifted, 0.0);
     let eig = SymmetricEigen::new(gram);
     let mut order: Vec<usize> = (0..3 * N).collect();
     order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
@@ -303,110 +417,185 @@ fn normalise_scale(st: &mut State) {
 
 /// One EM iteration: for each frame (the shape fixed) the coefficients' posterior and then the
 /// frame's motion; then the shape M-step for S₀ and the bases, and the noise variance.
+///
+/// The frames are independent given the shape, so the E-step of every frame, then the motion
+/// step of every frame, gives exactly the frame-by-frame order; the O(F·m·N) parts are then
+/// three matrix products (`B E`, `Bᵀ μ`, `E Z`).
 fn iterate(st: &mut State) -> Result<()> {
     let frames = st.obs.len();
     let m = st.bases.len();
     let size = m + 1;
+    let dn = 3 * N;
+    let pairs = size * (size + 1) / 2;
+    let mpairs = m * (m + 1) / 2;
     let mom = Moments::new(&st.mean, &st.bases);
-    // Accumulators of the shape M-step: Σ_f s² E_f (size²), Σ_f s² E_f[a,b] n nᵀ (size² x 6),
-    // and the right-hand sides Σ_f s z̃_a Rᵀ w_j (size x N).
-    let mut ebar = DMatrix::<f64>::zeros(size, size);
-    let mut enn = vec![[0.0f64; 6]; size * size];
-    let mut rhs = vec![DVec3::ZERO; size * N];
-    let mut e = [DVec3::ZERO; N];
-    let mut sq = 0.0;
-    for f in 0..frames {
-        // E-step for the frame, then its motion M-step (ECM order: each uses the latest
-        // values of the other).
-        if m > 0 {
-            posterior(st, &mom, f)?;
-        }
-        sq += motion_step(st, &mom, f);
-        let r = st.rot[f];
-        let (r1, r2, n) = (r.row(0), r.row(1), r.row(2));
-        let nn = nn_of(n);
-        let s = st.scale[f];
-        for (ej, o) in e.iter_mut().zip(st.obs[f].iter()) {
-            *ej = o.x * r1 + o.y * r2;
-        }
-        // Shape M-step accumulators with z̃ = (1, μ) and E[z̃ z̃ᵀ] = z̃ z̃ᵀ + diag(0, Σ).
-        let z = |a: usize| if a == 0 { 1.0 } else { st.mu[f][a - 1] };
-        for a in 0..size {
-            let za = z(a);
-            for b in a..size {
-                let mut eab = za * z(b);
-                if a > 0 {
-                    eab += st.cov[f][(a - 1, b - 1)];
-                }
-                let wgt = s * s * eab;
-                ebar[(a, b)] += wgt;
-                let acc = &mut enn[a * size + b];
-                for (t, v) in acc.iter_mut().zip(nn.iter()) {
-                    *t += wgt * v;
-                }
-            }
-            let c = s * za;
-            let row = &mut rhs[a * N..(a + 1) * N];
-            for j in 0..N {
-                row[j] += c * e[j];
-            }
+    let mut work = std::mem::take(&mut st.work);
+    ensure(&mut work.deform, dn, frames);
+    ensure(&mut work.zs, frames, size);
+    ensure(&mut work.rhs, dn, size);
+    ensure(&mut work.eab, pairs, frames);
+    ensure(&mut work.nnf, frames, 7);
+    ensure(&mut work.enn, pairs, 7);
+    if !work.lifted_valid || work.lifted.ncols() != frames {
+        ensure(&mut work.lifted, dn, frames);
+        for f in 0..frames {
+            lift(st, f, &mut work.lifted);
         }
     }
+    if m > 0 {
+        ensure(&mut work.bases_rows, m, dn);
+        ensure(&mut work.bases_cols, dn, m);
+        ensure(&mut work.proj, m, frames);
+        ensure(&mut work.mu_mat, m, frames);
+        ensure(&mut work.nnx, 7, frames);
+        ensure(&mut work.gproj, pairs, frames);
+        ensure(&mut work.covp, mpairs, frames);
+        ensure(&mut work.phicov, 9, frames);
+        for (k, b) in st.bases.iter().enumerate() {
+            for (j, p) in b.iter().enumerate() {
+                for c in 0..3 {
+                    work.bases_rows[(k, 3 * j + c)] = p[c];
+                    work.bases_cols[(3 * j + c, k)] = p[c];
+                }
+            }
+        }
+        for f in 0..frames {
+            let nn = nn_of(st.rot[f].row(2));
+            work.nnx[(0, f)] = 1.0;
+            for (c, v) in nn.iter().enumerate() {
+                work.nnx[(c + 1, f)] = -v;
+            }
+        }
+        work.proj.gemm(1.0, &work.bases_rows, &work.lifted, 0.0);
+        work.gproj.gemm(1.0, &mom.pmat, &work.nnx, 0.0);
+        // E-step for every frame.
+        for f0 in (0..frames).step_by(LANES) {
+            posterior(st, f0, &mut work)?;
+        }
+        work.deform.gemm(1.0, &work.bases_cols, &work.mu_mat, 0.0);
+        work.phicov.gemm(1.0, &mom.symmat, &work.covp, 0.0);
+    } else {
+        work.deform.fill(0.0);
+    }
+    // Motion M-step for every frame, then the shape M-step's accumulators (after the loop, as
+    // products): Σ_f s² E[z̃_a z̃_b] (n nᵀ, 1) and the right-hand sides Σ_f s z̃_a Rᵀ w_j, with
+    // z̃ = (1, μ) and E[z̃ z̃ᵀ] = z̃ z̃ᵀ + diag(0, Σ).
+    let mut sq = 0.0;
+    for f in 0..frames {
+        let phi_cov = if m > 0 {
+            let c = work.phicov.column(f);
+            DMat3::from_cols_slice(c.as_slice())
+        } else {
+            DMat3::ZERO
+        };
+        sq += motion_step(st, f, &work.deform, phi_cov);
+        lift(st, f, &mut work.lifted);
+        let nn = nn_of(st.rot[f].row(2));
+        for (c, v) in nn.iter().enumerate() {
+            work.nnf[(f, c)] = *v;
+        }
+        work.nnf[(f, 6)] = 1.0;
+        let s = st.scale[f];
+        let mu = st.mu[f].as_slice();
+        let cov = st.cov[f].as_slice();
+        let s2 = s * s;
+        let col = col_mut(&mut work.eab, f);
+        work.zs[(f, 0)] = s;
+        col[0] = s2;
+        for (c, &zb) in col[1..size].iter_mut().zip(mu) {
+            *c = s2 * zb;
+        }
+        let mut i = size;
+        for a in 1..size {
+            let za = mu[a - 1];
+            work.zs[(f, a)] = s * za;
+            // Row a − 1 of Σ from column a − 1 on, and of μ μᵀ.
+            let crow = &cov[(a - 1) * m + a - 1..a * m];
+            for ((c, &zb), &cv) in col[i..i + size - a].iter_mut().zip(&mu[a - 1..]).zip(crow) {
+                *c = s2 * (za * zb + cv);
+            }
+            i += size - a;
+        }
+    }
+    // The rotations change only in the motion step: `lifted` stays valid for the next
+    // iteration's E-step.
+    work.lifted_valid = true;
+    work.rhs.gemm(1.0, &work.lifted, &work.zs, 0.0);
+    work.enn.gemm(1.0, &work.eab, &work.nnf, 0.0);
     st.sigma2 = (sq / (2 * N * frames) as f64).max(st.sigma2_floor);
     if !st.sigma2.is_finite() {
+        st.work = work;
         return Err(Error::Numeric {
             stage: "nrsfm robust method",
             msg: "EM diverged (non-finite noise variance)".into(),
         });
     }
-    // Shape M-step: (Σ_f s² E_f ⊗ (I − n nᵀ)) x_j = Σ_f s z̃ ⊗ Rᵀ w_j, the same matrix for all j.
+    // Shape M-step: (Σ_f s² E_f ⊗ (I − n nᵀ) + λ) x_j = Σ_f s z̃ ⊗ Rᵀ w_j, the same matrix
+    // for all j; λ is the Gaussian prior on the bases' entries (none on S₀).
     let dim = 3 * size;
     let mut big = DMatrix::<f64>::zeros(dim, dim);
     for a in 0..size {
         for b in a..size {
-            let p = &enn[a * size + b];
+            let r = pair(size, a, b);
+            let p: [f64; 7] = std::array::from_fn(|c| work.enn[(r, c)]);
             let nnt = [[p[0], p[3], p[4]], [p[3], p[1], p[5]], [p[4], p[5], p[2]]];
             for c in 0..3 {
                 for d in 0..3 {
-                    let v = if c == d { ebar[(a, b)] } else { 0.0 } - nnt[c][d];
+                    let v = if c == d { p[6] } else { 0.0 } - nnt[c][d];
                     big[(3 * a + c, 3 * b + d)] = v;
                     big[(3 * b + d, 3 * a + c)] = v;
                 }
             }
         }
     }
-    let ridge = 1e-10 * big.trace() / dim as f64;
-    let kappa: f64 = std::env::var("FT_KAPPA").ok().and_then(|v| v.parse().ok()).unwrap_or(0.0);
-    let bridge = kappa * big.trace() / dim as f64;
+    let scale = big.trace() / dim as f64;
+    let ridge = 1e-10 * scale;
+    let prior = st.basis_prior * scale;
     for d in 0..dim {
-        big[(d, d)] += ridge + if d >= 3 { bridge } else { 0.0 };
+        big[(d, d)] += ridge + if d >= 3 { prior } else { 0.0 };
     }
-    let ch = big.cholesky().ok_or_else(|| Error::Numeric {
-        stage: "nrsfm robust method",
-        msg: "the shape update is singular (too few distinct views?)".into(),
-    })?;
+    let Some(ch) = big.cholesky() else {
+        st.work = work;
+        return Err(Error::Numeric {
+            stage: "nrsfm robust method",
+            msg: "the shape update is singular (too few distinct views?)".into(),
+        });
+    };
     let mut b = DMatrix::<f64>::zeros(dim, N);
     for a in 0..size {
         for j in 0..N {
-            let v = rhs[a * N + j];
-            b[(3 * a, j)] = v.x;
-            b[(3 * a + 1, j)] = v.y;
-            b[(3 * a + 2, j)] = v.z;
+            for c in 0..3 {
+                b[(3 * a + c, j)] = work.rhs[(3 * j + c, a)];
+            }
         }
     }
+    st.work = work;
     let x = ch.solve(&b);
     st.mean = component(&x, 0);
     st.bases = (1..size).map(|a| component(&x, a)).collect();
-    if std::env::var_os("FT_NO_RIGID_GAUGE").is_none() { remove_rigid_rotation(&st.mean, &mut st.bases); }
+    remove_rigid_rotation(&st.mean, &mut st.bases);
     normalise_scale(st);
     Ok(())
+}
+
+/// Column f of `lifted`: frame f's observation lifted to 3D by its camera rows, `Rᵀ₂ w_f`.
+fn lift(st: &State, f: usize, lifted: &mut DMatrix<f64>) {
+    let r = st.rot[f];
+    let (r1, r2) = (r.row(0), r.row(1));
+    let mut col = lifted.column_mut(f);
+    for (j, o) in st.obs[f].iter().enumerate() {
+        let e = o.x * r1 + o.y * r2;
+        col[3 * j] = e.x;
+        col[3 * j + 1] = e.y;
+        col[3 * j + 2] = e.z;
+    }
 }
 
 /// The points whose shape defines the head's rotation: brows, nose and eyes (17-47). The
 /// deformations are kept free of any rotation of these points, so that an expression (a jaw
 /// opening, a smile) does not turn the head: a basis `ω × S₀` and a small turn of the camera
 /// give the same images, and the likelihood cannot tell them apart.
-const RIGID_POINTS: std::ops::Range<usize> = 17..48;
+pub(super) const RIGID_POINTS: std::ops::Range<usize> = 17..48;
 
 /// Removes from each basis its infinitesimal rotation of the rigid points about S₀: the ω
 /// minimising `Σ_{j rigid} ‖(Sₖ[j] − c̄ₖ) − ω × (S₀[j] − c̄₀)‖²` (c̄ the rigid points'
@@ -447,145 +636,169 @@ fn component(x: &DMatrix<f64>, a: usize) -> Shape {
     s
 }
 
-/// E-step for frame f: the Gaussian posterior of its coefficients given shape and motion.
-fn posterior(st: &mut State, mom: &Moments, f: usize) -> Result<()> {
+/// Frames whose posteriors are computed together, one per SIMD lane.
+const LANES: usize = 4;
+type Lanes = [f64; LANES];
+
+/// E-step for frames `f0..f0 + LANES` (those that exist): the Gaussian posterior of each
+/// frame's coefficients given shape and motion, `(G + σ² I) μ = y` and
+/// `Σ = σ² (G + σ² I)⁻¹` (stable as σ² → 0), with `G_kl = s² tr(C_kl (I − n nᵀ))` and
+/// `y_k = s Sₖ · e − s² tr(C_0k (I − n nᵀ))`.
+fn posterior(st: &mut State, f0: usize, work: &mut Work) -> Result<()> {
     let m = st.bases.len();
-    let r = st.rot[f];
-    let (r1, r2, n) = (r.row(0), r.row(1), r.row(2));
-    let nn = nn_of(n);
-    let s = st.scale[f];
-    let mut a = DMatrix::<f64>::zeros(m, m);
-    let mut y = DVector::<f64>::zeros(m);
-    let mut e = [DVec3::ZERO; N];
-    for (ej, o) in e.iter_mut().zip(st.obs[f].iter()) {
-        *ej = o.x * r1 + o.y * r2;
-    }
-    for k in 0..m {
-        let b = &st.bases[k];
-        let mut dot = 0.0;
-        for j in 0..N {
-            dot += b[j].dot(e[j]);
+    let size = m + 1;
+    let frames = st.obs.len();
+    let lane_frame: [usize; LANES] = std::array::from_fn(|l| (f0 + l).min(frames - 1));
+    work.a4.resize(m * m, [0.0; LANES]);
+    work.u4.resize(m * m, [0.0; LANES]);
+    work.y4.resize(m, [0.0; LANES]);
+    work.x4.resize(m, [0.0; LANES]);
+    work.inv4.resize(m * m, [0.0; LANES]);
+    for (l, &f) in lane_frame.iter().enumerate() {
+        let s = st.scale[f];
+        let s2 = s * s;
+        let g = &work.gproj.as_slice()[f * work.gproj.nrows()..(f + 1) * work.gproj.nrows()];
+        let proj = &work.proj.as_slice()[f * m..(f + 1) * m];
+        for k in 0..m {
+            work.y4[k][l] = s * proj[k] - s2 * g[k + 1];
+            // Pairs (k + 1, l + 1), l ≥ k, are contiguous.
+            let row = pair(size, k + 1, k + 1);
+            for (q, gv) in (k..m).zip(&g[row..row + m - k]) {
+                let v = s2 * gv;
+                work.a4[k * m + q][l] = v;
+                work.a4[q * m + k][l] = v;
+            }
+            work.a4[k * m + k][l] += st.sigma2;
         }
-        y[k] = s * dot - s * s * mom.projected(0, k + 1, &nn);
-        for l in k..m {
-            let g = s * s * mom.projected(k + 1, l + 1, &nn);
-            a[(k, l)] = g;
-            a[(l, k)] = g;
-        }
-        a[(k, k)] += st.sigma2;
     }
-    // (G + σ² I) μ = y and Σ = σ² (G + σ² I)⁻¹: stable as σ² → 0.
-    if !solve_spd(&mut a, &mut y, &mut st.mu[f], &mut st.cov[f], st.sigma2) {
+    if let Some(l) = solve_spd(
+        &mut work.a4,
+        &mut work.u4,
+        &work.y4,
+        &mut work.x4,
+        &mut work.inv4,
+        st.sigma2,
+    ) {
         return Err(Error::Numeric {
             stage: "nrsfm robust method",
-            msg: format!("frame {f}: the coefficient posterior is not positive definite"),
+            msg: format!(
+                "frame {}: the coefficient posterior is not positive definite",
+                lane_frame[l]
+            ),
         });
+    }
+    for (l, f) in (f0..(f0 + LANES).min(frames)).enumerate() {
+        let mu = st.mu[f].as_mut_slice();
+        for (v, x) in mu.iter_mut().zip(&work.x4) {
+            *v = x[l];
+        }
+        work.mu_mat.set_column(f, &st.mu[f]);
+        let cov = st.cov[f].as_mut_slice();
+        for (v, x) in cov.iter_mut().zip(&work.inv4) {
+            *v = x[l];
+        }
+        let col = col_mut(&mut work.covp, f);
+        let mut i = 0;
+        for k in 0..m {
+            for q in k..m {
+                col[i] = work.inv4[k * m + q][l];
+                i += 1;
+            }
+        }
     }
     Ok(())
 }
 
-/// With `A = L Lᵀ` (Cholesky, in place in `a`, lower triangle): `x = A⁻¹ y` and
-/// `inv = c A⁻¹`, from `L⁻¹` (`A⁻¹ = L⁻ᵀ L⁻¹`). Uses `y` as scratch. False if A is not
-/// positive definite.
+/// Lane by lane (one system per lane), with `A = L Lᵀ` (Cholesky, in place in `a`, row-major
+/// lower triangle; A is symmetric so its layout does not matter): `x = A⁻¹ y` and
+/// `inv = c A⁻¹`, from `U = L⁻ᵀ` (in `u`: `A⁻¹ = U Uᵀ`). Every inner loop is a contiguous,
+/// lane-parallel dot product. Returns the first lane whose A is not positive definite.
 fn solve_spd(
-    a: &mut DMatrix<f64>,
-    y: &mut DVector<f64>,
-    x: &mut DVector<f64>,
-    inv: &mut DMatrix<f64>,
+    a: &mut [Lanes],
+    u: &mut [Lanes],
+    y: &[Lanes],
+    x: &mut [Lanes],
+    inv: &mut [Lanes],
     c: f64,
-) -> bool {
-    let m = a.nrows();
+) -> Option<usize> {
+    let m = y.len();
+    #[inline(always)]
+    fn dot(p: &[Lanes], q: &[Lanes]) -> Lanes {
+        let mut acc = [0.0; LANES];
+        for (s, t) in p.iter().zip(q) {
+            for l in 0..LANES {
+                acc[l] += s[l] * t[l];
+            }
+        }
+        acc
+    }
     for j in 0..m {
-        let mut d = a[(j, j)];
-        for k in 0..j {
-            d -= a[(j, k)] * a[(j, k)];
-        }
-        if !(d > 0.0) {
-            return false;
-        }
-        let d = d.sqrt();
-        a[(j, j)] = d;
-        for i in j + 1..m {
-            let mut v = a[(i, j)];
-            for k in 0..j {
-                v -= a[(i, k)] * a[(j, k)];
+        let (head, tail) = a.split_at_mut((j + 1) * m);
+        let rj = &mut head[j * m..];
+        let dd = dot(&rj[..j], &rj[..j]);
+        let mut d = [0.0; LANES];
+        for l in 0..LANES {
+            let v = rj[j][l] - dd[l];
+            // Not positive, or NaN.
+            if v.is_nan() || v <= 0.0 {
+                return Some(l);
             }
-            a[(i, j)] = v / d;
+            d[l] = v.sqrt();
+        }
+        rj[j] = d;
+        let rj = &head[j * m..j * m + j];
+        for ri in tail.chunks_exact_mut(m) {
+            let t = dot(&ri[..j], rj);
+            for l in 0..LANES {
+                ri[j][l] = (ri[j][l] - t[l]) / d[l];
+            }
         }
     }
-    // L⁻¹ into the upper triangle of `inv` transposed: li(i, j) = inv[(j, i)] for i ≥ j.
+    // U = L⁻ᵀ, row j of U = column j of L⁻¹: u[j][i] = (L⁻¹)_ij for i ≥ j.
     for j in 0..m {
-        inv[(j, j)] = 1.0 / a[(j, j)];
+        let uj = &mut u[j * m..(j + 1) * m];
+        uj[j] = std::array::from_fn(|l| 1.0 / a[j * m + j][l]);
         for i in j + 1..m {
-            let mut v = 0.0;
-            for k in j..i {
-                v += a[(i, k)] * inv[(j, k)];
-            }
-            inv[(j, i)] = -v / a[(i, i)];
+            let t = dot(&a[i * m + j..i * m + i], &uj[j..i]);
+            uj[i] = std::array::from_fn(|l| -t[l] / a[i * m + i][l]);
         }
     }
-    // x = L⁻ᵀ (L⁻¹ y).
-    for i in (0..m).rev() {
-        let mut v = 0.0;
-        for k in 0..=i {
-            v += inv[(k, i)] * y[k];
-        }
-        y[i] = v;
+    // z = L⁻¹ y by forward substitution (in x), then x = L⁻ᵀ z = U z.
+    for i in 0..m {
+        let t = dot(&a[i * m..i * m + i], &x[..i]);
+        x[i] = std::array::from_fn(|l| (y[i][l] - t[l]) / a[i * m + i][l]);
     }
     for k in 0..m {
-        let mut v = 0.0;
-        for i in k..m {
-            v += inv[(k, i)] * y[i];
-        }
-        x[k] = v;
+        x[k] = dot(&u[k * m + k..(k + 1) * m], &x[k..]);
     }
-    // (A⁻¹)_kl = Σ_{i ≥ max(k, l)} li(i, k) li(i, l), into `a` (L is no longer needed), then
-    // mirrored into `inv`.
+    // (A⁻¹)_kl = Σ_{i ≥ max(k, l)} u[k][i] u[l][i].
     for k in 0..m {
-        for l in 0..=k {
-            let mut v = 0.0;
-            for i in k..m {
-                v += inv[(l, i)] * inv[(k, i)];
-            }
-            a[(k, l)] = c * v;
+        for q in 0..=k {
+            let t = dot(&u[k * m + k..(k + 1) * m], &u[q * m + k..(q + 1) * m]);
+            let v = t.map(|t| c * t);
+            inv[k * m + q] = v;
+            inv[q * m + k] = v;
         }
     }
-    for k in 0..m {
-        for l in 0..=k {
-            let v = a[(k, l)];
-            inv[(k, l)] = v;
-            inv[(l, k)] = v;
-        }
-    }
-    true
+    None
 }
 
 /// The motion M-step for frame f: its rotation and scale minimising the expected squared
 /// residual under the coefficients' posterior; returns that residual.
-fn motion_step(st: &mut State, mom: &Moments, f: usize) -> f64 {
-    let m = st.bases.len();
-    let mut sh = st.mean;
-    for (k, bk) in st.bases.iter().enumerate() {
-        let zk = st.mu[f][k];
-        for j in 0..N {
-            sh[j] += zk * bk[j];
-        }
-    }
+/// `deform` holds, column f, the frame's expected deformation `Σₖ μₖ Sₖ`.
+fn motion_step(st: &mut State, f: usize, deform: &DMatrix<f64>, phi_cov: DMat3) -> f64 {
+    let d = deform.column(f);
     let (mut au, mut av) = (DVec3::ZERO, DVec3::ZERO);
     let mut phi = DMat3::ZERO;
     let mut ww = 0.0;
-    for (o, p) in st.obs[f].iter().zip(sh.iter()) {
-        au += o.x * *p;
-        av += o.y * *p;
-        phi += outer(*p, *p);
+    for (j, (o, q)) in st.obs[f].iter().zip(st.mean.iter()).enumerate() {
+        let p = *q + DVec3::new(d[3 * j], d[3 * j + 1], d[3 * j + 2]);
+        au += o.x * p;
+        av += o.y * p;
+        phi += outer(p, p);
         ww += o.length_squared();
     }
-    let cov = &st.cov[f];
-    for k in 0..m {
-        for l in k..m {
-            phi += mom.sym[k * m + l] * cov[(k, l)];
-        }
-    }
+    phi += phi_cov;
     let (r, s) = update_motion(st.rot[f], st.scale[f], au, av, phi);
     st.rot[f] = r;
     st.scale[f] = s;
