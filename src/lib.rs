@@ -2,6 +2,9 @@
 //!
 //! The headless core, one module per stage of the method. It depends on no GUI or GPU crate.
 
+/// The desktop app (issue 7): eframe/egui on wgpu.
+#[cfg(feature = "gui")]
+pub mod app;
 pub mod asm;
 pub mod binio;
 pub mod camera;

@@ -143,3 +143,24 @@ pub fn moved_frame(
     }
     (out, Some(truth))
 }
+
+/// The embedded demo clip (the app's default and `facetrace demo`): frames of this size at this
+/// rate, the face leaving the frame for `DEMO_ABSENT`.
+pub const DEMO_FRAMES: usize = 125;
+pub const DEMO_SIZE: (u32, u32) = (360, 288);
+pub const DEMO_FPS: f64 = 25.0;
+pub const DEMO_ABSENT: std::ops::Range<usize> = 70..80;
+
+/// Frame `t` of the demo clip: the mean face drifting, scaling and rolling in the image plane,
+/// and its exact landmarks (None while it is away).
+pub fn demo_frame(face: &RgbImage, shape: &Shape, t: usize) -> (RgbImage, Option<Shape>) {
+    let s = t as f32 / DEMO_FPS as f32;
+    let placement = (!DEMO_ABSENT.contains(&t)).then(|| {
+        let centre = Vec2::new(
+            180.0 + 40.0 * (0.9 * s).sin(),
+            150.0 + 15.0 * (1.3 * s).cos(),
+        );
+        (0.9 + 0.1 * (0.7 * s).sin(), 0.15 * (1.1 * s).sin(), centre)
+    });
+    moved_frame(face, shape, DEMO_SIZE, placement)
+}

@@ -1,20 +1,19 @@
-//! What `facetrace` does with no arguments (until the desktop app lands): the whole method on a
-//! clip it makes from its embedded mean face, with the truth known, so every number can be
-//! checked.
+//! `facetrace demo`, the headless twin of the app's embedded default (and what `facetrace` runs
+//! without the `gui` feature or a display): the whole method on a clip it makes from its
+//! embedded mean face, with the truth known, so every number can be checked.
 
 use facetrace::fit::FitOptions;
-use facetrace::meanface::{embedded, moved_frame};
+use facetrace::meanface::{demo_frame, embedded, DEMO_ABSENT, DEMO_FPS, DEMO_FRAMES};
 use facetrace::metrics::{nme, summarise};
 use facetrace::pipeline::{FitStage, Pipeline};
 use facetrace::track::{Tracker, TrackerOptions};
 use facetrace::video::Frame;
-use glam::Vec2;
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
 pub struct Args {
     /// Frames of the generated clip (25 fps).
-    #[arg(long, default_value_t = 125)]
+    #[arg(long, default_value_t = DEMO_FRAMES)]
     frames: usize,
     /// Basis count of the 3D fit.
     #[arg(long, default_value_t = 10)]
@@ -23,9 +22,6 @@ pub struct Args {
     #[arg(long)]
     out: Option<PathBuf>,
 }
-
-/// The face leaves the clip for these frames.
-const ABSENT: std::ops::Range<usize> = 70..80;
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     let frames = a.frames;
@@ -45,22 +41,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if let Some(d) = &a.out {
         std::fs::create_dir_all(d).map_err(|e| anyhow::anyhow!("{}: {e}", d.display()))?;
     }
-    println!("facetrace demo: {frames} frames of the embedded mean face moving over a background (it leaves for frames {}-{}); detect, track, fit with k = {}", ABSENT.start, ABSENT.end - 1, a.k);
+    println!("facetrace demo: {frames} frames of the embedded mean face moving over a background (it leaves for frames {}-{}); detect, track, fit with k = {}", DEMO_ABSENT.start, DEMO_ABSENT.end - 1, a.k);
     let mut tally = super::track::Tally::default();
     let (mut errors, mut rms, mut false_tracks, mut reacquired) = (Vec::new(), Vec::new(), 0, None);
     for t in 0..frames {
-        let s = t as f32 / 25.0;
-        let placement = (!ABSENT.contains(&t)).then(|| {
-            let centre = Vec2::new(
-                180.0 + 40.0 * (0.9 * s).sin(),
-                150.0 + 15.0 * (1.3 * s).cos(),
-            );
-            (0.9 + 0.1 * (0.7 * s).sin(), 0.15 * (1.1 * s).sin(), centre)
-        });
-        let (rgb, truth) = moved_frame(&face, &shape, (360, 288), placement);
+        let (rgb, truth) = demo_frame(&face, &shape, t);
         let frame = Frame {
             index: t,
-            timestamp_s: s as f64,
+            timestamp_s: t as f64 / DEMO_FPS,
             rgb,
         };
         let r = pipeline.process(&frame, 0.0);
@@ -68,8 +56,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         match (&r.track.shape, &truth) {
             (Some(found), Some(truth)) => {
                 errors.push(nme(found, truth));
-                if t >= ABSENT.end && reacquired.is_none() {
-                    reacquired = Some(t - ABSENT.end);
+                if t >= DEMO_ABSENT.end && reacquired.is_none() {
+                    reacquired = Some(t - DEMO_ABSENT.end);
                 }
             }
             (Some(_), None) => false_tracks += 1,
@@ -99,17 +87,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     );
     println!(
         "frames without a face: {} of {} reported lost; re-acquired {} after the face returned",
-        ABSENT.len() - false_tracks,
-        ABSENT.len(),
+        DEMO_ABSENT.len() - false_tracks,
+        DEMO_ABSENT.len(),
         reacquired.map_or("never".to_string(), |d| format!("{d} frame(s)"))
     );
     let mean_rms = rms.iter().sum::<f32>() / rms.len().max(1) as f32;
     println!(
         "3D fit: mean RMS reprojection error {mean_rms:.2} px over {} frames",
         rms.len()
-    );
-    println!(
-        "(the desktop app arrives with the GUI issue; `facetrace --help` lists every command)"
     );
     Ok(())
 }

@@ -9,6 +9,8 @@ mod bench_render;
 mod build_bases;
 mod build_mean_face;
 mod demo;
+#[cfg(feature = "gui")]
+mod gui;
 mod eval_fit;
 mod eval_landmarks;
 mod eval_nrsfm;
@@ -30,17 +32,27 @@ mod video_info;
 #[command(
     name = "facetrace",
     version,
-    about = "Recover a 3D face from monocular video (Sun & Yao 2009)"
+    about = "Recover a 3D face from monocular video (Sun & Yao 2009)",
+    long_about = "Recover a 3D face from monocular video (Sun & Yao 2009).\n\n`facetrace VIDEO` \
+                  opens the desktop app on a video; `facetrace` alone opens it on the embedded demo \
+                  clip (the headless demo without a display or without the `gui` feature).",
+    args_conflicts_with_subcommands = true
 )]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Option<Command>,
+    /// A video to open in the desktop app (`facetrace gui VIDEO` does the same).
+    pub video: Option<std::path::PathBuf>,
 }
 
 #[derive(Subcommand)]
 pub enum Command {
-    /// The whole method on a clip made from the embedded mean face, truth known (the default).
+    /// The whole method on a clip made from the embedded mean face, truth known (headless; the
+    /// default without the `gui` feature or a display).
     Demo(demo::Args),
+    /// The desktop app: a video (or the demo clip), its landmarks, the 3D face, the RMS plot.
+    #[cfg(feature = "gui")]
+    Gui(gui::Args),
     /// Average annotated faces into a statistical mean face (PNG + .pts).
     BuildMeanFace(build_mean_face::Args),
     /// Train the Active Shape Model on folders of annotated faces (.pts + image).
@@ -81,15 +93,29 @@ pub enum Command {
 
 /// Runs the chosen subcommand; errors are printed by `main`.
 pub fn run(cli: Cli) -> anyhow::Result<()> {
-    // No command: the demo with its defaults, as if `facetrace demo` had been typed.
+    // No command: the app (on VIDEO or the demo clip) where there is one and a display, else
+    // the headless demo with its defaults, as if `facetrace demo` had been typed.
     let command = match cli.command {
         Some(c) => c,
-        None => Cli::parse_from(["facetrace", "demo"])
-            .command
-            .expect("`demo` parses as a command"),
+        #[cfg(feature = "gui")]
+        None => return gui::run(gui::Args { video: cli.video }),
+        #[cfg(not(feature = "gui"))]
+        None => {
+            if let Some(v) = cli.video {
+                anyhow::bail!(
+                    "{}: opening a video needs the desktop app, built with the `gui` feature",
+                    v.display()
+                );
+            }
+            Cli::parse_from(["facetrace", "demo"])
+                .command
+                .expect("`demo` parses as a command")
+        }
     };
     match command {
         Command::Demo(a) => demo::run(a),
+        #[cfg(feature = "gui")]
+        Command::Gui(a) => gui::run(a),
         Command::BuildMeanFace(a) => build_mean_face::run(a),
         Command::TrainAsm(a) => train_asm::run(a),
         Command::Landmarks(a) => landmarks::run(a),

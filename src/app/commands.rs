@@ -1,0 +1,37 @@
+//! User actions: panels push them while drawing, the app applies them all at the end of the
+//! frame, so no panel changes state another panel has already drawn.
+
+use super::worker::Input;
+
+#[derive(Clone, Debug, PartialEq)]
+pub enum Command {
+    TogglePlay,
+    Pause,
+    /// Move by this many frames (clamped to the tracked frames).
+    Step(i64),
+    Seek(usize),
+    First,
+    Last,
+    /// Start tracking another clip; the current one stays until the new one has a frame.
+    Open(Input),
+    /// Ask for a file in a dialog (on a thread).
+    OpenDialog,
+    /// Re-track the current clip with a new pipeline k (the inspector refits the shown frame at
+    /// once either way).
+    Retrack,
+    DismissErrors,
+}
+
+/// The frame's queue of commands.
+#[derive(Debug, Default)]
+pub struct Commands(Vec<Command>);
+
+impl Commands {
+    pub fn push(&mut self, c: Command) {
+        self.0.push(c);
+    }
+
+    pub fn take(&mut self) -> Vec<Command> {
+        std::mem::take(&mut self.0)
+    }
+}

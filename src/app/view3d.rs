@@ -1,0 +1,300 @@
+//! The 3D face: the fitted (or inspector-edited) shape as a mesh drawn by `crate::render`
+//! offscreen and shown as a texture. Orbit by dragging, zoom by scrolling, double-click resets;
+//! textured, shaded, wireframe or basis colour-map modes; optionally the video camera's view
+//! over the frame.
+
+use super::state::{Mode3d, Settings};
+use crate::camera::Camera;
+use crate::face3d::{FaceModel3d, Shape3};
+use crate::fit::FrameFit;
+use crate::mesh::{self, MeshOptions};
+use crate::render::{Backend, FaceRenderer, Gpu, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT};
+use crate::shape::Shape;
+use eframe::{egui, egui_wgpu};
+use egui::{Color32, TextureHandle, TextureOptions};
+
+/// What the 3D view needs of the current frame.
+pub struct Face3dInput<'a> {
+    pub image: &'a image::RgbImage,
+    pub shape2d: &'a Shape,
+    pub fit: &'a FrameFit,
+    /// Basis `i` with coefficient value `v` replacing the fitted one (inspector).
+    pub coeff_override: Option<(usize, f32)>,
+    /// Tells clips and frames apart for the render cache.
+    pub key: (usize, usize),
+}
+
+struct Target {
+    gpu: Gpu,
+    renderer: FaceRenderer,
+    offscreen: Option<Offscreen>,
+}
+
+#[derive(Default)]
+pub struct View3d {
+    target: Option<Result<Target, String>>,
+    texture: Option<TextureHandle>,
+    /// The texture's size in pixels (the camera view keeps the frame's aspect).
+    tex_size: (u32, u32),
+    last_key: Vec<u64>,
+    basis_scalars: Option<(usize, Vec<f32>)>,
+    /// Time of the last render + read-back, ms.
+    pub render_ms: f32,
+    pub error: Option<String>,
+}
+
+/// The 3D landmarks to draw: the fit's, or with one coefficient replaced.
+pub fn shape3(model: &FaceModel3d, fit: &FrameFit, over: Option<(usize, f32)>) -> Shape3 {
+    match over {
+        Some((i, v)) if i < model.num_bases() => {
+            let mut c = fit.coeffs.clone();
+            if c.len() <= i {
+                c.resize(i + 1, 0.0);
+            }
+            c[i] = v;
+            model.shape(&c)
+        }
+        _ => fit.landmarks3d,
+    }
+}
+
+impl View3d {
+    /// Uses eframe's device when there is one (else opens an adapter of its own).
+    pub fn new(render_state: Option<&egui_wgpu::RenderState>) -> View3d {
+        let gpu = match render_state {
+            Some(rs) => Ok(Gpu {
+                device: rs.device.clone(),
+                queue: rs.queue.clone(),
+                info: rs.adapter.get_info(),
+                adapter: rs.adapter.clone(),
+            }),
+            None => Gpu::new(Backend::Auto).map_err(|e| e.to_string()),
+        };
+        View3d {
+            target: Some(gpu.map(|gpu| Target {
+                renderer: FaceRenderer::new(&gpu.device, OFFSCREEN_FORMAT),
+                gpu,
+                offscreen: None,
+            })),
+            ..Default::default()
+        }
+    }
+
+    pub fn ui(
+        &mut self,
+        ui: &mut egui::Ui,
+        model: &FaceModel3d,
+        input: Option<Face3dInput<'_>>,
+        s: &mut Settings,
+    ) {
+        ui.horizontal_wrapped(|ui| {
+            ui.selectable_value(&mut s.mode, Mode3d::Textured, "textured");
+            ui.selectable_value(&mut s.mode, Mode3d::Shaded, "shaded");
+            ui.selectable_value(&mut s.mode, Mode3d::Wire, "wire");
+            ui.selectable_value(&mut s.mode, Mode3d::Basis, format!("basis {}", s.basis));
+            ui.separator();
+            ui.checkbox(&mut s.wireframe, "edges");
+            ui.checkbox(&mut s.landmarks3d, "landmarks");
+            ui.checkbox(&mut s.camera_view, "camera view");
+        });
+        let avail = ui.available_size();
+        let (rect, response) = ui.allocate_exact_size(avail, egui::Sense::click_and_drag());
+        if !s.camera_view {
+            if response.dragged() {
+                let d = response.drag_delta();
+                s.yaw_deg = (s.yaw_deg - 0.4 * d.x).rem_euclid(360.0);
+                if s.yaw_deg > 180.0 {
+                    s.yaw_deg -= 360.0;
+                }
+                s.pitch_deg = (s.pitch_deg + 0.4 * d.y).clamp(-85.0, 85.0);
+            }
+            if response.hovered() {
+                let scroll = ui.input(|i| i.smooth_scroll_delta.y);
+                if scroll != 0.0 {
+                    s.zoom = (s.zoom * (-0.002 * scroll).exp()).clamp(0.3, 3.0);
+                }
+            }
+            if response.double_clicked() {
+                let d = Settings::default();
+                (s.yaw_deg, s.pitch_deg, s.zoom) = (d.yaw_deg, d.pitch_deg, d.zoom);
+            }
+        }
+        let painter = ui.painter_at(rect);
+        painter.rect_filled(rect, 0.0, Color32::from_rgb(5, 5, 8));
+        let Some(input) = input else {
+            painter.text(
+                rect.center(),
+                egui::Align2::CENTER_CENTER,
+                "no 3D fit on this frame",
+                egui::FontId::proportional(14.0),
+                Color32::GRAY,
+            );
+            return;
+        };
+        let ppp = ui.ctx().pixels_per_point();
+        // Whole multiples of 8 px, so resizing the panel does not re-create the target often.
+        let px = |v: f32| (((v * ppp) as u32).clamp(16, 1024) / 8) * 8;
+        let (w, h) = (px(rect.width()), px(rect.height()));
+        if let Err(e) = self.render(model, &input, s, w, h, ui.ctx()) {
+            self.error = Some(e);
+        } else {
+            self.error = None;
+        }
+        match (&self.texture, &self.error) {
+            (_, Some(e)) => {
+                painter.text(
+                    rect.center(),
+                    egui::Align2::CENTER_CENTER,
+                    format!("3D view unavailable: {e}"),
+                    egui::FontId::proportional(13.0),
+                    Color32::from_rgb(230, 90, 80),
+                );
+            }
+            (Some(tex), None) => {
+                let (tw, th) = self.tex_size;
+                let scale = (rect.width() / tw.max(1) as f32).min(rect.height() / th.max(1) as f32);
+                let shown = egui::Rect::from_center_size(
+                    rect.center(),
+                    egui::vec2(tw as f32 * scale, th as f32 * scale),
+                );
+                painter.image(
+                    tex.id(),
+                    shown,
+                    egui::Rect::from_min_max(egui::Pos2::ZERO, egui::pos2(1.0, 1.0)),
+                    Color32::WHITE,
+                );
+            }
+            _ => {}
+        }
+        if !s.camera_view {
+            painter.text(
+                rect.left_bottom() + egui::vec2(6.0, -6.0),
+                egui::Align2::LEFT_BOTTOM,
+                format!(
+                    "yaw {:.0}°  pitch {:.0}°  (drag to orbit, scroll to zoom, double-click resets)",
+                    s.yaw_deg, s.pitch_deg
+                ),
+                egui::FontId::proportional(11.0),
+                Color32::from_gray(160),
+            );
+        }
+    }
+
+    fn render(
+        &mut self,
+        model: &FaceModel3d,
+        input: &Face3dInput<'_>,
+        s: &Settings,
+        w: u32,
+        h: u32,
+        ctx: &egui::Context,
+    ) -> Result<(), String> {
+        let key: Vec<u64> = vec![
+            input.key.0 as u64,
+            input.key.1 as u64,
+            s.mode as u64,
+            s.basis as u64,
+            s.wireframe as u64,
+            s.landmarks3d as u64,
+            s.camera_view as u64,
+            s.yaw_deg.to_bits() as u64,
+            s.pitch_deg.to_bits() as u64,
+            s.zoom.to_bits() as u64,
+            input.fit.coeffs.len() as u64,
+            input.fit.rms_px.to_bits() as u64,
+            input
+                .coeff_override
+                .map_or(u64::MAX, |(i, v)| ((i as u64) << 32) | v.to_bits() as u64),
+            w as u64,
+            h as u64,
+        ];
+        if key == self.last_key && self.texture.is_some() {
+            return Ok(());
+        }
+        let target = match self.target.as_mut() {
+            Some(Ok(t)) => t,
+            Some(Err(e)) => return Err(e.clone()),
+            None => return Err("no renderer".into()),
+        };
+        let t0 = std::time::Instant::now();
+        let opts = MeshOptions::default();
+        let model_shape = shape3(model, input.fit, input.coeff_override);
+        let frame_size = input.image.dimensions();
+        let (shape, view_size) = if s.camera_view {
+            let r = input.fit.pose.rotation();
+            let t = input.fit.pose.translation_cm;
+            // The camera view keeps the frame's aspect inside the panel.
+            let scale = (w as f32 / frame_size.0 as f32).min(h as f32 / frame_size.1 as f32);
+            let vw = ((frame_size.0 as f32 * scale) as u32).max(16);
+            let vh = ((frame_size.1 as f32 * scale) as u32).max(16);
+            (model_shape.map(|p| r * p + t), (vw, vh))
+        } else {
+            (model_shape, (w, h))
+        };
+        let m = mesh::build(&shape, input.shape2d, frame_size, &opts).map_err(|e| e.to_string())?;
+        let view = if s.camera_view {
+            View::Camera {
+                camera: Camera::from_frame_size(frame_size.0, frame_size.1),
+                frame_size,
+            }
+        } else {
+            match View::orbit_around(&m, s.yaw_deg, s.pitch_deg) {
+                View::Orbit(mut o) => {
+                    o.distance_cm *= s.zoom;
+                    View::Orbit(o)
+                }
+                v => v,
+            }
+        };
+        let scalars = if s.mode == Mode3d::Basis {
+            let stale = self
+                .basis_scalars
+                .as_ref()
+                .is_none_or(|(i, _)| *i != s.basis);
+            if stale {
+                let v =
+                    mesh::basis_displacement(model, s.basis, &opts).map_err(|e| e.to_string())?;
+                self.basis_scalars = Some((s.basis, v));
+            }
+            self.basis_scalars.as_ref().map(|(_, v)| v.as_slice())
+        } else {
+            None
+        };
+        let mode = match s.mode {
+            Mode3d::Textured => Mode::Textured,
+            Mode3d::Shaded => Mode::Shaded,
+            Mode3d::Wire => Mode::Wire,
+            Mode3d::Basis => Mode::Basis(s.basis),
+        };
+        let scene = Scene {
+            scalars,
+            mode,
+            wireframe: s.wireframe,
+            landmarks: s.landmarks3d,
+            background: s.camera_view,
+            ..Scene::new(&m, Some(input.image), view)
+        };
+        let (vw, vh) = view_size;
+        if target
+            .offscreen
+            .as_ref()
+            .is_none_or(|o| o.size() != (vw, vh))
+        {
+            target.offscreen =
+                Some(Offscreen::new(&target.gpu, vw, vh).map_err(|e| e.to_string())?);
+        }
+        let off = target.offscreen.as_ref().expect("created above");
+        let img = off
+            .render(&target.gpu, &mut target.renderer, &scene)
+            .map_err(|e| e.to_string())?;
+        let ci = egui::ColorImage::from_rgba_unmultiplied([vw as usize, vh as usize], img.as_raw());
+        match &mut self.texture {
+            Some(t) => t.set(ci, TextureOptions::LINEAR),
+            None => self.texture = Some(ctx.load_texture("3d face", ci, TextureOptions::LINEAR)),
+        }
+        self.tex_size = (vw, vh);
+        self.last_key = key;
+        self.render_ms = t0.elapsed().as_secs_f32() * 1e3;
+        Ok(())
+    }
+}
