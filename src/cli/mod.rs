@@ -9,8 +9,6 @@ mod bench_render;
 mod build_bases;
 mod build_mean_face;
 mod demo;
-#[cfg(feature = "gui")]
-mod gui;
 mod eval_fit;
 mod eval_landmarks;
 mod eval_nrsfm;
@@ -18,6 +16,8 @@ mod eval_track;
 mod export_mesh;
 mod face_input;
 mod fit_common;
+#[cfg(feature = "gui")]
+mod gui;
 mod landmarks;
 mod plots;
 pub mod progress;
