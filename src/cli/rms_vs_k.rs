@@ -15,10 +15,15 @@ use std::path::{Path, PathBuf};
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// A 2D track CSV: dlib's `frame,x0,y0,...,x67,y67` or facetrace's
+    /// A video to track first (with the tracker options below); its frame size sets the camera.
+    #[arg(required_unless_present = "track", conflicts_with = "track")]
+    pub video: Option<PathBuf>,
+    /// A 2D track CSV instead of a video: dlib's `frame,x0,y0,...,x67,y67` or facetrace's
     /// `frame,timestamp,success,confidence,x_0..x_67,y_0..y_67`.
     #[arg(long)]
-    pub track: PathBuf,
+    pub track: Option<PathBuf>,
+    #[command(flatten)]
+    pub tracker: super::track::TrackerArgs,
     /// Numbers of bases to compare.
     #[arg(long, default_value = "0,5,10,15,20")]
     pub k: String,
@@ -89,12 +94,22 @@ struct Run {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let ks: Vec<usize> = parse_list(&args.k, "--k")?;
     let lambdas: Vec<f32> = parse_list(&args.lambda, "--lambda")?;
-    let mut track = read_track(&args.track, args.fps)?;
+    let (mut track, source, size) = match (&args.video, &args.track) {
+        (Some(v), _) => {
+            let (track, size) = track_video(v, &args.tracker, args.frames)?;
+            (track, v.clone(), Some(size))
+        }
+        (None, Some(t)) => (read_track(t, args.fps)?, t.clone(), None),
+        (None, None) => bail!("give a VIDEO or --track CSV"),
+    };
     if let Some(n) = args.frames {
         track.shapes.truncate(n);
         track.times.truncate(n);
     }
-    let (Some(w), Some(h)) = (args.width, args.height) else {
+    let (Some(w), Some(h)) = (
+        args.width.or(size.map(|s| s.0)),
+        args.height.or(size.map(|s| s.1)),
+    ) else {
         bail!("give the track's frame size with --width and --height (the principal point is its centre)");
     };
     let camera = match args.focal {
@@ -147,7 +162,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     println!(
         "track: {} ({} frames, {present} with a shape)",
-        args.track.display(),
+        source.display(),
         track.shapes.len()
     );
     println!("model: {}", model.provenance);
@@ -354,6 +369,36 @@ fn figure(track: &Track, runs: &[Run], lambda: f32) -> LinePlot {
         height: 500,
         ..LinePlot::default()
     }
+}
+
+/// Tracks the first `frames` frames of a video; returns the track and the frame size.
+fn track_video(
+    path: &Path,
+    tracker: &super::track::TrackerArgs,
+    frames: Option<usize>,
+) -> anyhow::Result<(Track, (u32, u32))> {
+    let mut source = facetrace::video::open(path)?;
+    let size = source.size();
+    let total = frames.or(source.frame_count()).unwrap_or(0);
+    let mut pipeline = facetrace::pipeline::Pipeline {
+        tracker: tracker.tracker()?,
+        fit: None,
+    };
+    let mut track = Track {
+        shapes: Vec::new(),
+        times: Vec::new(),
+    };
+    let mut bar = super::progress::Progress::new("tracking");
+    let summary = facetrace::pipeline::run(source.as_mut(), &mut pipeline, frames, &mut |r| {
+        track.shapes.push(r.track.shape);
+        track.times.push(r.timestamp_s);
+        bar.update(track.shapes.len(), total);
+        true
+    })?;
+    if let Some(e) = summary.error {
+        eprintln!("warning: the video ended early: {e}");
+    }
+    Ok((track, size))
 }
 
 /// Reads a 2D track CSV in either of the two layouts (see [`Args::track`]) with the shared
