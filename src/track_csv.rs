@@ -168,6 +168,18 @@ pub struct FitColumns {
     pub rms_px: f32,
 }
 
+impl From<&crate::fit::FrameFit> for FitColumns {
+    fn from(f: &crate::fit::FrameFit) -> Self {
+        FitColumns {
+            angles_deg: f.pose.angles_deg,
+            translation_cm: f.pose.translation_cm.to_array(),
+            landmarks: f.landmarks_camera().to_vec(),
+            coeffs: f.coeffs.clone(),
+            rms_px: f.rms_px,
+        }
+    }
+}
+
 /// Writes a track in the OpenFace-like dialect, one row at a time:
 /// `frame, timestamp, success, confidence, x_0..x_67, y_0..y_67`, then, with `k` = Some, the 3D
 /// columns `pose_Rx, pose_Ry, pose_Rz, pose_Tx, pose_Ty, pose_Tz, X_0..X_67, Y_0..Y_67,

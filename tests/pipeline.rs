@@ -45,13 +45,7 @@ fn clip_is_decoded_tracked_fitted_and_written() {
     let mut writer = TrackWriter::new(Vec::new(), Some(k)).unwrap();
     let mut results = Vec::new();
     let summary = run(source.as_mut(), &mut pipeline, None, &mut |r| {
-        let fit = r.fit.as_ref().map(|f| FitColumns {
-            angles_deg: f.pose.angles_deg,
-            translation_cm: f.pose.translation_cm.to_array(),
-            landmarks: f.landmarks_camera().to_vec(),
-            coeffs: f.coeffs.clone(),
-            rms_px: f.rms_px,
-        });
+        let fit = r.fit.as_ref().map(FitColumns::from);
         writer
             .write(
                 r.index,

@@ -182,13 +182,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let summary = facetrace::pipeline::run(source.as_mut(), &mut pipeline, a.frames, &mut |r| {
         tally.add(r);
         bar.update(tally.frames, total);
-        let fit = r.fit.as_ref().map(|f| FitColumns {
-            angles_deg: f.pose.angles_deg,
-            translation_cm: f.pose.translation_cm.to_array(),
-            landmarks: f.landmarks_camera().to_vec(),
-            coeffs: f.coeffs.clone(),
-            rms_px: f.rms_px,
-        });
+        let fit = r.fit.as_ref().map(FitColumns::from);
         let written = writer
             .write(
                 r.index,

@@ -108,36 +108,14 @@ fn centred(pts: &[Vec3]) -> Vec<DVec3> {
     pts.iter().map(|p| p.as_dvec3() - c).collect()
 }
 
-/// Kabsch on centred points: R with `R·a_i ≈ b_i`.
+/// Kabsch on centred points: R with `R·a_i ≈ b_i`, the rotation nearest to H = Σ b_i a_iᵀ.
 pub(crate) fn procrustes_d(a: &[DVec3], b: &[DVec3]) -> DMat3 {
-    // H = Σ b_i a_iᵀ; R = U diag(1, 1, det(U Vᵀ)) Vᵀ.
-    let mut h = Matrix3::<f64>::zeros();
+    let mut h = DMat3::ZERO;
     for (p, q) in a.iter().zip(b) {
-        for r in 0..3 {
-            for c in 0..3 {
-                h[(r, c)] += q[r] * p[c];
-            }
-        }
+        // Column c of the outer product q pᵀ is q · p[c].
+        h += DMat3::from_cols(*q * p.x, *q * p.y, *q * p.z);
     }
-    if !h.iter().all(|v| v.is_finite()) || h.norm() == 0.0 {
-        return DMat3::IDENTITY;
-    }
-    let svd = h.svd(true, true);
-    let (Some(u), Some(vt)) = (svd.u, svd.v_t) else {
-        return DMat3::IDENTITY;
-    };
-    let d = (u * vt).determinant().signum();
-    let fix = Matrix3::from_diagonal(&nalgebra::Vector3::new(
-        1.0,
-        1.0,
-        if d == 0.0 { 1.0 } else { d },
-    ));
-    let r = u * fix * vt;
-    DMat3::from_cols(
-        DVec3::new(r[(0, 0)], r[(1, 0)], r[(2, 0)]),
-        DVec3::new(r[(0, 1)], r[(1, 1)], r[(2, 1)]),
-        DVec3::new(r[(0, 2)], r[(1, 2)], r[(2, 2)]),
-    )
+    polar_rotation(&h)
 }
 
 #[cfg(test)]
