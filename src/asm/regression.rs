@@ -254,8 +254,11 @@ pub fn train(
             }
         }
         errors.push(err / (n * N_POINTS) as f32);
-        let mut gram: nalgebra::DMatrix<f64> = x.tr_mul(&x).cast();
-        let rhs: nalgebra::DMatrix<f64> = x.tr_mul(&y).cast();
+        // An explicit transpose so the products go through the blocked matrix multiply
+        // (`tr_mul` takes one dot product per entry: 10x slower here).
+        let xt = x.transpose();
+        let mut gram: nalgebra::DMatrix<f64> = (&xt * &x).cast();
+        let rhs: nalgebra::DMatrix<f64> = (&xt * &y).cast();
         let penalty = ridge as f64 * gram.trace() / FEATURES as f64;
         for d in 0..FEATURES - 1 {
             gram[(d, d)] += penalty;
