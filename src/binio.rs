@@ -30,6 +30,10 @@ impl Writer {
         }
     }
 
+    pub fn i8s(&mut self, vs: &[i8]) {
+        self.bytes.extend(vs.iter().map(|&v| v as u8));
+    }
+
     pub fn str(&mut self, s: &str) {
         self.u32(s.len() as u32);
         self.bytes.extend_from_slice(s.as_bytes());
@@ -106,6 +110,10 @@ impl<'a> Reader<'a> {
             ));
         }
         (0..n).map(|_| self.f32()).collect()
+    }
+
+    pub fn i8s(&mut self, n: usize) -> Result<Vec<i8>, String> {
+        Ok(self.take(n)?.iter().map(|&b| b as i8).collect())
     }
 
     pub fn str(&mut self) -> Result<String, String> {

@@ -124,7 +124,9 @@ fn bad_model_files_are_rejected_with_a_clear_message() {
     extra.extend_from_slice(&[0, 0, 0, 0]);
     check(&extra, "unexpected bytes");
     let mut nan = bytes.clone();
-    let at = nan.len() - 8;
+    // The last stage ends with its bias row (136 f32) and then its 8-bit weights.
+    let weights = facetrace::asm::regression::DESCRIPTOR_ROWS * 136;
+    let at = nan.len() - weights - 4 * 136;
     nan[at..at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
     check(&nan, "non-finite");
 }

@@ -1,7 +1,7 @@
 //! The ASM model file: magic `FTASM`, a format version, then the configuration, the shape model,
 //! the box placement and every profile model, all little-endian f32/u32.
 
-use super::regression::{Cascade, Stage, FEATURES};
+use super::regression::{Cascade, Stage, DESCRIPTOR_ROWS};
 use super::{AsmConfig, AsmModel, BoxPlacement, ProfileModel, ShapeModel};
 use crate::binio::{Reader, Writer};
 use crate::error::{Error, Result};
@@ -10,7 +10,7 @@ use glam::Vec2;
 use std::path::Path;
 
 const MAGIC: &[u8; 8] = b"FTASM\0\0\0";
-const VERSION: u32 = 1;
+const VERSION: u32 = 2;
 
 impl AsmModel {
     pub fn to_bytes(&self) -> Vec<u8> {
@@ -43,7 +43,9 @@ impl AsmModel {
                 w.f32s(&c.reference.to_flat());
                 for st in &c.stages {
                     w.f32(st.spacing);
-                    w.f32s(&st.weights);
+                    w.f32s(&st.scales);
+                    w.f32s(&st.bias);
+                    w.i8s(&st.weights);
                 }
             }
         }
@@ -126,7 +128,9 @@ fn parse(bytes: &[u8]) -> std::result::Result<AsmModel, String> {
             }
             stages.push(Stage {
                 spacing,
-                weights: r.f32s(FEATURES * 2 * N_POINTS)?,
+                scales: r.f32s(2 * N_POINTS)?,
+                bias: r.f32s(2 * N_POINTS)?,
+                weights: r.i8s(DESCRIPTOR_ROWS * 2 * N_POINTS)?,
             });
         }
         Some(Cascade { reference, stages })

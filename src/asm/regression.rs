@@ -35,12 +35,51 @@ mod tests {
     }
 }
 
+/// Descriptor rows of a stage's regression matrix (all but the bias row).
+pub const DESCRIPTOR_ROWS: usize = FEATURES - 1;
+
+/// One stage: `Δshape = Σ_r φ_r W_r + bias`. W is stored as 8-bit integers with one scale per
+/// output column: a quarter of the f32 size, so the four stages (1.2 MB) stay in cache between
+/// searches; the rounding moves the result by far less than a pixel.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Stage {
     /// Distance between descriptor samples, in frame pixels.
     pub spacing: f32,
-    /// Row-major FEATURES x 136.
-    pub weights: Vec<f32>,
+    /// Row-major DESCRIPTOR_ROWS x 136; weight = q · scales[column].
+    pub weights: Vec<i8>,
+    pub scales: Vec<f32>,
+    /// The constant row (136).
+    pub bias: Vec<f32>,
+}
+
+impl Stage {
+    /// Quantises a row-major FEATURES x 136 f32 matrix whose last row is the bias.
+    pub fn from_f32(spacing: f32, w: &[f32]) -> Stage {
+        let cols = 2 * N_POINTS;
+        let mut scales = vec![0.0f32; cols];
+        for r in 0..DESCRIPTOR_ROWS {
+            for c in 0..cols {
+                scales[c] = scales[c].max(w[r * cols + c].abs() / 127.0);
+            }
+        }
+        let mut weights = vec![0i8; DESCRIPTOR_ROWS * cols];
+        for r in 0..DESCRIPTOR_ROWS {
+            for c in 0..cols {
+                let s = scales[c];
+                weights[r * cols + c] = if s > 0.0 {
+                    (w[r * cols + c] / s).round().clamp(-127.0, 127.0) as i8
+                } else {
+                    0
+                };
+            }
+        }
+        Stage {
+            spacing,
+            weights,
+            scales,
+            bias: w[DESCRIPTOR_ROWS * cols..].to_vec(),
+        }
+    }
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -174,15 +213,19 @@ fn fast_atan2(y: f32, x: f32) -> f32 {
 
 /// The shape update of one stage for features `phi`, in frame coordinates (interleaved).
 pub fn predict(stage: &Stage, phi: &[f32], delta: &mut [f32; 2 * N_POINTS]) {
-    delta.fill(0.0);
-    for (r, &x) in phi.iter().enumerate() {
+    let mut acc = [0.0f32; 2 * N_POINTS];
+    for (r, &x) in phi[..DESCRIPTOR_ROWS].iter().enumerate() {
         if x == 0.0 {
             continue;
         }
         let row = &stage.weights[r * 2 * N_POINTS..(r + 1) * 2 * N_POINTS];
-        for (d, w) in delta.iter_mut().zip(row) {
-            *d += x * w;
+        for (a, &w) in acc.iter_mut().zip(row) {
+            *a += x * w as f32;
         }
+    }
+    let constant = phi[DESCRIPTOR_ROWS];
+    for c in 0..2 * N_POINTS {
+        delta[c] = acc[c] * stage.scales[c] + constant * stage.bias[c];
     }
 }
 
@@ -275,10 +318,7 @@ pub fn train(
                 w[r * 2 * N_POINTS + c] = weights[(r, c)] as f32;
             }
         }
-        let stage = Stage {
-            spacing,
-            weights: w,
-        };
+        let stage = Stage::from_f32(spacing, &w);
         let mut delta = [0.0f32; 2 * N_POINTS];
         for (r, s) in samples.iter_mut().enumerate() {
             let to_frame = frame_of(&s.current, &reference);
