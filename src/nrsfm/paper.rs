@@ -15,7 +15,7 @@
 //! clear null space, a singular G), the numbers in [`super::Diagnostics`] say so.
 
 use super::measurement::{right_singular, Measurements};
-use super::rigid::{metric_upgrade, nearest_scaled_rotation, orthonormality_residual2};
+use super::rigid::{frame_motions, metric_upgrade};
 use super::{Diagnostics, Options, Progress, RawFit};
 use crate::error::{Error, Result};
 use crate::shape::N_POINTS;
@@ -68,18 +68,8 @@ pub(super) fn factorize(
 
     // Rotations and scales of the frames.
     let p = &mt * &g; // 2F x 3
-    let mut rotations = Vec::with_capacity(frames);
-    let mut scales = Vec::with_capacity(frames);
-    let mut res2 = 0.0;
-    for f in 0..frames {
-        let a = DVec3::new(p[(2 * f, 0)], p[(2 * f, 1)], p[(2 * f, 2)]);
-        let b = DVec3::new(p[(2 * f + 1, 0)], p[(2 * f + 1, 1)], p[(2 * f + 1, 2)]);
-        res2 += orthonormality_residual2(a, b);
-        let (r, s) = nearest_scaled_rotation(a, b);
-        rotations.push(r);
-        scales.push(s);
-    }
-    diag.g_fit_residual = (res2 / frames as f64).sqrt();
+    let (mut rotations, mut scales, residual) = frame_motions(&p, frames);
+    diag.g_fit_residual = residual;
     progress(Progress {
         stage: format!("paper: G fit residual {:.2e}", diag.g_fit_residual),
         fraction: 0.6,

@@ -84,6 +84,31 @@ pub(crate) fn metric_upgrade(m: &DMatrix<f64>) -> Result<Upgrade> {
     Ok(Upgrade { g, clipped })
 }
 
+/// Each frame's rotation and scale from the motion matrix `p` (2F x 3, two rows per frame), and
+/// the RMS over frames of how far each 2 x 3 block was from a scaled orthonormal pair (the
+/// residual of the corrective fit).
+pub(crate) fn frame_motions<C, S>(
+    p: &nalgebra::Matrix<f64, nalgebra::Dyn, C, S>,
+    frames: usize,
+) -> (Vec<DMat3>, Vec<f64>, f64)
+where
+    C: nalgebra::Dim,
+    S: nalgebra::storage::Storage<f64, nalgebra::Dyn, C>,
+{
+    let mut rotations = Vec::with_capacity(frames);
+    let mut scales = Vec::with_capacity(frames);
+    let mut res2 = 0.0;
+    for f in 0..frames {
+        let a = DVec3::new(p[(2 * f, 0)], p[(2 * f, 1)], p[(2 * f, 2)]);
+        let b = DVec3::new(p[(2 * f + 1, 0)], p[(2 * f + 1, 1)], p[(2 * f + 1, 2)]);
+        res2 += orthonormality_residual2(a, b);
+        let (r, s) = nearest_scaled_rotation(a, b);
+        rotations.push(r);
+        scales.push(s);
+    }
+    (rotations, scales, (res2 / frames.max(1) as f64).sqrt())
+}
+
 /// The scaled rotation nearest (in the Frobenius norm, polar decomposition) to the 2 x 3 block
 /// with rows `p`, `q`: returns the full proper rotation (rows i, j, i × j) and the scale.
 pub(crate) fn nearest_scaled_rotation(p: DVec3, q: DVec3) -> (DMat3, f64) {

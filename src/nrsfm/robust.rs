@@ -30,7 +30,7 @@
 //! posteriors are solved four frames at a time in SIMD lanes, nothing is allocated per frame.
 
 use super::measurement::{right_singular, Measurements};
-use super::rigid::{metric_upgrade, nearest_scaled_rotation, orthonormality_residual2};
+use super::rigid::{frame_motions, metric_upgrade};
 use super::{Diagnostics, Options, Progress, RawFit};
 use crate::error::{Error, Result};
 use crate::shape::N_POINTS;
@@ -314,18 +314,8 @@ fn rigid_start(w: &Measurements, obs: Vec<[DVec2; N]>, diag: &mut Diagnostics) -
     let up = metric_upgrade(&mt)?;
     diag.q_clipped = up.clipped;
     let p = &mt * up.g;
-    let mut rot = Vec::with_capacity(frames);
-    let mut scale = Vec::with_capacity(frames);
-    let mut res2 = 0.0;
-    for f in 0..frames {
-        let a = DVec3::new(p[(2 * f, 0)], p[(2 * f, 1)], p[(2 * f, 2)]);
-        let b = DVec3::new(p[(2 * f + 1, 0)], p[(2 * f + 1, 1)], p[(2 * f + 1, 2)]);
-        res2 += orthonormality_residual2(a, b);
-        let (r, s) = nearest_scaled_rotation(a, b);
-        rot.push(r);
-        scale.push(s);
-    }
-    diag.g_fit_residual = (res2 / frames as f64).sqrt();
+    let (rot, scale, residual) = frame_motions(&p, frames);
+    diag.g_fit_residual = residual;
     let ginv = up.g.try_inverse().ok_or_else(|| Error::Numeric {
         stage: "nrsfm robust method",
         msg: "the rigid metric upgrade is singular".into(),
