@@ -74,6 +74,18 @@ pub struct Pipeline {
 }
 
 impl Pipeline {
+    /// The shipped ASM with the default tracker, and a default fit of `model` with `k` bases:
+    /// what the demo, the app and most callers run.
+    pub fn with_fit(model: FaceModel3d, k: usize) -> Pipeline {
+        Pipeline {
+            tracker: Tracker::new(
+                crate::asm::AsmModel::default_model(),
+                crate::track::TrackerOptions::default(),
+            ),
+            fit: Some(FitStage::new(model, k, FitOptions::default(), None)),
+        }
+    }
+
     /// Whether the tracker's output is smoothed.
     pub fn tracker_smoothing(&self) -> bool {
         self.tracker.options().smoothing.is_some()

@@ -1,11 +1,9 @@
 //! The whole method on a generated clip read back as a video: frames written as a PNG folder,
 //! decoded, tracked, fitted in 3D, and written as the track CSV.
 
-use facetrace::fit::FitOptions;
 use facetrace::meanface::{embedded, moved_frame};
 use facetrace::metrics::nme;
-use facetrace::pipeline::{run, FitStage, Pipeline};
-use facetrace::track::{Tracker, TrackerOptions};
+use facetrace::pipeline::{run, Pipeline};
 use facetrace::track_csv::{parse_track, FitColumns, TrackWriter};
 use glam::Vec2;
 use std::path::Path;
@@ -30,18 +28,7 @@ fn clip_is_decoded_tracked_fitted_and_written() {
     let mut source = facetrace::video::open(&dir).unwrap();
     assert_eq!(source.frame_count(), Some(30));
     let k = 10;
-    let mut pipeline = Pipeline {
-        tracker: Tracker::new(
-            facetrace::asm::AsmModel::default_model(),
-            TrackerOptions::default(),
-        ),
-        fit: Some(FitStage::new(
-            facetrace::face3d::default_model(),
-            k,
-            FitOptions::default(),
-            None,
-        )),
-    };
+    let mut pipeline = Pipeline::with_fit(facetrace::face3d::default_model(), k);
     let mut writer = TrackWriter::new(Vec::new(), Some(k)).unwrap();
     let mut results = Vec::new();
     let summary = run(source.as_mut(), &mut pipeline, None, &mut |r| {

@@ -3,13 +3,11 @@
 //! a flag checked between frames; dropping the [`Worker`] cancels it.
 
 use super::state::{ClipCache, Entry, Shared};
-use crate::asm::AsmModel;
 use crate::camera::Camera;
 use crate::face3d::{self, FaceModel3d};
 use crate::fit::{pose_and_coeffs, FitOptions, FrameFit};
 use crate::meanface::embedded;
-use crate::pipeline::{FitStage, Pipeline};
-use crate::track::{Tracker, TrackerOptions};
+use crate::pipeline::Pipeline;
 use crate::video::{self, Frame, FrameSource};
 use image::RgbImage;
 use std::path::PathBuf;
@@ -160,10 +158,7 @@ fn track(input: Input, k: usize, cache: &Shared, cancel: &AtomicBool, wake: &dyn
         c.k = k;
         c.curve_ks = ks.clone();
     }
-    let mut pipeline = Pipeline {
-        tracker: Tracker::new(AsmModel::default_model(), TrackerOptions::default()),
-        fit: Some(FitStage::new(model.clone(), k, FitOptions::default(), None)),
-    };
+    let mut pipeline = Pipeline::with_fit(model.clone(), k);
     let opts = FitOptions::default();
     let mut warm: Vec<Option<FrameFit>> = vec![None; ks.len()];
     let mut bytes = 0usize;

@@ -2,11 +2,9 @@
 //! without the `gui` feature or a display): the whole method on a clip it makes from its
 //! embedded mean face, with the truth known, so every number can be checked.
 
-use facetrace::fit::FitOptions;
 use facetrace::meanface::{demo_frame, embedded, DEMO_ABSENT, DEMO_FPS, DEMO_FRAMES};
 use facetrace::metrics::{nme, summarise};
-use facetrace::pipeline::{FitStage, Pipeline};
-use facetrace::track::{Tracker, TrackerOptions};
+use facetrace::pipeline::Pipeline;
 use facetrace::video::Frame;
 use std::path::PathBuf;
 
@@ -26,18 +24,7 @@ pub struct Args {
 pub fn run(a: Args) -> anyhow::Result<()> {
     let frames = a.frames;
     let (face, shape) = embedded();
-    let mut pipeline = Pipeline {
-        tracker: Tracker::new(
-            facetrace::asm::AsmModel::default_model(),
-            TrackerOptions::default(),
-        ),
-        fit: Some(FitStage::new(
-            facetrace::face3d::default_model(),
-            a.k,
-            FitOptions::default(),
-            None,
-        )),
-    };
+    let mut pipeline = Pipeline::with_fit(facetrace::face3d::default_model(), a.k);
     if let Some(d) = &a.out {
         std::fs::create_dir_all(d).map_err(|e| anyhow::anyhow!("{}: {e}", d.display()))?;
     }
