@@ -48,10 +48,20 @@ pub struct Reader<'a> {
 impl<'a> Reader<'a> {
     /// Checks the magic and the version; returns the reader positioned after them.
     pub fn open(bytes: &'a [u8], magic: &[u8; 8], version: u32) -> Result<Reader<'a>, String> {
-        if bytes.len() < 12 || &bytes[..8] != magic {
+        if bytes.is_empty() {
+            return Err("empty file (0 bytes)".into());
+        }
+        let m = bytes.len().min(magic.len());
+        if bytes[..m] != magic[..m] {
             return Err(format!(
                 "wrong magic (expected {:?}); is this the right kind of file?",
                 String::from_utf8_lossy(magic).trim_end_matches('\0')
+            ));
+        }
+        if bytes.len() < 12 {
+            return Err(format!(
+                "truncated: {} bytes, shorter than the 12-byte header",
+                bytes.len()
             ));
         }
         let mut r = Reader { bytes, pos: 8 };

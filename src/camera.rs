@@ -50,6 +50,17 @@ impl Camera {
         }
     }
 
+    /// The same camera for an image resampled by `sx` horizontally and `sy` vertically (a
+    /// target of another size, or a supersampled one): pixel centres stay pixel centres.
+    pub fn scaled(&self, sx: f32, sy: f32) -> Camera {
+        Camera::new(
+            self.fx * sx,
+            self.fy * sy,
+            (self.cx + 0.5) * sx - 0.5,
+            (self.cy + 0.5) * sy - 0.5,
+        )
+    }
+
     /// Horizontal field of view in degrees for a frame `width` pixels wide.
     pub fn hfov_deg(&self, width: u32) -> f32 {
         (2.0 * (0.5 * width as f32 / self.fx).atan()).to_degrees()

@@ -172,7 +172,7 @@ impl FaceModel3d {
     }
 
     /// Consistency that the type cannot express: one variance per basis, all numbers finite,
-    /// variances not negative.
+    /// variances not negative, a mean shape with extent.
     fn validate(&self, name: &Path) -> Result<()> {
         let bad = |msg: String| Error::Model {
             path: name.to_path_buf(),
@@ -194,6 +194,13 @@ impl FaceModel3d {
         }
         if !self.mean.iter().all(|p| p.is_finite()) {
             return Err(bad("the mean shape has a non-finite coordinate".into()));
+        }
+        let c = self.mean.iter().sum::<Vec3>() / N_POINTS as f32;
+        let spread = self.mean.iter().map(|p| p.distance(c)).fold(0.0, f32::max);
+        if !(spread.is_finite() && spread > 1e-6) {
+            return Err(bad(format!(
+                "the mean shape is degenerate (its points lie within {spread} of their centroid)"
+            )));
         }
         if let Some(k) = self
             .bases

@@ -148,7 +148,8 @@ impl GrayImage {
     /// Sobel gradient magnitude at an integer pixel (8-bit scale: up to about 1,440).
     #[inline]
     pub fn sobel_at(&self, x: isize, y: isize) -> f32 {
-        let p = |dx: isize, dy: isize| self.at_clamped(x + dx, y + dy);
+        // Saturating: a point far outside the image (cast from a huge f32) must still clamp.
+        let p = |dx: isize, dy: isize| self.at_clamped(x.saturating_add(dx), y.saturating_add(dy));
         let gx = (p(1, -1) + 2.0 * p(1, 0) + p(1, 1)) - (p(-1, -1) + 2.0 * p(-1, 0) + p(-1, 1));
         let gy = (p(-1, 1) + 2.0 * p(0, 1) + p(1, 1)) - (p(-1, -1) + 2.0 * p(0, -1) + p(1, -1));
         (gx * gx + gy * gy).sqrt()

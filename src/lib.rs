@@ -26,6 +26,7 @@ pub mod plot;
 #[cfg(feature = "gui")]
 pub mod render;
 pub mod shape;
+pub mod synth;
 pub mod track;
 pub mod track_csv;
 pub mod video;

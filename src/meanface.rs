@@ -1,16 +1,50 @@
-//! A statistical mean face: every annotated training face moved by the similarity that best
-//! aligns its landmarks to the mean shape, then averaged pixel by pixel. No one's photo, and its
-//! landmarks are known exactly (the mean shape), so tests can search it for a known answer.
+//! A statistical mean face: every annotated training face warped onto the mean shape and
+//! averaged pixel by pixel. No one's photo, and its landmarks are known exactly (the mean
+//! shape), so tests can search it for a known answer and the synthetic faces wear it.
 //!
-//! (The piecewise-affine warp over the face mesh, which gives a sharper mean, comes with the
-//! mesh module; this similarity-aligned mean needs nothing but the shapes.)
+//! The warp is piecewise affine over the face mesh's coarse triangles ([`mesh::topology`] with
+//! the eyes and mouth filled, the forehead row above the brows), so eyes, nose and mouth line
+//! up face after face and the mean stays sharp; outside the mesh (hair, ears, neck) each face is
+//! moved by the similarity that best aligns its landmarks.
 
 use crate::asm::shape_model::{align, procrustes};
 use crate::asm::train::AnnotatedFace;
 use crate::error::{Error, Result};
-use crate::shape::{mean_shape, Shape};
+use crate::mesh::{self, MeshOptions};
+use crate::shape::Shape;
+use crate::synth::raster::sample_bilinear;
 use glam::Vec2;
 use image::RgbImage;
+
+/// For each output pixel, the coarse triangle it lies in and its barycentric coordinates.
+fn triangle_map(
+    vertices: &[Vec2],
+    triangles: &[[u32; 3]],
+    size: u32,
+) -> Vec<Option<(usize, [f32; 3])>> {
+    let mut map = vec![None; (size * size) as usize];
+    for (k, t) in triangles.iter().enumerate() {
+        let [a, b, c] = t.map(|i| vertices[i as usize]);
+        let area = (b - a).perp_dot(c - a);
+        if area.abs() < 1e-9 {
+            continue;
+        }
+        let lo = a.min(b).min(c).floor().max(Vec2::ZERO);
+        let hi = a.max(b).max(c).ceil().min(Vec2::splat(size as f32 - 1.0));
+        for y in lo.y as u32..=hi.y.max(lo.y) as u32 {
+            for x in lo.x as u32..=hi.x.max(lo.x) as u32 {
+                let p = Vec2::new(x as f32, y as f32);
+                let w0 = (b - p).perp_dot(c - p) / area;
+                let w1 = (c - p).perp_dot(a - p) / area;
+                let w2 = 1.0 - w0 - w1;
+                if w0 >= 0.0 && w1 >= 0.0 && w2 >= 0.0 {
+                    map[(y * size + x) as usize] = Some((k, [w0, w1, w2]));
+                }
+            }
+        }
+    }
+    map
+}
 
 /// Averages the faces into a `size` x `size` image in which the mean shape has RMS radius
 /// `radius` and sits at the centre. Returns the image and that shape.
@@ -24,12 +58,15 @@ pub fn build(
         return Err(Error::Invalid("no faces to average".into()));
     }
     let shapes: Vec<Shape> = faces.iter().map(|f| f.shape).collect();
-    let (_, mean) = procrustes(&shapes);
+    let (_, mean) = procrustes(&shapes)?;
     let target = mean.transformed(
         radius / mean.rms_radius(),
         0.0,
         Vec2::splat(0.5 * size as f32),
     );
+    let forehead = MeshOptions::default().forehead;
+    let triangles = &mesh::topology(true, true).triangles;
+    let map = triangle_map(&mesh::coarse_pixels(&target, forehead), triangles, size);
     let n = (size * size) as usize;
     let mut sum = vec![[0.0f32; 3]; n];
     let mut weight = vec![0.0f32; n];
@@ -40,23 +77,30 @@ pub fn build(
                 msg: e.to_string(),
             })?
             .to_rgb8();
-        // Output pixel -> source pixel.
+        let src = mesh::coarse_pixels(&face.shape, forehead);
+        // Output pixel -> source pixel, outside the mesh.
         let back = align(&target, &face.shape, None);
         let (w, h) = (img.width() as f32, img.height() as f32);
         for y in 0..size {
             for x in 0..size {
-                let p = back.apply(Vec2::new(x as f32, y as f32));
+                let i = (y * size + x) as usize;
+                let p = match map[i] {
+                    Some((t, b)) => {
+                        let [u, v, s] = triangles[t].map(|j| src[j as usize]);
+                        b[0] * u + b[1] * v + b[2] * s
+                    }
+                    None => back.apply(Vec2::new(x as f32, y as f32)),
+                };
                 if p.x < 0.0 || p.y < 0.0 || p.x > w - 1.0 || p.y > h - 1.0 {
                     continue;
                 }
-                let px = img.get_pixel(p.x.round() as u32, p.y.round() as u32);
                 // 300-W crops pad with black where the photo ended: skip the padding.
-                if px.0 == [0, 0, 0] {
+                if img.get_pixel(p.x.round() as u32, p.y.round() as u32).0 == [0, 0, 0] {
                     continue;
                 }
-                let i = (y * size + x) as usize;
-                for c in 0..3 {
-                    sum[i][c] += px[c] as f32;
+                let c = sample_bilinear(&img, p);
+                for ch in 0..3 {
+                    sum[i][ch] += c[ch];
                 }
                 weight[i] += 1.0;
             }
@@ -66,18 +110,9 @@ pub fn build(
     let mut out = RgbImage::new(size, size);
     for (i, p) in out.pixels_mut().enumerate() {
         let w = weight[i].max(1.0);
-        p.0 = [
-            (sum[i][0] / w).round() as u8,
-            (sum[i][1] / w).round() as u8,
-            (sum[i][2] / w).round() as u8,
-        ];
+        p.0 = sum[i].map(|v| (v / w).round() as u8);
     }
-    // The landmarks of the averaged image are the aligned mean of the shapes.
-    let aligned: Vec<Shape> = shapes
-        .iter()
-        .map(|s| align(s, &target, None).apply_shape(s))
-        .collect();
-    Ok((out, mean_shape(&aligned)))
+    Ok((out, target))
 }
 
 static MEAN_FACE_PNG: &[u8] = include_bytes!("../assets/meanface.png");
@@ -142,25 +177,4 @@ pub fn moved_frame(
         *p = rot.rotate(*p - c) * scale + centre;
     }
     (out, Some(truth))
-}
-
-/// The embedded demo clip (the app's default and `facetrace demo`): frames of this size at this
-/// rate, the face leaving the frame for `DEMO_ABSENT`.
-pub const DEMO_FRAMES: usize = 125;
-pub const DEMO_SIZE: (u32, u32) = (360, 288);
-pub const DEMO_FPS: f64 = 25.0;
-pub const DEMO_ABSENT: std::ops::Range<usize> = 70..80;
-
-/// Frame `t` of the demo clip: the mean face drifting, scaling and rolling in the image plane,
-/// and its exact landmarks (None while it is away).
-pub fn demo_frame(face: &RgbImage, shape: &Shape, t: usize) -> (RgbImage, Option<Shape>) {
-    let s = t as f32 / DEMO_FPS as f32;
-    let placement = (!DEMO_ABSENT.contains(&t)).then(|| {
-        let centre = Vec2::new(
-            180.0 + 40.0 * (0.9 * s).sin(),
-            150.0 + 15.0 * (1.3 * s).cos(),
-        );
-        (0.9 + 0.1 * (0.7 * s).sin(), 0.15 * (1.1 * s).sin(), centre)
-    });
-    moved_frame(face, shape, DEMO_SIZE, placement)
 }

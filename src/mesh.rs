@@ -11,8 +11,8 @@
 //! 2. The coarse triangles ([`topology`]): chosen once, on [`REFERENCE_LAYOUT`] (the frontal x, y
 //!    of the shipped 3D mean shape): a Delaunay triangulation with the eye contours, the inner
 //!    lip contour and the outline (jaw, then the forehead row) forced in as edges, then the
-//!    triangles inside the eyes and the mouth opening (unless [`MeshOptions::closed_lips`]) and
-//!    outside the outline removed.
+//!    triangles inside the eyes (unless [`MeshOptions::closed_eyes`]) and the mouth opening
+//!    (unless [`MeshOptions::closed_lips`]) and outside the outline removed.
 //! 3. [`MeshOptions::subdivisions`] levels of midpoint subdivision (each triangle into four). A
 //!    new vertex's texture coordinate is the midpoint of its edge's; its position is the edge
 //!    midpoint, or with [`MeshOptions::curved`] the midpoint of the cubic edge curve that the two
@@ -136,6 +136,9 @@ pub struct MeshOptions {
     pub forehead: f32,
     /// Triangulate the mouth opening (for a face tracked with closed lips).
     pub closed_lips: bool,
+    /// Triangulate the eye openings (for drawing the eyes from a texture, as the synthetic
+    /// faces do).
+    pub closed_eyes: bool,
     /// Round the surface between vertices (PN-triangle edge curves) instead of flat midpoints.
     pub curved: bool,
 }
@@ -146,6 +149,7 @@ impl Default for MeshOptions {
             subdivisions: 2,
             forehead: 0.3,
             closed_lips: false,
+            closed_eyes: false,
             curved: true,
         }
     }
@@ -193,12 +197,11 @@ pub struct Topology {
     pub outline: Vec<u32>,
 }
 
-/// The coarse triangulation for the chosen lips (computed once per choice).
-pub fn topology(closed_lips: bool) -> &'static Topology {
-    static OPEN: OnceLock<Topology> = OnceLock::new();
-    static CLOSED: OnceLock<Topology> = OnceLock::new();
-    let cell = if closed_lips { &CLOSED } else { &OPEN };
-    cell.get_or_init(|| triangulate_reference(closed_lips))
+/// The coarse triangulation for the chosen openings (computed once per choice).
+pub fn topology(closed_lips: bool, closed_eyes: bool) -> &'static Topology {
+    static CELLS: [OnceLock<Topology>; 4] = [const { OnceLock::new() }; 4];
+    CELLS[closed_lips as usize + 2 * closed_eyes as usize]
+        .get_or_init(|| triangulate_reference(closed_lips, closed_eyes))
 }
 
 /// Builds the mesh of one frame.
@@ -209,7 +212,11 @@ pub fn topology(closed_lips: bool) -> &'static Topology {
 ///   texture coordinates.
 /// - `frame_size`: (width, height) of that frame in pixels.
 ///
-/// Errors: [`Error::Invalid`] for bad options, an empty frame or non-finite input.
+/// Landmarks all at one place (or on a line) give a flat mesh whose normals fall back to −z, all
+/// finite.
+///
+/// Errors: [`Error::Invalid`] for bad options, an empty frame or non-finite input;
+/// [`Error::Numeric`] for coordinates so large that they overflow f32 on the way.
 pub fn build(
     shape3: &Shape3,
     shape2d: &Shape,
@@ -225,7 +232,7 @@ pub fn build(
         return Err(Error::Invalid("mesh: a landmark is not finite".into()));
     }
     let (positions, pixels) = coarse_vertices(shape3, shape2d, opts.forehead);
-    let topo = topology(opts.closed_lips);
+    let topo = topology(opts.closed_lips, opts.closed_eyes);
     let mut positions = positions;
     let mut uvs: Vec<Vec2> = pixels
         .iter()
@@ -243,6 +250,13 @@ pub fn build(
         );
     }
     let normals = vertex_normals(&positions, &triangles);
+    // Finite landmarks can still overflow f32 on the way (coordinates beyond about 1e18).
+    if !positions.iter().all(|p| p.is_finite()) || !uvs.iter().all(|p| p.is_finite()) {
+        return Err(Error::Numeric {
+            stage: "mesh",
+            msg: "the landmarks are too large: a vertex overflowed f32".into(),
+        });
+    }
     Ok(Mesh {
         positions,
         normals,
@@ -260,15 +274,21 @@ fn coarse_vertices(shape3: &Shape3, shape2d: &Shape, forehead: f32) -> (Vec<Vec3
     let mut back = up3.cross(right3);
     back -= back.dot(up3) / up3.length_squared().max(1e-12) * up3;
     let back = back.normalize_or_zero() * up3.length() * 0.1;
-    let brow_mid2 = BROW_POINTS.map(|i| shape2d[i]).sum::<Vec2>() / N_FOREHEAD as f32;
-    let up2 = brow_mid2 - shape2d[CHIN];
     let mut p3: Vec<Vec3> = shape3.to_vec();
-    let mut p2: Vec<Vec2> = shape2d.0.to_vec();
     for i in BROW_POINTS {
         p3.push(shape3[i] + forehead * up3 + back);
-        p2.push(shape2d[i] + forehead * up2);
     }
-    (p3, p2)
+    (p3, coarse_pixels(shape2d, forehead))
+}
+
+/// The coarse vertices of a 2D shape: the landmarks, then the forehead row above the brows
+/// (`forehead` times the chin-to-mid-brow height), in the order of [`topology`]'s indices.
+pub fn coarse_pixels(shape2d: &Shape, forehead: f32) -> Vec<Vec2> {
+    let brow_mid2 = BROW_POINTS.map(|i| shape2d[i]).sum::<Vec2>() / N_FOREHEAD as f32;
+    let up2 = brow_mid2 - shape2d[CHIN];
+    let mut p2: Vec<Vec2> = shape2d.0.to_vec();
+    p2.extend(BROW_POINTS.map(|i| shape2d[i] + forehead * up2));
+    p2
 }
 
 /// Index of the forehead vertex above brow point `brow` (17..=26).
@@ -503,17 +523,21 @@ pub fn reference_vertices() -> Vec<Vec2> {
     p2
 }
 
-fn triangulate_reference(closed_lips: bool) -> Topology {
+fn triangulate_reference(closed_lips: bool, closed_eyes: bool) -> Topology {
     let pts = reference_vertices();
     let mut tris = delaunay(&pts);
     let ring = |r: std::ops::RangeInclusive<usize>| r.map(|i| i as u32).collect::<Vec<u32>>();
     let mut outline: Vec<u32> = ring(0..=16);
     outline.extend(BROW_POINTS.rev().map(forehead_vertex));
     let mut loops = vec![outline.clone()];
-    let mut holes: Vec<Vec<u32>> = OPENINGS.iter().cloned().map(ring).collect();
-    if closed_lips {
-        holes.pop();
-        loops.push(ring(60..=67));
+    let mut holes: Vec<Vec<u32>> = Vec::new();
+    for (k, opening) in OPENINGS.iter().enumerate() {
+        let closed = if k == 2 { closed_lips } else { closed_eyes };
+        if closed {
+            loops.push(ring(opening.clone()));
+        } else {
+            holes.push(ring(opening.clone()));
+        }
     }
     loops.extend(holes.iter().cloned());
     for l in &loops {

@@ -267,7 +267,7 @@ pub fn parse_pts(text: &str, path: &Path) -> Result<Shape> {
     loop {
         let Some((n, l)) = lines.next() else {
             return Err(err(
-                text.lines().count(),
+                text.lines().count().max(1),
                 "missing '{' before the points".into(),
             ));
         };

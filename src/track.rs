@@ -231,8 +231,12 @@ fn plausible(s: &Shape, img: &GrayImage) -> bool {
 }
 
 /// Maps the fit's costs to 0..1: 1 for a typical converged face (profile cost about 1.4 and
-/// shape cost about 0.5 on 300-W), falling as either grows.
+/// shape cost about 0.5 on 300-W), falling as either grows. 0 when a cost is NaN (f32::max
+/// would otherwise drop the NaN and report full confidence).
 pub fn confidence(profile_cost: f32, shape_cost: f32) -> f32 {
+    if profile_cost.is_nan() || shape_cost.is_nan() {
+        return 0.0;
+    }
     let excess = (profile_cost - 1.4).max(0.0) / 1.0 + (shape_cost - 0.5).max(0.0) / 1.0;
     (-excess).exp().clamp(0.0, 1.0)
 }

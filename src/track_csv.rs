@@ -128,8 +128,30 @@ pub fn parse_track(text: &str, path: &Path) -> Result<Track> {
             },
             None => true,
         };
-        let timestamp = timestamp_col.map(num).transpose()?;
-        let confidence = confidence_col.map(num).transpose()?.map(|v| v as f32);
+        let finite = |c: usize| -> Result<f64> {
+            let v = num(c)?;
+            if !v.is_finite() {
+                return Err(err(
+                    n,
+                    format!("column `{}`: {:?} is not finite", names[c], fields[c]),
+                ));
+            }
+            Ok(v)
+        };
+        let timestamp = timestamp_col.map(finite).transpose()?;
+        let confidence = confidence_col
+            .map(|c| {
+                // Kept as f32: a value beyond its range would become infinite.
+                let v = finite(c)? as f32;
+                if !v.is_finite() {
+                    return Err(err(
+                        n,
+                        format!("column `confidence`: {:?} is out of range", fields[c]),
+                    ));
+                }
+                Ok(v)
+            })
+            .transpose()?;
         let shape = if success {
             let mut s = Shape::default();
             for (i, &(cx, cy)) in xy.iter().enumerate() {
@@ -137,7 +159,7 @@ pub fn parse_track(text: &str, path: &Path) -> Result<Track> {
                 if !(x.is_finite() && y.is_finite() && x.abs() < 1e7 && y.abs() < 1e7) {
                     return Err(err(
                         n,
-                        format!("point {i}: ({x}, {y}) is not a usable coordinate"),
+                        format!("point {i}: ({x:?}, {y:?}) is not a usable coordinate"),
                     ));
                 }
                 s.0[i] = Vec2::new(x as f32, y as f32);
@@ -183,7 +205,8 @@ impl From<&crate::fit::FrameFit> for FitColumns {
 /// Writes a track in the OpenFace-like dialect, one row at a time:
 /// `frame, timestamp, success, confidence, x_0..x_67, y_0..y_67`, then, with `k` = Some, the 3D
 /// columns `pose_Rx, pose_Ry, pose_Rz, pose_Tx, pose_Ty, pose_Tz, X_0..X_67, Y_0..Y_67,
-/// Z_0..Z_67, p_1..p_k, rms`. Lost frames get `success = 0` and empty values.
+/// Z_0..Z_67, p_1..p_k, rms`. Lost frames get `success = 0` and empty values. A row with a NaN
+/// or infinite number is refused (`InvalidInput`), so that every file written reads back.
 pub struct TrackWriter<W: std::io::Write> {
     out: W,
     k: Option<usize>,
@@ -222,6 +245,24 @@ impl<W: std::io::Write> TrackWriter<W> {
         fit: Option<&FitColumns>,
     ) -> std::io::Result<()> {
         use std::fmt::Write as _;
+        // A lost frame's confidence is not written.
+        let finite = timestamp.is_finite()
+            && shape.is_none_or(|s| s.is_finite() && confidence.is_finite())
+            && fit.is_none_or(|f| {
+                f.angles_deg
+                    .iter()
+                    .chain(&f.translation_cm)
+                    .chain(&f.coeffs)
+                    .chain([&f.rms_px])
+                    .all(|v| v.is_finite())
+                    && f.landmarks.iter().all(|p| p.is_finite())
+            });
+        if !finite {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                format!("track row of frame {frame}: a number is NaN or infinite"),
+            ));
+        }
         let mut s = String::with_capacity(4096);
         match shape {
             Some(sh) => {

@@ -82,9 +82,14 @@ fn seek(h: &mut Harness<'_, App>, frame: usize) {
 fn main_window_on_the_demo_clip_renders() {
     let Some(mut h) = harness() else { return };
     wait_tracked(&mut h, usize::MAX);
-    assert_eq!(h.state().tracked_frames().0, 125);
+    let frames = facetrace::synth::SynthOptions::demo().frames;
+    assert_eq!(h.state().tracked_frames().0, frames);
     seek(&mut h, 40);
     assert!(h.state().rms_readout().is_some(), "frame 40 has a fit");
+    // The demo's truth: its landmarks toggle and the errors against it.
+    h.get_by_label("truth");
+    h.get_by_label("pose error");
+    h.get_by_label("landmark NME");
     let opts = SnapshotOptions::new().threshold(1.0).max_failed_pixels(400);
     h.snapshot_options("app_main", &opts);
 }
@@ -161,14 +166,36 @@ fn a_bad_file_shows_an_error_and_the_app_keeps_working() {
 #[test]
 #[ignore]
 fn screenshot() {
+    use facetrace::app::teach::Tab;
     let Some(mut h) = harness() else { return };
     wait_tracked(&mut h, usize::MAX);
     seek(&mut h, 40);
-    let img = h.render().expect("render");
-    let out = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("screenshots/main.png");
-    std::fs::create_dir_all(out.parent().unwrap()).unwrap();
-    img.save(&out).unwrap();
-    eprintln!("wrote {}", out.display());
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("screenshots");
+    std::fs::create_dir_all(&dir).unwrap();
+    let save = |h: &mut Harness<'_, App>, name: &str| {
+        let out = dir.join(name);
+        h.render().expect("render").save(&out).unwrap();
+        eprintln!("wrote {}", out.display());
+    };
+    save(&mut h, "main.png");
+    h.state_mut().teach.open = true;
+    for _ in 0..3 {
+        h.step();
+    }
+    save(&mut h, "teaching-asm.png");
+    h.state_mut().teach.tab = Tab::Nrsfm;
+    h.state_mut().teach.bases = 5;
+    h.step();
+    h.get_by_label("build the bases from this track (paper and robust)")
+        .click();
+    while !h.state().teach.builds_done() {
+        h.step();
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    for _ in 0..3 {
+        h.step();
+    }
+    save(&mut h, "teaching-nrsfm.png");
 }
 
 /// UI frame time while playing the demo: the app's own `ui` time and the harness step +
@@ -199,4 +226,141 @@ fn frame_time() {
          step + render median {wm:.2} ms, p95 {wp:.2} ms (frame {})",
         h.state().current_frame()
     );
+}
+
+#[test]
+fn the_frame_cache_keeps_to_its_budget_and_decodes_dropped_frames_again() {
+    use facetrace::app::worker::Worker;
+    use facetrace::synth::{Synth, SynthOptions};
+    let opts = SynthOptions::demo();
+    let frame_bytes = (opts.size.0 * opts.size.1 * 3) as usize;
+    let w = Worker::start(Input::Demo, 10, 20 * frame_bytes, || {});
+    let start = Instant::now();
+    while !w.cache.lock().done {
+        assert!(
+            start.elapsed() < Duration::from_secs(300),
+            "tracking stalled"
+        );
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    {
+        let c = w.cache.lock();
+        assert_eq!(c.frames.len(), opts.frames);
+        assert!(
+            c.image_bytes <= 20 * frame_bytes,
+            "{} bytes kept",
+            c.image_bytes
+        );
+        assert_eq!(c.frames.iter().filter(|e| e.image.is_some()).count(), 20);
+        assert!(c.frames[0].image.is_none());
+    }
+    w.request_image(0);
+    while w.cache.lock().frames[0].image.is_none() {
+        assert!(
+            start.elapsed() < Duration::from_secs(300),
+            "frame 0 never came back"
+        );
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let again = w.cache.lock().frames[0].image.clone().unwrap();
+    let truth = Synth::new(opts).unwrap().frame(0).0.rgb;
+    assert_eq!(*again, truth);
+}
+
+#[test]
+fn exports_write_the_track_the_3d_face_and_the_view() {
+    use facetrace::app::export::Export;
+    let Some(mut h) = harness() else { return };
+    wait_tracked(&mut h, 30);
+    seek(&mut h, 20);
+    let dir = std::env::temp_dir().join(format!("facetrace-export-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    for (what, name) in [
+        (Export::Track, "track.csv"),
+        (Export::Mesh, "face.obj"),
+        (Export::Mesh, "face.ply"),
+        (Export::View, "view.png"),
+    ] {
+        h.state_mut().queue(Command::ExportTo(what, dir.join(name)));
+        h.step();
+        assert!(
+            h.state().errors.is_empty(),
+            "{name}: {:?}",
+            h.state().errors
+        );
+        assert!(dir.join(name).exists(), "{name} not written");
+    }
+    let track = facetrace::track_csv::read_track(&dir.join("track.csv")).unwrap();
+    assert!(track.rows.len() >= 30);
+    assert!(dir.join("face.png").exists() && dir.join("face.mtl").exists());
+    let view = image::open(dir.join("view.png")).unwrap();
+    assert!(view.width() > 16);
+    assert!(h.state().notice.as_deref().unwrap().contains("view.png"));
+    // A path that cannot be written is an error in the window, and the app goes on.
+    h.state_mut().queue(Command::ExportTo(
+        Export::Track,
+        dir.join("no/such/dir/t.csv"),
+    ));
+    h.step();
+    assert!(
+        h.state().errors.iter().any(|e| e.contains("t.csv")),
+        "{:?}",
+        h.state().errors
+    );
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn teaching_views_step_the_search_morph_the_shape_and_show_the_rank_cut() {
+    use facetrace::app::teach::Tab;
+    let Some(mut h) = harness() else { return };
+    wait_tracked(&mut h, usize::MAX);
+    seek(&mut h, 10);
+    h.get_by_label("Teaching views").click();
+    h.step();
+    h.step();
+    assert!(h.state().teach.open);
+    // ASM: one step forward on the paper's side changes the step and the plotted profile.
+    let landmark = h.state().teach.landmark;
+    let first = h.state().teach.shown_step(0).expect("a trace").clone();
+    h.get_all_by_label("step >").next().unwrap().click();
+    h.step();
+    h.step();
+    assert_eq!(h.state().teach.step[0], 1);
+    let second = h.state().teach.shown_step(0).unwrap().clone();
+    assert_ne!(
+        first.landmarks[landmark].profile, second.landmarks[landmark].profile,
+        "the plotted profile did not change"
+    );
+    assert!(first.level >= second.level);
+    // Shape modes: moving mode 0's slider moves the drawn shape.
+    h.state_mut().teach.tab = Tab::Modes;
+    h.step();
+    let mean = h.state().teach.mode_shape();
+    h.get_by_role_and_label(Role::Slider, "mode 0")
+        .set_value_accesskit(0.05);
+    h.step();
+    h.step();
+    let moved = h.state().teach.mode_shape();
+    assert!(
+        moved.mean_distance(&mean) > 1e-4,
+        "mode 0 did not move the shape"
+    );
+    // NRSfM: build from the clip's own track; the panel shows the rank cut.
+    h.state_mut().teach.tab = Tab::Nrsfm;
+    h.state_mut().teach.bases = 5;
+    h.step();
+    h.get_by_label("build the bases from this track (paper and robust)")
+        .click();
+    let start = Instant::now();
+    while !h.state().teach.builds_done() {
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "NRSfM never finished"
+        );
+        h.step();
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    h.step();
+    assert!(h.get_all_by_label_contains("3(m + 1) = 18").count() >= 1);
 }

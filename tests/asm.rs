@@ -45,8 +45,8 @@ fn procrustes_is_invariant_to_a_similarity_transform() {
             )
         })
         .collect();
-    let (a, mean_a) = procrustes(&shapes);
-    let (b, mean_b) = procrustes(&moved);
+    let (a, mean_a) = procrustes(&shapes).unwrap();
+    let (b, mean_b) = procrustes(&moved).unwrap();
     // The aligned shapes agree up to one common similarity.
     let common = align(&mean_b, &mean_a, None);
     for (x, y) in a.iter().zip(&b) {
@@ -73,8 +73,8 @@ fn pca_reconstructs_a_training_shape() {
             s
         })
         .collect();
-    let (aligned, mean) = procrustes(&shapes);
-    let (pca, shares) = ShapeModel::train(&aligned, &mean, 0.999);
+    let (aligned, mean) = procrustes(&shapes).unwrap();
+    let (pca, shares) = ShapeModel::train(&aligned, &mean, 0.999).unwrap();
     assert!(
         pca.modes.len() <= 4,
         "two modes of variation need few PCA modes, got {}",
@@ -113,7 +113,7 @@ fn bad_model_files_are_rejected_with_a_clear_message() {
         }
         other => panic!("expected a model error, got {:?}", other.map(|_| ())),
     };
-    check(b"", "wrong magic");
+    check(b"", "empty file");
     check(b"PNG\x89 not a model at all", "wrong magic");
     check(&bytes[..bytes.len() / 2], "truncated");
     check(&bytes[..40], "truncated");

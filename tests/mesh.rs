@@ -79,10 +79,15 @@ fn coarse_mesh_is_a_disk_with_three_openings_and_subdivision_quadruples_it() {
     let used: HashSet<u32> = coarse.triangles.iter().flatten().copied().collect();
     assert_eq!(used.len(), N_COARSE);
     // Closed lips fill the mouth: one hole fewer.
-    let closed = mesh::topology(true);
+    let closed = mesh::topology(true, false);
     let e2 = edge_count(&closed.triangles) as i64;
     assert_eq!(v - e2 + closed.triangles.len() as i64, 1 - 2);
     assert_eq!(closed.holes.len(), 2);
+    // Closed eyes as well: no hole left.
+    let solid = mesh::topology(true, true);
+    let e3 = edge_count(&solid.triangles) as i64;
+    assert_eq!(v - e3 + solid.triangles.len() as i64, 1);
+    assert!(solid.holes.is_empty());
 
     let mut prev = coarse;
     for level in 1..=2 {
@@ -368,8 +373,9 @@ fn frontal_texture_keeps_what_frontal_frames_saw() {
     let img = ft.image([0, 0, 0]);
     let seen = ft.weights().iter().filter(|&&w| w > 0.0).count();
     assert!(seen > 128 * 128 / 3, "{seen} texels seen");
-    // The atlas texel of a landmark holds the frame's colour there.
-    for i in [30usize, 8, 19, 33] {
+    // The atlas texel of a landmark holds the frame's colour there (inside the mesh: on the
+    // outline a texel also takes in what lies beyond it).
+    for i in [30usize, 57, 19, 33] {
         let a = ft.landmark_pixel(i);
         let got = img.get_pixel(a.x.round() as u32, a.y.round() as u32).0;
         let p = shape2[i];

@@ -1,7 +1,9 @@
 //! User actions: panels push them while drawing, the app applies them all at the end of the
 //! frame, so no panel changes state another panel has already drawn.
 
+use super::export::Export;
 use super::worker::Input;
+use std::path::PathBuf;
 
 #[derive(Clone, Debug, PartialEq)]
 pub enum Command {
@@ -20,6 +22,10 @@ pub enum Command {
     /// once either way).
     Retrack,
     DismissErrors,
+    /// Ask where to write an export, in a dialog (on a thread).
+    Export(Export),
+    /// Write an export to this path.
+    ExportTo(Export, PathBuf),
 }
 
 /// The frame's queue of commands.

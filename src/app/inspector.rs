@@ -6,6 +6,7 @@ use super::state::{Entry, Mode3d, Settings};
 use crate::camera::Camera;
 use crate::face3d::FaceModel3d;
 use crate::fit::{pose_and_coeffs, FitOptions, FrameFit};
+use crate::synth::score::pose_error;
 use eframe::egui;
 
 /// (clip, frame, k): which refit is cached.
@@ -48,7 +49,7 @@ impl Inspector {
         }
         let key = (clip_id, entry.result.index, k);
         if self.refit.as_ref().is_none_or(|(kk, _)| *kk != key) {
-            let (w, h) = entry.image.dimensions();
+            let (w, h) = entry.size;
             let camera = Camera::from_frame_size(w, h);
             let r = pose_and_coeffs(
                 model,
@@ -111,6 +112,21 @@ impl Inspector {
                         if f.warm_started { ", warm" } else { ", cold" }
                     ));
                     ui.end_row();
+                    if let Some((truth, err)) = entry.and_then(|e| e.truth.as_ref()) {
+                        let [a, b, g] = truth.pose.angles_deg;
+                        let (rot, trans) = pose_error(f, truth);
+                        ui.label("true rotation");
+                        ui.monospace(format!("{a:6.1}° {b:6.1}° {g:6.1}°"));
+                        ui.end_row();
+                        ui.label("pose error");
+                        ui.monospace(format!("{rot:5.2}°  {trans:4.2} cm"));
+                        ui.end_row();
+                        if let Some(nme) = err.nme {
+                            ui.label("landmark NME");
+                            ui.monospace(format!("{:5.2} %", 100.0 * nme));
+                            ui.end_row();
+                        }
+                    }
                 });
             }
             Some(Err(e)) => {

@@ -4,9 +4,11 @@
 //! panels read it and queue [`commands`], applied at the end of each frame.
 
 pub mod commands;
+pub mod export;
 pub mod inspector;
 pub mod plot;
 pub mod state;
+pub mod teach;
 pub mod timeline;
 pub mod video_panel;
 pub mod view3d;
@@ -14,7 +16,8 @@ pub mod worker;
 
 use commands::{Command, Commands};
 use eframe::egui;
-use state::{Settings, SETTINGS_KEY};
+use export::Export;
+use state::{Settings, IMAGE_BUDGET_BYTES, SETTINGS_KEY};
 use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::sync::mpsc;
@@ -42,10 +45,14 @@ pub struct App {
     pub play: timeline::Playback,
     pub errors: Vec<String>,
     commands: Commands,
-    dialog: Option<mpsc::Receiver<Option<PathBuf>>>,
+    /// A file dialog open on its thread: what it is for, and where its answer comes.
+    dialog: Option<(Option<Export>, mpsc::Receiver<Option<PathBuf>>)>,
+    /// The outcome of the last export, in words.
+    pub notice: Option<String>,
     video: video_panel::VideoPanel,
     view3d: view3d::View3d,
     inspector: inspector::Inspector,
+    pub teach: teach::Teach,
     /// The RMS shown in the inspector on the last frame drawn.
     rms_readout: Option<f32>,
     /// CPU time of the last `ui` calls, ms.
@@ -62,7 +69,9 @@ impl App {
         let input = opts.video.map_or(Input::Demo, Input::File);
         let ctx = cc.egui_ctx.clone();
         let mut app = App {
-            clip: Worker::start(Input::Demo, settings.k, move || ctx.request_repaint()),
+            clip: Worker::start(Input::Demo, settings.k, IMAGE_BUDGET_BYTES, move || {
+                ctx.request_repaint()
+            }),
             clip_id: 0,
             settings,
             model: crate::face3d::default_model(),
@@ -71,9 +80,11 @@ impl App {
             errors: Vec::new(),
             commands: Default::default(),
             dialog: None,
+            notice: None,
             video: Default::default(),
             view3d: view3d::View3d::new(cc.wgpu_render_state.as_ref()),
             inspector: Default::default(),
+            teach: Default::default(),
             rms_readout: None,
             frame_ms: VecDeque::new(),
             hide_timings: opts.hide_timings,
@@ -119,18 +130,24 @@ impl App {
 
     fn open(&mut self, ctx: &egui::Context, input: Input) {
         let ctx = ctx.clone();
-        self.pending = Some(Worker::start(input, self.settings.k, move || {
-            ctx.request_repaint()
-        }));
+        self.pending = Some(Worker::start(
+            input,
+            self.settings.k,
+            IMAGE_BUDGET_BYTES,
+            move || ctx.request_repaint(),
+        ));
     }
 
     /// File dialog results, dropped files, and a pending clip that opened or failed.
     fn poll(&mut self, ctx: &egui::Context) {
-        if let Some(rx) = &self.dialog {
+        if let Some((purpose, rx)) = &self.dialog {
             match rx.try_recv() {
                 Ok(Some(p)) => {
+                    self.commands.push(match purpose {
+                        None => Command::Open(Input::File(p)),
+                        Some(e) => Command::ExportTo(*e, p),
+                    });
                     self.dialog = None;
-                    self.commands.push(Command::Open(Input::File(p)));
                 }
                 Ok(None) | Err(mpsc::TryRecvError::Disconnected) => self.dialog = None,
                 Err(mpsc::TryRecvError::Empty) => {}
@@ -155,7 +172,7 @@ impl App {
         if has_frame {
             let p = self.pending.take().expect("checked above");
             if let Input::File(path) = &p.input {
-                self.settings.last_file = Some(path.clone());
+                self.settings.remember(path);
             }
             self.clip = p;
             self.clip_id += 1;
@@ -172,7 +189,9 @@ impl App {
         }
     }
 
-    fn open_dialog(&mut self) {
+    /// Shows a file dialog on a thread: an open dialog (`purpose` None) or a save dialog for
+    /// an export.
+    fn file_dialog(&mut self, purpose: Option<Export>) {
         if self.dialog.is_some() {
             return;
         }
@@ -180,21 +199,70 @@ impl App {
         let spawned = std::thread::Builder::new()
             .name("facetrace-file-dialog".into())
             .spawn(move || {
-                let f = pollster::block_on(
-                    rfd::AsyncFileDialog::new()
-                        .set_title("Open a video")
-                        .add_filter(
-                            "video",
-                            &["mp4", "m4v", "mov", "gif", "y4m", "avi", "webm", "mkv"],
+                let d = rfd::AsyncFileDialog::new();
+                let f = match purpose {
+                    None => pollster::block_on(
+                        d.set_title("Open a video")
+                            .add_filter(
+                                "video",
+                                &["mp4", "m4v", "mov", "gif", "y4m", "avi", "webm", "mkv"],
+                            )
+                            .add_filter("any file", &["*"])
+                            .pick_file(),
+                    ),
+                    Some(e) => {
+                        let (name, exts) = e.suggestion();
+                        pollster::block_on(
+                            d.set_title("Export")
+                                .set_file_name(name)
+                                .add_filter(exts[0], exts)
+                                .save_file(),
                         )
-                        .add_filter("any file", &["*"])
-                        .pick_file(),
-                );
+                    }
+                };
                 let _ = tx.send(f.map(|h| h.path().to_path_buf()));
             });
         match spawned {
-            Ok(_) => self.dialog = Some(rx),
+            Ok(_) => self.dialog = Some((purpose, rx)),
             Err(e) => self.errors.push(format!("cannot show a file dialog: {e}")),
+        }
+    }
+
+    /// Writes an export of the clip or of the frame shown.
+    fn export(&mut self, what: Export, path: &std::path::Path) {
+        let done = match what {
+            Export::Track => export::write_track(&self.clip.cache.lock(), path)
+                .map(|n| format!("wrote {n} frames to {}", path.display())),
+            Export::View => match &self.view3d.last_image {
+                Some(img) => img
+                    .save(path)
+                    .map(|_| format!("wrote {}", path.display()))
+                    .map_err(|e| crate::Error::Image {
+                        path: path.to_path_buf(),
+                        msg: e.to_string(),
+                    }),
+                None => Err(crate::Error::Invalid(
+                    "no 3D view has been drawn yet".into(),
+                )),
+            },
+            Export::Mesh => {
+                let c = self.clip.cache.lock();
+                let frame = c
+                    .frames
+                    .get(self.play.current)
+                    .and_then(|e| e.image.clone());
+                match (&self.view3d.last_mesh, frame) {
+                    (Some(m), Some(img)) => export::write_mesh(m, &img, path)
+                        .map(|_| format!("wrote {}", path.display())),
+                    _ => Err(crate::Error::Invalid(
+                        "no 3D face on the frame shown".into(),
+                    )),
+                }
+            }
+        };
+        match done {
+            Ok(msg) => self.notice = Some(msg),
+            Err(e) => self.errors.push(format!("export: {e}")),
         }
     }
 
@@ -202,7 +270,9 @@ impl App {
         for c in self.commands.take() {
             match c {
                 Command::Open(input) => self.open(ctx, input),
-                Command::OpenDialog => self.open_dialog(),
+                Command::OpenDialog => self.file_dialog(None),
+                Command::Export(e) => self.file_dialog(Some(e)),
+                Command::ExportTo(e, p) => self.export(e, &p),
                 Command::Retrack => {
                     let input = self.clip.input.clone();
                     self.open(ctx, input);
@@ -228,21 +298,35 @@ impl App {
             if ui.button("Demo clip").clicked() {
                 self.commands.push(Command::Open(Input::Demo));
             }
-            if let Some(last) = self.settings.last_file.clone() {
-                let label = last.file_name().map_or_else(
-                    || last.display().to_string(),
-                    |n| n.to_string_lossy().into(),
-                );
-                if ui
-                    .button(format!("Reopen {label}"))
-                    .on_hover_text(last.display().to_string())
-                    .clicked()
-                {
-                    self.commands.push(Command::Open(Input::File(last)));
-                }
+            if !self.settings.recent_files.is_empty() {
+                ui.menu_button("Recent", |ui| {
+                    for p in self.settings.recent_files.clone() {
+                        if ui.button(p.display().to_string()).clicked() {
+                            self.commands.push(Command::Open(Input::File(p)));
+                            ui.close();
+                        }
+                    }
+                });
             }
+            ui.toggle_value(&mut self.teach.open, "Teaching views")
+                .on_hover_text("step through the ASM search, the shape modes, NRSfM inside");
+            ui.menu_button("Export", |ui| {
+                for (what, label) in [
+                    (Export::Track, "track as CSV…"),
+                    (Export::Mesh, "3D face as OBJ or PLY…"),
+                    (Export::View, "3D view as PNG…"),
+                ] {
+                    if ui.button(label).clicked() {
+                        self.commands.push(Command::Export(what));
+                        ui.close();
+                    }
+                }
+            });
             ui.separator();
             ui.strong(name);
+            if let Some(n) = &self.notice {
+                ui.colored_label(egui::Color32::from_rgb(120, 200, 120), n);
+            }
             if self.dialog.is_some() {
                 ui.spinner();
                 ui.label("choosing a file…");
@@ -289,7 +373,7 @@ impl eframe::App for App {
         self.poll(&ctx);
         timeline::keys(&ctx, &mut self.commands);
         let cache = self.clip.cache.clone();
-        let c = cache.lock();
+        let mut c = cache.lock();
         let available = c.frames.len();
         let dt = ctx.input(|i| i.stable_dt).min(0.1) as f64;
         self.play.tick(
@@ -299,7 +383,11 @@ impl eframe::App for App {
             c.done,
         );
         self.play.current = self.play.current.min(available.saturating_sub(1));
+        c.playhead = self.play.current;
         let entry = c.frames.get(self.play.current);
+        if entry.is_some_and(|e| e.image.is_none()) {
+            self.clip.request_image(self.play.current);
+        }
         let (name, progress, done) = (c.name.clone(), c.progress(), c.done);
         egui::Panel::top("top bar").show(ui, |ui| {
             self.top_bar(ui, &name, progress, done, available);
@@ -375,19 +463,25 @@ impl eframe::App for App {
                 video.ui(&mut cols[0], entry, clip_id, settings);
                 let input = match (entry, &fit) {
                     (Some(e), Some(Ok(f))) => {
-                        e.result.track.shape.as_ref().map(|s| view3d::Face3dInput {
-                            image: &e.image,
-                            shape2d: s,
-                            fit: f,
-                            coeff_override: over,
-                            key: (clip_id, e.result.index),
-                        })
+                        let shape = e.result.track.shape.as_ref();
+                        shape
+                            .zip(e.image.as_ref())
+                            .map(|(s, image)| view3d::Face3dInput {
+                                image,
+                                shape2d: s,
+                                fit: f,
+                                coeff_override: over,
+                                key: (clip_id, e.result.index),
+                            })
                     }
                     _ => None,
                 };
                 view3d.ui(&mut cols[1], model, input, settings);
             });
         });
+        if self.teach.open {
+            self.teach.ui(&ctx, &c, self.clip_id, self.play.current);
+        }
         drop(c);
         self.apply(&ctx, available);
         if self.play.playing {

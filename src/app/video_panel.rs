@@ -1,5 +1,6 @@
 //! The frame with what the tracker found: landmarks, contours, the detector box, the raw
-//! (unsmoothed) shape, and whether the face was tracked, lost or re-detected.
+//! (unsmoothed) shape, the truth of a synthetic clip, and whether the face was tracked, lost or
+//! re-detected.
 
 use super::state::{Entry, Settings};
 use crate::shape::{Shape, CONTOURS};
@@ -31,6 +32,10 @@ impl VideoPanel {
             ui.checkbox(&mut s.show_contours, "contours");
             ui.checkbox(&mut s.show_box, "detector box");
             ui.checkbox(&mut s.show_raw, "raw shape");
+            if entry.is_some_and(|e| e.truth.is_some()) {
+                ui.checkbox(&mut s.show_truth, "truth")
+                    .on_hover_text("the exact landmarks the synthetic clip was drawn with");
+            }
             if let Some(e) = entry {
                 let t = &e.result.track;
                 let (text, colour) = match (&t.shape, t.detected) {
@@ -56,8 +61,8 @@ impl VideoPanel {
             .texture
             .as_ref()
             .is_none_or(|(c, i, _)| *c != clip_id || *i != index);
-        if stale {
-            let img = color_image(&e.image);
+        if let (true, Some(image)) = (stale, &e.image) {
+            let img = color_image(image);
             match &mut self.texture {
                 Some((c, i, tex)) => {
                     tex.set(img, TextureOptions::LINEAR);
@@ -71,20 +76,34 @@ impl VideoPanel {
                 }
             }
         }
-        let tex = &self.texture.as_ref().expect("uploaded above").2;
-        let (w, h) = (e.image.width() as f32, e.image.height() as f32);
+        let (w, h) = (e.size.0 as f32, e.size.1 as f32);
         let avail = ui.available_size();
         let scale = (avail.x / w).min(avail.y / h).max(0.05);
         let size = egui::vec2(w * scale, h * scale);
         let (rect, _) = ui.allocate_exact_size(avail, egui::Sense::hover());
         let rect = Rect::from_center_size(rect.center(), size);
         let painter = ui.painter_at(rect);
-        painter.image(
-            tex.id(),
-            rect,
-            Rect::from_min_max(Pos2::ZERO, Pos2::new(1.0, 1.0)),
-            Color32::WHITE,
-        );
+        match (&self.texture, e.image.is_some() || !stale) {
+            (Some((_, _, tex)), true) => {
+                painter.image(
+                    tex.id(),
+                    rect,
+                    Rect::from_min_max(Pos2::ZERO, Pos2::new(1.0, 1.0)),
+                    Color32::WHITE,
+                );
+            }
+            // Out of the image budget: the loader is decoding it again.
+            _ => {
+                painter.rect_filled(rect, 0.0, Color32::from_gray(20));
+                painter.text(
+                    rect.center(),
+                    egui::Align2::CENTER_CENTER,
+                    "decoding the frame…",
+                    egui::FontId::proportional(14.0),
+                    Color32::GRAY,
+                );
+            }
+        }
         // Pixel centres (0-based) to screen.
         let to_screen =
             |p: glam::Vec2| rect.min + egui::vec2((p.x + 0.5) * scale, (p.y + 0.5) * scale);
@@ -112,6 +131,18 @@ impl VideoPanel {
                     s.show_contours,
                     true,
                     Color32::from_rgb(255, 140, 40),
+                );
+            }
+        }
+        if let Some(truth) = e.truth.as_ref().and_then(|(t, _)| t.landmarks.as_ref()) {
+            if s.show_truth {
+                draw_shape(
+                    &painter,
+                    truth,
+                    &to_screen,
+                    false,
+                    true,
+                    Color32::from_rgb(255, 80, 220),
                 );
             }
         }

@@ -40,6 +40,9 @@ pub struct View3d {
     basis_scalars: Option<(usize, Vec<f32>)>,
     /// Time of the last render + read-back, ms.
     pub render_ms: f32,
+    /// The mesh and the picture of the last render (what the exports write).
+    pub last_mesh: Option<crate::mesh::Mesh>,
+    pub last_image: Option<image::RgbaImage>,
     pub error: Option<String>,
 }
 
@@ -294,6 +297,8 @@ impl View3d {
         }
         self.tex_size = (vw, vh);
         self.last_key = key;
+        self.last_mesh = Some(m);
+        self.last_image = Some(img);
         self.render_ms = t0.elapsed().as_secs_f32() * 1e3;
         Ok(())
     }

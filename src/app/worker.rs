@@ -2,65 +2,43 @@
 //! k curves of the RMS plot), pushing each frame into the shared [`ClipCache`]. Cancelled through
 //! a flag checked between frames; dropping the [`Worker`] cancels it.
 
-use super::state::{ClipCache, Entry, Shared};
+use super::state::{Entry, Shared};
 use crate::camera::Camera;
 use crate::face3d::{self, FaceModel3d};
 use crate::fit::{pose_and_coeffs, FitOptions, FrameFit};
-use crate::meanface::embedded;
 use crate::pipeline::Pipeline;
-use crate::video::{self, Frame, FrameSource};
-use image::RgbImage;
+use crate::synth::score::compare;
+use crate::synth::{Synth, SynthOptions, SynthSource};
+use crate::video::{self, FrameSource};
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::mpsc::{channel, Receiver, Sender};
 use std::sync::Arc;
 use std::time::Instant;
 
 /// What to track.
 #[derive(Clone, Debug, PartialEq)]
 pub enum Input {
-    /// The synthetic clip of `facetrace demo`: the embedded mean face moving over a background,
-    /// leaving the frame for [`DEMO_ABSENT`].
+    /// The embedded demo: a synthetic talking head ([`SynthOptions::demo`]), truth known.
     Demo,
     File(PathBuf),
 }
 
-pub use crate::meanface::{DEMO_ABSENT, DEMO_FPS, DEMO_FRAMES, DEMO_SIZE};
+/// A clip's frames, and for the demo the generator that knows their truth.
+type Opened = (Box<dyn FrameSource>, Option<Arc<Synth>>);
 
-/// Frames are kept in memory; past this many bytes of images the worker stops.
-const MEMORY_CAP_BYTES: usize = 2 << 30;
-
-/// The demo clip's frame `t` (the same motion as `facetrace demo`).
-pub fn demo_frame(face: &RgbImage, shape: &crate::shape::Shape, t: usize) -> Frame {
-    let (rgb, _) = crate::meanface::demo_frame(face, shape, t);
-    Frame {
-        index: t,
-        timestamp_s: t as f64 / DEMO_FPS,
-        rgb,
-    }
-}
-
-enum Source {
-    Demo {
-        face: Box<RgbImage>,
-        shape: Box<crate::shape::Shape>,
-        next: usize,
-    },
-    Video(Box<dyn FrameSource>),
-}
-
-impl Source {
-    fn next(&mut self) -> crate::error::Result<Option<Frame>> {
-        match self {
-            Source::Demo { face, shape, next } => {
-                if *next >= DEMO_FRAMES {
-                    return Ok(None);
-                }
-                let f = demo_frame(face, shape, *next);
-                *next += 1;
-                Ok(Some(f))
-            }
-            Source::Video(v) => v.next_frame(),
+/// Opens what `input` names.
+fn open_input(input: &Input) -> Result<Opened, String> {
+    match input {
+        Input::Demo => {
+            let s = Synth::new(SynthOptions::demo())
+                .map(Arc::new)
+                .map_err(|e| format!("cannot make the demo clip: {e}"))?;
+            Ok((Box::new(SynthSource::new(s.clone())), Some(s)))
         }
+        Input::File(p) => video::open(p)
+            .map(|v| (v, None))
+            .map_err(|e| format!("cannot open {}: {e}", p.display())),
     }
 }
 
@@ -77,37 +55,60 @@ pub struct Worker {
     pub input: Input,
     pub cache: Shared,
     cancel: Arc<AtomicBool>,
+    /// Frames whose image fell out of the budget, to decode again.
+    reload: Sender<usize>,
 }
 
 impl Worker {
-    /// Starts tracking `input` with a fit of `k` bases; `wake` is called after every frame (the
-    /// UI's repaint request).
-    pub fn start(input: Input, k: usize, wake: impl Fn() + Send + 'static) -> Worker {
+    /// Starts tracking `input` with a fit of `k` bases, keeping at most `image_budget_bytes`
+    /// of decoded frames; `wake` is called after every frame (the UI's repaint request).
+    pub fn start(
+        input: Input,
+        k: usize,
+        image_budget_bytes: usize,
+        wake: impl Fn() + Send + Sync + 'static,
+    ) -> Worker {
         let cache = Shared::default();
+        cache.lock().image_budget_bytes = image_budget_bytes;
+        let wake = Arc::new(wake);
         let cancel = Arc::new(AtomicBool::new(false));
         {
             let mut c = cache.lock();
             c.name = match &input {
-                Input::Demo => "demo clip".into(),
+                Input::Demo => "demo clip (synthetic, truth known)".into(),
                 Input::File(p) => p
                     .file_name()
                     .map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into()),
             };
         }
-        let (c2, cancel2, input2) = (cache.clone(), cancel.clone(), input.clone());
+        let (c2, cancel2, input2, wake2) =
+            (cache.clone(), cancel.clone(), input.clone(), wake.clone());
         std::thread::Builder::new()
             .name("facetrace-track".into())
             .spawn(move || {
-                track(input2, k, &c2, &cancel2, &wake);
+                track(input2, k, &c2, &cancel2, &*wake2);
                 c2.lock().done = true;
-                wake();
+                wake2();
             })
             .expect("spawning the tracking thread");
+        let (reload, requests) = channel();
+        let (c3, input3) = (cache.clone(), input.clone());
+        std::thread::Builder::new()
+            .name("facetrace-reload".into())
+            .spawn(move || reload_frames(input3, &c3, requests, &*wake))
+            .expect("spawning the frame loader");
         Worker {
             input,
             cache,
             cancel,
+            reload,
         }
+    }
+
+    /// Asks for frame `index`'s image to be decoded again (it comes into the cache, and `wake`
+    /// is called). Requests queue up; only the newest is served.
+    pub fn request_image(&self, index: usize) {
+        let _ = self.reload.send(index);
     }
 
     pub fn cancel(&self) {
@@ -122,33 +123,19 @@ impl Drop for Worker {
 }
 
 fn track(input: Input, k: usize, cache: &Shared, cancel: &AtomicBool, wake: &dyn Fn()) {
-    let mut source = match &input {
-        Input::Demo => {
-            let (face, shape) = embedded();
-            let mut c = cache.lock();
-            c.fps = DEMO_FPS;
-            c.size = DEMO_SIZE;
-            c.total = Some(DEMO_FRAMES);
-            Source::Demo {
-                face: Box::new(face),
-                shape: Box::new(shape),
-                next: 0,
-            }
+    let (mut source, synth) = match open_input(&input) {
+        Ok(s) => s,
+        Err(e) => {
+            cache.lock().error = Some(e);
+            return;
         }
-        Input::File(p) => match video::open(p) {
-            Ok(v) => {
-                let mut c = cache.lock();
-                c.fps = v.fps();
-                c.size = v.size();
-                c.total = v.frame_count();
-                Source::Video(v)
-            }
-            Err(e) => {
-                cache.lock().error = Some(format!("cannot open {}: {e}", p.display()));
-                return;
-            }
-        },
     };
+    {
+        let mut c = cache.lock();
+        c.fps = source.fps();
+        c.size = source.size();
+        c.total = source.frame_count();
+    }
     let model: FaceModel3d = face3d::default_model();
     let m = model.num_bases();
     let k = k.min(m);
@@ -161,10 +148,9 @@ fn track(input: Input, k: usize, cache: &Shared, cancel: &AtomicBool, wake: &dyn
     let mut pipeline = Pipeline::with_fit(model.clone(), k);
     let opts = FitOptions::default();
     let mut warm: Vec<Option<FrameFit>> = vec![None; ks.len()];
-    let mut bytes = 0usize;
     while !cancel.load(Ordering::Relaxed) {
         let t0 = Instant::now();
-        let frame = match source.next() {
+        let frame = match source.next_frame() {
             Ok(Some(f)) => f,
             Ok(None) => break,
             Err(e) => {
@@ -201,33 +187,62 @@ fn track(input: Input, k: usize, cache: &Shared, cancel: &AtomicBool, wake: &dyn
             };
             curve_rms.push(rms);
         }
-        bytes += frame.rgb.as_raw().len();
         let ms = t0.elapsed().as_secs_f32() * 1e3;
         {
             let mut c = cache.lock();
+            let truth = synth.as_ref().map(|s| {
+                let t = s.truth(frame.index);
+                let e = compare(&result, &t);
+                (t, e)
+            });
+            let index = c.frames.len();
             c.frames.push(Entry {
                 result,
-                image: Arc::new(frame.rgb),
+                image: None,
+                size: frame.rgb.dimensions(),
                 curve_rms,
+                truth,
             });
+            c.store_image(index, Arc::new(frame.rgb));
             c.worker_ms.push(ms);
-            if bytes > MEMORY_CAP_BYTES {
-                c.error = Some(format!(
-                    "stopped after {} frames: the app keeps frames in memory (2 GiB cap)",
-                    c.frames.len()
-                ));
-                break;
-            }
         }
         wake();
     }
 }
 
-/// A finished cache for tests and tools: tracks `input` on this thread.
-pub fn track_blocking(input: Input, k: usize) -> ClipCache {
-    let cache = Shared::default();
-    track(input, k, &cache, &AtomicBool::new(false), &|| {});
-    let mut c = std::mem::take(&mut *cache.lock());
-    c.done = true;
-    c
+/// Serves [`Worker::request_image`] from a source of its own (opened at the first request) until
+/// the worker is dropped.
+fn reload_frames(input: Input, cache: &Shared, requests: Receiver<usize>, wake: &dyn Fn()) {
+    let mut source: Option<Box<dyn FrameSource>> = None;
+    while let Ok(mut index) = requests.recv() {
+        while let Ok(newer) = requests.try_recv() {
+            index = newer;
+        }
+        if cache
+            .lock()
+            .frames
+            .get(index)
+            .is_none_or(|e| e.image.is_some())
+        {
+            continue;
+        }
+        if source.is_none() {
+            match open_input(&input) {
+                Ok((s, _)) => source = Some(s),
+                Err(e) => {
+                    cache.lock().error = Some(format!("reloading frames: {e}"));
+                    return;
+                }
+            }
+        }
+        let src = source.as_mut().expect("opened above");
+        match src.frame_at(index) {
+            Ok(f) => cache.lock().store_image(index, Arc::new(f.rgb)),
+            Err(e) => {
+                cache.lock().error = Some(format!("reloading frame {index}: {e}"));
+                return;
+            }
+        }
+        wake();
+    }
 }

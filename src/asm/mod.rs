@@ -7,9 +7,10 @@ pub mod profile;
 pub mod regression;
 pub mod search;
 pub mod shape_model;
+pub mod trace;
 pub mod train;
 
-pub use search::{search, SearchOptions, SearchResult};
+pub use search::{search, search_traced, SearchOptions, SearchResult};
 pub use shape_model::{ShapeModel, Similarity};
 
 use crate::detect::FaceBox;

@@ -85,6 +85,7 @@ fn parse(bytes: &[u8]) -> std::result::Result<AsmModel, String> {
     }
     let n_modes = r.count("shape modes", 2 * N_POINTS as u32, false)?;
     let mean = Shape::from_flat(&r.f32s(2 * N_POINTS)?);
+    check_extent(&mean, "the mean shape")?;
     let eigenvalues = r.f32s(n_modes)?;
     if eigenvalues.iter().any(|&l| l < 0.0) {
         return Err("a shape-mode variance is negative".into());
@@ -101,6 +102,12 @@ fn parse(bytes: &[u8]) -> std::result::Result<AsmModel, String> {
         radius: r.f32()?,
         offset: Vec2::new(r.f32()?, r.f32()?),
     };
+    if !(placement.radius > 0.0) {
+        return Err(format!(
+            "box placement radius {} is not positive",
+            placement.radius
+        ));
+    }
     let len = 2 * profile_half + 1;
     let mut profiles = Vec::with_capacity(levels);
     for _ in 0..levels {
@@ -118,6 +125,7 @@ fn parse(bytes: &[u8]) -> std::result::Result<AsmModel, String> {
         None
     } else {
         let reference = Shape::from_flat(&r.f32s(2 * N_POINTS)?);
+        check_extent(&reference, "the regression reference shape")?;
         let mut stages = Vec::with_capacity(n_stages);
         for _ in 0..n_stages {
             let spacing = r.f32()?;
@@ -153,4 +161,14 @@ fn parse(bytes: &[u8]) -> std::result::Result<AsmModel, String> {
         placement,
         provenance,
     })
+}
+
+/// A shape every transform is computed from must have a finite, nonzero size: with all its
+/// points at one place (or sums that overflow) the search would divide by zero.
+fn check_extent(s: &Shape, what: &str) -> std::result::Result<(), String> {
+    let r = s.rms_radius();
+    if !(r.is_finite() && r > 1e-6) {
+        return Err(format!("{what} is degenerate (RMS radius {r})"));
+    }
+    Ok(())
 }

@@ -241,15 +241,27 @@ pub fn apply(shape: &mut Shape, to_frame: &Similarity, delta: &[f32; 2 * N_POINT
 impl Cascade {
     /// Runs every stage from `init`; returns the refined shape in image pixels.
     pub fn run(&self, img: &GrayImage, init: &Shape) -> Shape {
+        self.run_with(img, init, &mut |_, _, _| {})
+    }
+
+    /// [`Cascade::run`], calling `on_stage(stage, before, after)` after each stage.
+    pub fn run_with(
+        &self,
+        img: &GrayImage,
+        init: &Shape,
+        on_stage: &mut dyn FnMut(usize, &Shape, &Shape),
+    ) -> Shape {
         let pyr = Pyramid::new(img);
         let mut shape = *init;
         let mut phi = vec![0.0f32; FEATURES];
         let mut delta = [0.0f32; 2 * N_POINTS];
-        for stage in &self.stages {
+        for (k, stage) in self.stages.iter().enumerate() {
+            let before = shape;
             let to_frame = frame_of(&shape, &self.reference);
             features(&pyr, &shape, &to_frame, stage.spacing, &mut phi);
             predict(stage, &phi, &mut delta);
             apply(&mut shape, &to_frame, &delta);
+            on_stage(k, &before, &shape);
         }
         shape
     }

@@ -1,6 +1,7 @@
 //! ASM search (paper §1.1): coarse to fine over the pyramid, move each landmark to the best
 //! candidate along its normal, then project onto the shape model; iterate to convergence.
 
+use super::trace::{points, LandmarkStep, SearchTrace, TraceStep};
 use super::{profile, AsmModel, FaceFrame};
 use crate::gray::GrayImage;
 use crate::shape::{Shape, N_POINTS};
@@ -74,16 +75,75 @@ pub struct SearchResult {
     pub clamped: usize,
 }
 
+/// [`search`], recording every step ([`SearchTrace`]).
+pub fn search_traced(
+    model: &AsmModel,
+    img: &GrayImage,
+    init: &Shape,
+    opts: &SearchOptions,
+) -> (SearchResult, SearchTrace) {
+    let method = match (&model.cascade, opts.regression, opts.edge_weighted) {
+        (Some(_), true, _) => "regression",
+        (_, _, true) => "paper",
+        _ => "profiles",
+    };
+    let mut trace = SearchTrace {
+        method: method.into(),
+        init: points(init),
+        steps: Vec::new(),
+        result: Vec::new(),
+    };
+    let result = run_search(model, img, init, opts, Some(&mut trace));
+    trace.result = points(&result.shape);
+    (result, trace)
+}
+
 /// Fits the model to `img` starting from `init` (image pixels).
+///
+/// An `init` with a non-finite point, or so large that its size overflows f32 (beyond about
+/// 1e18), cannot be searched from: the result is `init` itself with infinite costs (a failed
+/// search, confidence 0), never NaN made here.
 pub fn search(
     model: &AsmModel,
     img: &GrayImage,
     init: &Shape,
     opts: &SearchOptions,
 ) -> SearchResult {
+    run_search(model, img, init, opts, None)
+}
+
+fn run_search(
+    model: &AsmModel,
+    img: &GrayImage,
+    init: &Shape,
+    opts: &SearchOptions,
+    mut trace: Option<&mut SearchTrace>,
+) -> SearchResult {
+    if !init.is_finite() || !init.rms_radius().is_finite() {
+        return SearchResult {
+            shape: *init,
+            profile_cost: f32::INFINITY,
+            shape_cost: f32::INFINITY,
+            iterations: 0,
+            clamped: 0,
+        };
+    }
     match (&model.cascade, opts.regression) {
         (Some(cascade), true) => {
-            let shape = cascade.run(img, init);
+            let shape = cascade.run_with(img, init, &mut |stage, before, after| {
+                if let Some(t) = trace.as_deref_mut() {
+                    let after = points(after);
+                    t.steps.push(TraceStep {
+                        level: stage,
+                        iteration: 0,
+                        before: points(before),
+                        targets: after.clone(),
+                        after,
+                        clamped_modes: Vec::new(),
+                        landmarks: Vec::new(),
+                    });
+                }
+            });
             let proj = model.shape.project(&shape, None, opts.b_limit);
             SearchResult {
                 shape,
@@ -93,7 +153,7 @@ pub fn search(
                 clamped: proj.clamped,
             }
         }
-        _ => profile_search(model, img, init, opts),
+        _ => profile_search(model, img, init, opts, trace),
     }
 }
 
@@ -127,6 +187,7 @@ fn profile_search(
     img: &GrayImage,
     init: &Shape,
     opts: &SearchOptions,
+    mut trace: Option<&mut SearchTrace>,
 ) -> SearchResult {
     let config = &model.config;
     let frame = FaceFrame::for_shape(init, config);
@@ -144,8 +205,9 @@ fn profile_search(
     for level in (0..opts.levels.clamp(1, config.levels)).rev() {
         let limg = &pyr[level];
         let models = &model.profiles[level];
-        for _ in 0..opts.max_iters_per_level {
+        for iteration in 0..opts.max_iters_per_level {
             iterations += 1;
+            let mut steps: Vec<LandmarkStep> = Vec::new();
             let mut ls = cur;
             for p in ls.0.iter_mut() {
                 *p = profile::to_level(*p, level);
@@ -158,23 +220,50 @@ fn profile_search(
                 let n = normals[i];
                 profile::derivatives(limg, ls[i], n, span, &mut long);
                 let mut best = (f32::INFINITY, 0isize, f32::INFINITY);
+                let mut step = trace.is_some().then(|| LandmarkStep {
+                    normal: [n.x, n.y],
+                    offsets: Vec::new(),
+                    mahalanobis: Vec::new(),
+                    edge: Vec::new(),
+                    score: Vec::new(),
+                    chosen: 0,
+                    profile: Vec::new(),
+                    mean_profile: models[i].mean.clone(),
+                });
                 for j in 0..=2 * ns {
                     let w = &mut window[..len];
                     w.copy_from_slice(&long[j..j + len]);
                     profile::normalise(w);
                     let d = models[i].mahalanobis(w);
                     let offset = j as isize - ns as isize;
+                    let q = ls[i] + n * offset as f32;
+                    // The Sobel magnitude is only read where it weighs the score or is traced.
+                    let edge = if opts.edge_weighted || step.is_some() {
+                        limg.sobel_at(q.x.round() as isize, q.y.round() as isize)
+                    } else {
+                        0.0
+                    };
                     let score = if opts.edge_weighted {
-                        let q = ls[i] + n * offset as f32;
-                        let edge = limg.sobel_at(q.x.round() as isize, q.y.round() as isize);
                         (opts.edge_c - edge).max(1.0) * d
                     } else {
                         d
                     };
-                    if score < best.0 {
+                    let improved = score < best.0;
+                    if improved {
                         best = (score, offset, d);
                     }
+                    if let Some(st) = step.as_mut() {
+                        st.offsets.push(offset as i32);
+                        st.mahalanobis.push(d);
+                        st.edge.push(edge);
+                        st.score.push(score);
+                        if improved {
+                            st.chosen = j;
+                            st.profile = w.to_vec();
+                        }
+                    }
                 }
+                steps.extend(step);
                 if best.1.unsigned_abs() * 2 <= ns {
                     close += 1;
                 }
@@ -186,6 +275,29 @@ fn profile_search(
                 *p = profile::from_level(*p, level);
             }
             let proj = model.shape.project(&target, None, opts.b_limit);
+            if let Some(t) = trace.as_deref_mut() {
+                let limits = model
+                    .shape
+                    .eigenvalues
+                    .iter()
+                    .map(|l| opts.b_limit * l.sqrt());
+                t.steps.push(TraceStep {
+                    level,
+                    iteration,
+                    before: points(&frame.to_image(&cur)),
+                    targets: points(&frame.to_image(&target)),
+                    after: points(&frame.to_image(&proj.shape)),
+                    clamped_modes: proj
+                        .b
+                        .iter()
+                        .zip(limits)
+                        .enumerate()
+                        .filter(|(_, (b, lim))| b.abs() >= lim * (1.0 - 1e-5))
+                        .map(|(j, _)| j)
+                        .collect(),
+                    landmarks: steps,
+                });
+            }
             cur = proj.shape;
             last = Some(proj);
             if close as f32 >= opts.converged_fraction * N_POINTS as f32 {

@@ -1,6 +1,7 @@
 //! The point distribution model: generalised Procrustes alignment of the training shapes, PCA of
 //! the aligned shapes, and the projection of a found shape onto the model (paper eq. 1).
 
+use crate::error::{Error, Result};
 use crate::shape::{Shape, N_POINTS};
 use glam::Vec2;
 
@@ -33,6 +34,8 @@ impl Similarity {
         out
     }
 
+    /// The inverse transform. `a` must be nonzero: a similarity of scale 0 (what [`align`] gives
+    /// onto a shape with all its points at one place) has none, and its inverse is not finite.
     pub fn inverse(&self) -> Similarity {
         let inv_a = Vec2::new(self.a.x, -self.a.y) / self.a.length_squared();
         Similarity {
@@ -43,7 +46,19 @@ impl Similarity {
 }
 
 /// The least-squares similarity taking `from` onto `to`, with per-point weights.
+///
+/// Degenerate input gives a finite answer, never NaN: `from` with all its (weighted) points at
+/// one place gives the translation between the centroids; `to` with all its points at one place
+/// gives scale 0 onto that point (which has no inverse); a non-finite point or weight in either,
+/// or coordinates so large that the sums overflow f32 (beyond about 1e18), give
+/// [`Similarity::IDENTITY`].
 pub fn align(from: &Shape, to: &Shape, weights: Option<&[f32; N_POINTS]>) -> Similarity {
+    if !from.is_finite()
+        || !to.is_finite()
+        || weights.is_some_and(|w| !w.iter().all(|v| v.is_finite()))
+    {
+        return Similarity::IDENTITY;
+    }
     let w = |i: usize| weights.map_or(1.0, |w| w[i]);
     let total: f32 = (0..N_POINTS).map(w).sum::<f32>().max(1e-12);
     let cf = (0..N_POINTS).map(|i| from[i] * w(i)).sum::<Vec2>() / total;
@@ -56,20 +71,35 @@ pub fn align(from: &Shape, to: &Shape, weights: Option<&[f32; N_POINTS]>) -> Sim
         cross += w(i) * f.perp_dot(t);
         norm += w(i) * f.length_squared();
     }
-    if norm < 1e-12 {
-        return Similarity {
+    // Spread at the level of the centroid's rounding is no extent: a shape of coinciding points.
+    let spread = (norm / total).sqrt();
+    let sim = if norm < 1e-12 || spread <= 1e-5 * cf.abs().max_element() {
+        Similarity {
             a: Vec2::X,
             t: ct - cf,
-        };
-    }
-    let a = Vec2::new(dot, cross) / norm;
-    Similarity {
-        a,
-        t: ct - a.rotate(cf),
+        }
+    } else {
+        let a = Vec2::new(dot, cross) / norm;
+        Similarity {
+            a,
+            t: ct - a.rotate(cf),
+        }
+    };
+    if norm.is_finite()
+        && dot.is_finite()
+        && cross.is_finite()
+        && sim.a.is_finite()
+        && sim.t.is_finite()
+    {
+        sim
+    } else {
+        Similarity::IDENTITY
     }
 }
 
-/// The shape centred on its centroid and scaled to unit Frobenius norm.
+/// The shape centred on its centroid and scaled to unit Frobenius norm. A shape with all its
+/// points at one place comes back as the zero shape; a non-finite one stays non-finite (check
+/// [`Shape::is_finite`], or use [`procrustes`], which reports both).
 pub fn normalised(s: &Shape) -> Shape {
     let c = s.centroid();
     let mut out = *s;
@@ -77,10 +107,13 @@ pub fn normalised(s: &Shape) -> Shape {
         *p -= c;
     }
     let norm = out.0.iter().map(|p| p.length_squared()).sum::<f32>().sqrt();
-    if norm > 0.0 {
+    // What is left of coinciding points after subtracting the centroid is its rounding.
+    if norm > 0.0 && norm > 1e-5 * (N_POINTS as f32).sqrt() * c.abs().max_element() {
         for p in out.0.iter_mut() {
             *p /= norm;
         }
+    } else if norm.is_finite() {
+        out = Shape::default();
     }
     out
 }
@@ -88,7 +121,38 @@ pub fn normalised(s: &Shape) -> Shape {
 /// Generalised Procrustes alignment: every shape rotated, scaled and translated onto a common
 /// mean (centred, unit norm), iterated until the mean stops moving. Returns the aligned shapes
 /// and their mean.
-pub fn procrustes(shapes: &[Shape]) -> (Vec<Shape>, Shape) {
+///
+/// Errors: [`Error::Numeric`] for no shapes, or a shape with a non-finite point, with all its
+/// points at one place (it has no orientation or scale to align) or too large for f32 sums.
+pub fn procrustes(shapes: &[Shape]) -> Result<(Vec<Shape>, Shape)> {
+    let bad = |msg: String| Error::Numeric {
+        stage: "Procrustes alignment",
+        msg,
+    };
+    if shapes.is_empty() {
+        return Err(bad("no shapes to align".into()));
+    }
+    for (k, s) in shapes.iter().enumerate() {
+        if !s.is_finite() {
+            return Err(bad(format!("shape {k} has a non-finite point")));
+        }
+        // Relative to the coordinates' size, so that tiny but real shapes still pass.
+        let size =
+            s.0.iter()
+                .map(|p| p.abs().max_element())
+                .fold(0.0, f32::max);
+        if !s.rms_radius().is_finite() {
+            return Err(bad(format!(
+                "shape {k} has coordinates too large to align (up to {size:e})"
+            )));
+        }
+        if !(s.rms_radius() > 1e-6 * size.max(1e-30)) {
+            return Err(bad(format!(
+                "shape {k} has all its points at one place (RMS radius {})",
+                s.rms_radius()
+            )));
+        }
+    }
     let mut mean = normalised(&shapes[0]);
     let mut aligned: Vec<Shape> = shapes.to_vec();
     for _ in 0..20 {
@@ -109,7 +173,7 @@ pub fn procrustes(shapes: &[Shape]) -> (Vec<Shape>, Shape) {
     for (a, s) in aligned.iter_mut().zip(shapes) {
         *a = align(s, &mean, None).apply_shape(s);
     }
-    (aligned, mean)
+    Ok((aligned, mean))
 }
 
 /// PCA of aligned shapes: `x ≈ mean + Σ bⱼ φⱼ`.
@@ -126,7 +190,23 @@ pub struct ShapeModel {
 impl ShapeModel {
     /// Trains on Procrustes-aligned shapes, keeping the modes that explain `keep` (e.g. 0.98) of
     /// the variance. Also returns the variance share of each kept mode.
-    pub fn train(aligned: &[Shape], mean: &Shape, keep: f64) -> (ShapeModel, Vec<f64>) {
+    ///
+    /// Errors: [`Error::Numeric`] for no shapes or a non-finite point (the eigen-solver would
+    /// not converge on NaN).
+    pub fn train(aligned: &[Shape], mean: &Shape, keep: f64) -> Result<(ShapeModel, Vec<f64>)> {
+        let bad = |msg: String| Error::Numeric {
+            stage: "shape model (PCA)",
+            msg,
+        };
+        if aligned.is_empty() {
+            return Err(bad("no shapes to train on".into()));
+        }
+        if !mean.is_finite() {
+            return Err(bad("the mean shape has a non-finite point".into()));
+        }
+        if let Some(k) = aligned.iter().position(|s| !s.is_finite()) {
+            return Err(bad(format!("shape {k} has a non-finite point")));
+        }
         let d = 2 * N_POINTS;
         let mean_flat = mean.to_flat();
         let mut cov = nalgebra::DMatrix::<f64>::zeros(d, d);
@@ -163,14 +243,14 @@ impl ShapeModel {
             shares.push(lambda / total);
             explained += lambda;
         }
-        (
+        Ok((
             ShapeModel {
                 mean: *mean,
                 modes,
                 eigenvalues,
             },
             shares,
-        )
+        ))
     }
 
     /// `mean + Σ bⱼ φⱼ` in model coordinates.
@@ -203,6 +283,9 @@ impl ShapeModel {
     /// (each limited to ±`limit`·√λ) whose instance best matches `target`, with optional
     /// per-point weights. Returns the plausible shape in image space, the pose, `b`, and
     /// how many parameters hit their limit.
+    ///
+    /// A target with a non-finite point, or with all its points at one place, has no shape to
+    /// recover: the result is `b = 0` and the target itself, never NaN made here.
     pub fn project(
         &self,
         target: &Shape,
@@ -214,9 +297,18 @@ impl ShapeModel {
         for _ in 0..3 {
             let x = self.instance(&b);
             let pose = align(&x, target, weights);
+            let inv = pose.inverse();
+            if !target.is_finite() || !(inv.a.is_finite() && inv.t.is_finite()) {
+                return Projection {
+                    shape: *target,
+                    pose,
+                    b: vec![0.0; self.modes.len()],
+                    clamped: 0,
+                };
+            }
             // Target in model coordinates, projected into the tangent space of the mean so
             // that scale changes are not mistaken for shape changes.
-            let y = pose.inverse().apply_shape(target);
+            let y = inv.apply_shape(target);
             let yc = y.centroid();
             let mut yt = y;
             for p in yt.0.iter_mut() {

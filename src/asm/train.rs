@@ -252,8 +252,8 @@ pub fn train(
         }
         progress(done + 1, faces.len());
     }
-    let (aligned, mean) = super::shape_model::procrustes(&shapes);
-    let (shape_model, mode_shares) = ShapeModel::train(&aligned, &mean, opts.keep_variance);
+    let (aligned, mean) = super::shape_model::procrustes(&shapes)?;
+    let (shape_model, mode_shares) = ShapeModel::train(&aligned, &mean, opts.keep_variance)?;
     if radii.is_empty() {
         return Err(Error::Invalid(
             "the face detector found none of the training faces; cannot learn where faces sit in its boxes"

@@ -51,6 +51,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             t.rows.len(),
             lost
         );
+        if lost == t.rows.len() {
+            anyhow::bail!("{}: the track has no tracked frame", track.display());
+        }
         (t.shapes(), format!("the track {}", file_name(track)))
     } else {
         let mut shapes = Vec::new();

@@ -1,57 +1,124 @@
 //! `facetrace demo`, the headless twin of the app's embedded default (and what `facetrace` runs
-//! without the `gui` feature or a display): the whole method on a clip it makes from its
-//! embedded mean face, with the truth known, so every number can be checked.
+//! without the `gui` feature or a display): the whole method (detect, track, fit) on a
+//! synthetic talking head, scored against its exact truth.
 
-use facetrace::meanface::{demo_frame, embedded, DEMO_ABSENT, DEMO_FPS, DEMO_FRAMES};
-use facetrace::metrics::{nme, summarise};
-use facetrace::pipeline::Pipeline;
-use facetrace::video::Frame;
+use super::synth::SynthArgs;
+use super::track::{Tally, TrackerArgs};
+use facetrace::pipeline::{FitStage, Pipeline};
+use facetrace::synth::score::Scorecard;
+use facetrace::synth::Synth;
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// Frames of the generated clip (25 fps).
-    #[arg(long, default_value_t = DEMO_FRAMES)]
-    frames: usize,
+    #[command(flatten)]
+    clip: SynthArgs,
     /// Basis count of the 3D fit.
     #[arg(long, default_value_t = 10)]
     k: usize,
+    #[command(flatten)]
+    tracker: TrackerArgs,
     /// Write every frame with its landmarks drawn (PNG) into this folder.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Write the per-frame errors (and the true head angles) as CSV.
+    #[arg(long)]
+    errors: Option<PathBuf>,
+    /// Print the scores as one JSON object instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Mean, median and 95th percentile of a set of errors that are not NME (degrees, cm).
+fn spread(s: &facetrace::metrics::ErrorSummary) -> serde_json::Value {
+    serde_json::json!({"count": s.count, "mean": s.mean, "median": s.median, "p95": s.p95})
+}
+
+/// Resident and peak memory of this process in MB (Linux; None elsewhere).
+fn memory_mb() -> Option<(f64, f64)> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let field = |name: &str| -> Option<f64> {
+        let line = status.lines().find(|l| l.starts_with(name))?;
+        let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+        Some(kb / 1024.0)
+    };
+    Some((field("VmRSS:")?, field("VmHWM:")?))
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let frames = a.frames;
-    let (face, shape) = embedded();
-    let mut pipeline = Pipeline::with_fit(facetrace::face3d::default_model(), a.k);
+    let start = std::time::Instant::now();
+    let synth = Synth::new(a.clip.options())?;
+    let model = synth.model.clone();
+    if a.k > model.num_bases() {
+        anyhow::bail!(
+            "--k {}: the model has only {} bases",
+            a.k,
+            model.num_bases()
+        );
+    }
+    let mut pipeline = Pipeline {
+        tracker: a.tracker.tracker()?,
+        fit: Some(FitStage::new(model, a.k, Default::default(), None)),
+    };
     if let Some(d) = &a.out {
         std::fs::create_dir_all(d).map_err(|e| anyhow::anyhow!("{}: {e}", d.display()))?;
     }
-    println!("facetrace demo: {frames} frames of the embedded mean face moving over a background (it leaves for frames {}-{}); detect, track, fit with k = {}", DEMO_ABSENT.start, DEMO_ABSENT.end - 1, a.k);
-    let mut tally = super::track::Tally::default();
-    let (mut errors, mut rms, mut false_tracks, mut reacquired) = (Vec::new(), Vec::new(), 0, None);
-    for t in 0..frames {
-        let (rgb, truth) = demo_frame(&face, &shape, t);
-        let frame = Frame {
-            index: t,
-            timestamp_s: t as f64 / DEMO_FPS,
-            rgb,
-        };
-        let r = pipeline.process(&frame, 0.0);
+    let o = &synth.options;
+    if !a.json {
+        println!(
+            "facetrace demo: {} frames ({} x {}) of a synthetic talking head, the face away for {}; detect, track, fit with k = {}",
+            o.frames,
+            o.size.0,
+            o.size.1,
+            o.absent.as_ref().map_or("none".into(), |r| format!("frames {}..{}", r.start, r.end)),
+            a.k
+        );
+        for e in &synth.expressions {
+            println!(
+                "  expression {:>10}: the bases carry {:.0} % of its intended motion",
+                e.name,
+                100.0 * e.carried
+            );
+        }
+    }
+    let mut tally = Tally::default();
+    let mut score = Scorecard::default();
+    let (mut rms, mut render_ms, mut first_frame_s) = (Vec::new(), 0.0, None);
+    let mut rss_samples = Vec::new();
+    let mut bar = super::progress::Progress::new("demo");
+    // Per-frame rows only when asked for: a long clip would otherwise grow them in memory.
+    let mut errors_csv = a.errors.as_ref().map(|_| {
+        String::from(
+            "frame,pitch_deg,yaw_deg,roll_deg,tracked,nme,rotation_deg,translation_cm,rms_px\n",
+        )
+    });
+    for t in 0..o.frames {
+        let t0 = std::time::Instant::now();
+        let (frame, truth) = synth.frame(t);
+        let decode_ms = t0.elapsed().as_secs_f64() * 1e3;
+        render_ms += decode_ms;
+        let r = pipeline.process(&frame, decode_ms);
+        first_frame_s.get_or_insert(start.elapsed().as_secs_f64());
         tally.add(&r);
-        match (&r.track.shape, &truth) {
-            (Some(found), Some(truth)) => {
-                errors.push(nme(found, truth));
-                if t >= DEMO_ABSENT.end && reacquired.is_none() {
-                    reacquired = Some(t - DEMO_ABSENT.end);
-                }
-            }
-            (Some(_), None) => false_tracks += 1,
-            _ => {}
+        score.add(&r, &truth);
+        if let Some(csv) = errors_csv.as_mut() {
+            let e = score.errors.last().copied().unwrap_or_default();
+            let opt = |v: Option<f32>| v.map_or(String::new(), |v| format!("{v:.4}"));
+            let [pitch, yaw, roll] = truth.pose.angles_deg;
+            csv.push_str(&format!(
+                "{t},{pitch:.2},{yaw:.2},{roll:.2},{},{},{},{},{}\n",
+                r.track.shape.is_some() as u8,
+                opt(e.nme),
+                opt(e.rotation_deg),
+                opt(e.translation_cm),
+                opt(r.fit.as_ref().map(|f| f.rms_px))
+            ));
         }
         if let Some(f) = &r.fit {
             rms.push(f.rms_px);
+        }
+        if t % 500 == 0 {
+            rss_samples.extend(memory_mb().map(|m| m.0));
         }
         if let Some(d) = &a.out {
             let mut canvas = frame.rgb.clone();
@@ -63,25 +130,68 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 .save(&p)
                 .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
         }
+        if !a.json {
+            bar.update(t + 1, o.frames);
+        }
+    }
+    if let (Some(p), Some(csv)) = (&a.errors, &errors_csv) {
+        std::fs::write(p, csv).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+    }
+    let (nme, rot, trans) = (score.nme(), score.rotation(), score.translation());
+    let mean_rms = rms.iter().sum::<f32>() / rms.len().max(1) as f32;
+    let memory = memory_mb();
+    if a.json {
+        let j = serde_json::json!({
+            "frames": o.frames,
+            "tracked": tally.tracked,
+            "absent": score.absent,
+            "false_tracks": score.false_tracks(),
+            "missed": score.missed(),
+            "reacquired_after": score.reacquired_after,
+            "nme": nme,
+            "rotation_deg": spread(&rot),
+            "translation_cm": spread(&trans),
+            "rms_px_mean": mean_rms,
+            "render_ms_per_frame": render_ms / o.frames.max(1) as f64,
+            "first_frame_s": first_frame_s,
+            "rss_mb_samples": rss_samples,
+            "peak_rss_mb": memory.map(|m| m.1),
+        });
+        println!("{j}");
+        return Ok(());
     }
     tally.print();
-    let e = summarise(&errors);
     println!(
-        "landmarks against the truth: NME mean {:.2} %, median {:.2} %, worst {:.2} %",
-        100.0 * e.mean,
-        100.0 * e.median,
-        100.0 * errors.iter().cloned().fold(0.0, f32::max)
+        "landmarks against the truth: NME mean {:.2} %, median {:.2} %, p95 {:.2} %, failures (> 8 %) {:.1} %",
+        100.0 * nme.mean,
+        100.0 * nme.median,
+        100.0 * nme.p95,
+        100.0 * nme.failure_rate
     );
     println!(
-        "frames without a face: {} of {} reported lost; re-acquired {} after the face returned",
-        DEMO_ABSENT.len() - false_tracks,
-        DEMO_ABSENT.len(),
-        reacquired.map_or("never".to_string(), |d| format!("{d} frame(s)"))
+        "head pose against the truth: rotation error mean {:.2}°, median {:.2}°, p95 {:.2}°; translation error mean {:.2} cm",
+        rot.mean, rot.median, rot.p95, trans.mean
     );
-    let mean_rms = rms.iter().sum::<f32>() / rms.len().max(1) as f32;
     println!(
-        "3D fit: mean RMS reprojection error {mean_rms:.2} px over {} frames",
-        rms.len()
+        "frames without a face: {} of {} reported lost; face missed on {} frames where it was; re-acquired {} after it returned",
+        score.absent - score.false_tracks(),
+        score.absent,
+        score.missed(),
+        score
+            .reacquired_after
+            .iter()
+            .map(|d| d.map_or("never".to_string(), |d| format!("{d} frame(s)")))
+            .collect::<Vec<_>>()
+            .join(", ")
     );
+    println!(
+        "3D fit: mean RMS reprojection error {mean_rms:.2} px over {} frames; rendering {:.2} ms per frame; first frame after {:.2} s",
+        rms.len(),
+        render_ms / o.frames.max(1) as f64,
+        first_frame_s.unwrap_or(0.0)
+    );
+    if let Some((rss, peak)) = memory {
+        println!("memory: resident {rss:.0} MB, peak {peak:.0} MB");
+    }
     Ok(())
 }

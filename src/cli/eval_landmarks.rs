@@ -131,6 +131,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
     }
     let s = summarise(&errors);
+    if s.non_finite > 0 {
+        eprintln!(
+            "warning: {} faces gave a non-finite error and are left out of the statistics",
+            s.non_finite
+        );
+    }
     let n = faces.len() as f64;
     let summary = Summary {
         faces: faces.len(),

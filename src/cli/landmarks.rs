@@ -19,6 +19,9 @@ pub struct Args {
     /// `paper`: the paper's edge-weighted search; `default`: facetrace's.
     #[arg(long, default_value = "default")]
     mode: super::eval_landmarks::Mode,
+    /// Write the search's trace (every level, iteration and landmark) as JSON.
+    #[arg(long)]
+    trace: Option<PathBuf>,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
@@ -36,9 +39,20 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         anyhow::bail!("{}: no face found", a.image.display());
     };
     let opts: SearchOptions = a.mode.options();
+    let init = model.shape_in_box(face);
     let t = std::time::Instant::now();
-    let found = facetrace::asm::search(&model, &gray, &model.shape_in_box(face), &opts);
+    let found = facetrace::asm::search(&model, &gray, &init, &opts);
     let ms = t.elapsed().as_secs_f64() * 1e3;
+    if let Some(p) = &a.trace {
+        let (_, trace) = facetrace::asm::search_traced(&model, &gray, &init, &opts);
+        let json = serde_json::to_string(&trace)?;
+        std::fs::write(p, json).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+        println!(
+            "trace: {} steps written to {}",
+            trace.steps.len(),
+            p.display()
+        );
+    }
     println!(
         "{}: {} face(s); landmarks in {ms:.2} ms, {} iterations, profile cost {:.3}, shape cost {:.3}",
         a.image.display(),

@@ -24,6 +24,7 @@ pub mod progress;
 #[cfg(feature = "gui")]
 mod render;
 mod rms_vs_k;
+mod synth;
 mod track;
 mod train_asm;
 mod video_info;
@@ -47,7 +48,7 @@ pub struct Cli {
 
 #[derive(Subcommand)]
 pub enum Command {
-    /// The whole method on a clip made from the embedded mean face, truth known (headless; the
+    /// The whole method on a synthetic talking head, scored against its truth (headless; the
     /// default without the `gui` feature or a display).
     Demo(demo::Args),
     /// The desktop app: a video (or the demo clip), its landmarks, the 3D face, the RMS plot.
@@ -80,6 +81,8 @@ pub enum Command {
     EvalNrsfm(eval_nrsfm::Args),
     /// Time of NRSfM on synthetic data (default 5000 frames, 20 bases).
     BenchNrsfm(bench_nrsfm::Args),
+    /// A synthetic talking head with exact truth: PNG frames or Y4M, and a truth CSV.
+    Synth(synth::Args),
     /// One frame's textured 3D face as OBJ + MTL + PNG and a coloured PLY (headless).
     ExportMesh(export_mesh::Args),
     /// One frame's 3D face rendered offscreen (wgpu) to PNG: orbit or camera view, textured,
@@ -129,6 +132,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::BuildBases(a) => build_bases::run(a),
         Command::EvalNrsfm(a) => eval_nrsfm::run(a),
         Command::BenchNrsfm(a) => bench_nrsfm::run(a),
+        Command::Synth(a) => synth::run(a),
         Command::ExportMesh(a) => export_mesh::run(a),
         #[cfg(feature = "gui")]
         Command::Render(a) => render::run(a),

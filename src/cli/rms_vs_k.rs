@@ -413,6 +413,17 @@ pub fn read_track(path: &Path, fps: f64) -> anyhow::Result<Track> {
         .map(|r| r.frame as usize + 1)
         .max()
         .unwrap_or(0);
+    // The layout is sized by the largest frame number: one forged number must not make it
+    // absurd. Lost frames may be missing (dlib's dialect), but not whole hours of them.
+    let limit = 16 * file.rows.len() + 100_000;
+    if frames > limit {
+        anyhow::bail!(
+            "{}: frame number {} in a track of {} rows: the frame numbers are not those of one video",
+            path.display(),
+            frames - 1,
+            file.rows.len()
+        );
+    }
     let mut track = Track {
         shapes: vec![None; frames],
         times: (0..frames).map(|f| f as f64 / fps).collect(),

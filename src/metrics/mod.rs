@@ -7,7 +7,8 @@ pub use shape3d::*;
 use crate::shape::Shape;
 
 /// 300-W normalised mean error: mean point-to-point error over the outer-eye-corner distance of
-/// the truth.
+/// the truth. A truth whose eye corners coincide is divided by 1e-6 instead (a huge error, a
+/// failure); a non-finite point gives a non-finite error, which [`summarise`] counts apart.
 pub fn nme(estimate: &Shape, truth: &Shape) -> f32 {
     estimate.mean_distance(truth) / truth.outer_eye_distance().max(1e-6)
 }
@@ -25,9 +26,14 @@ pub struct ErrorSummary {
     pub failure_rate: f32,
     /// Area under the cumulative error curve up to 8 %, divided by 0.08 (1 = every face perfect).
     pub auc_08: f32,
+    /// Errors that were NaN or infinite (a failed estimate), left out of everything above.
+    pub non_finite: usize,
 }
 
+/// The statistics of the finite errors (`count` of them); with none, `count` is 0 and every
+/// statistic is NaN (there is nothing to average).
 pub fn summarise(errors: &[f32]) -> ErrorSummary {
+    let non_finite = errors.iter().filter(|v| !v.is_finite()).count();
     let mut e: Vec<f32> = errors.iter().copied().filter(|v| v.is_finite()).collect();
     e.sort_by(|a, b| a.total_cmp(b));
     let n = e.len();
@@ -39,6 +45,7 @@ pub fn summarise(errors: &[f32]) -> ErrorSummary {
             p95: f32::NAN,
             failure_rate: f32::NAN,
             auc_08: f32::NAN,
+            non_finite,
         };
     }
     let quantile = |q: f32| e[((q * (n - 1) as f32).round() as usize).min(n - 1)];
@@ -59,11 +66,12 @@ pub fn summarise(errors: &[f32]) -> ErrorSummary {
         p95: quantile(0.95),
         failure_rate: e.iter().filter(|&&v| v > FAILURE_NME).count() as f32 / n as f32,
         auc_08: auc,
+        non_finite,
     }
 }
 
 /// The cumulative error distribution: (error, fraction of faces with at most that error),
-/// for plotting.
+/// for plotting. Non-finite errors are left out; with no finite error every fraction is 0.
 pub fn cumulative_curve(errors: &[f32], max_error: f32, steps: usize) -> Vec<(f64, f64)> {
     let mut e: Vec<f32> = errors.iter().copied().filter(|v| v.is_finite()).collect();
     e.sort_by(|a, b| a.total_cmp(b));
@@ -78,13 +86,16 @@ pub fn cumulative_curve(errors: &[f32], max_error: f32, steps: usize) -> Vec<(f6
 
 /// Jitter (DESIGN.md §3): RMS, over points and over every run of three consecutive tracked
 /// frames, of the second difference ‖x(t+1) − 2x(t) + x(t−1)‖, in pixels. None when no run of
-/// three exists.
+/// three exists. A shape with a non-finite point counts as a lost frame.
 pub fn jitter(track: &[Option<Shape>]) -> Option<f32> {
     let (mut sum, mut n) = (0.0f64, 0usize);
     for w in track.windows(3) {
         if let [Some(a), Some(b), Some(c)] = w {
+            if !(a.is_finite() && b.is_finite() && c.is_finite()) {
+                continue;
+            }
             for i in 0..crate::shape::N_POINTS {
-                sum += (c[i] - 2.0 * b[i] + a[i]).length_squared() as f64;
+                sum += (c[i] - 2.0 * b[i] + a[i]).as_dvec2().length_squared();
                 n += 1;
             }
         }

@@ -44,7 +44,8 @@ where
 
 /// Pose error in degrees: the angle of `R_trueᵀ · R_est`, in [0, 180]. Computed from the
 /// chordal distance (`‖R_true − R_est‖_F = 2√2 · sin(θ/2)`), which stays accurate for small
-/// angles where `acos` of the trace does not.
+/// angles where `acos` of the trace does not. NaN if either matrix has a non-finite entry (there
+/// is no angle to give).
 pub fn rotation_error_deg(r_true: &Mat3, r_est: &Mat3) -> f32 {
     let d = r_true.as_dmat3() - r_est.as_dmat3();
     let chord =

@@ -190,12 +190,7 @@ impl View {
             View::Camera { camera, frame_size } => {
                 let sx = width as f32 / frame_size.0 as f32;
                 let sy = height as f32 / frame_size.1 as f32;
-                let scaled = Camera::new(
-                    camera.fx * sx,
-                    camera.fy * sy,
-                    (camera.cx + 0.5) * sx - 0.5,
-                    (camera.cy + 0.5) * sy - 0.5,
-                );
+                let scaled = camera.scaled(sx, sy);
                 let (c, r) = mesh.bounding_sphere();
                 let near = (c.z - 2.0 * r).max(0.5);
                 let far = (c.z + 2.0 * r).max(near + 1.0);

@@ -20,11 +20,13 @@ use crate::error::{Error, Result};
 pub mod folder;
 pub mod gif;
 pub mod mp4;
+pub mod mp4_writer;
 pub mod y4m;
 
 #[cfg(feature = "ffmpeg")]
 pub mod ffmpeg;
 
+pub use mp4_writer::Mp4Writer;
 pub use y4m::{Y4mChroma, Y4mWriter};
 
 /// Largest width or height accepted from any container (checked before allocating frames).

@@ -4,8 +4,10 @@
 //! re_mp4 trusts the counts it reads, so before handing it a file we walk the box tree ourselves:
 //! every box must fit inside its parent and the total sample count must be plausible for the
 //! file's size. Otherwise a few forged bytes could make it build a list of billions of samples.
-//! Its remaining panics and OpenH264's are caught, and the decoder is dropped after one.
+//! Its remaining panics and OpenH264's are caught (without the panic message reaching stderr),
+//! and the decoder is dropped after one.
 
+use std::cell::Cell;
 use std::collections::VecDeque;
 use std::fs::File;
 use std::io::{BufReader, Read, Seek, SeekFrom};
@@ -101,7 +103,7 @@ impl Mp4Source {
         file.seek(SeekFrom::Start(0))
             .map_err(|e| Error::io(path, e))?;
         let reader = BufReader::new(file.try_clone().map_err(|e| Error::io(path, e))?);
-        let parsed = catch_unwind(AssertUnwindSafe(|| re_mp4::Mp4::read(reader, parse_len)));
+        let parsed = quietly(|| re_mp4::Mp4::read(reader, parse_len));
         let mp4 = match parsed {
             Ok(Ok(m)) => m,
             Ok(Err(e)) => return Err(video_err(path, format!("MP4 index unreadable: {e}")).into()),
@@ -301,11 +303,11 @@ impl Mp4Source {
         let convert = self.next_out >= self.skip_until;
         let dec = self.decoder.as_mut().expect("decoder was just created");
         let packet = &self.packet;
-        let out = catch_unwind(AssertUnwindSafe(|| match dec.decode(packet) {
+        let out = quietly(|| match dec.decode(packet) {
             Ok(Some(yuv)) => to_rgb(&yuv, w, h, convert).map(Some),
             Ok(None) => Ok(None),
             Err(e) => Err(format!("H.264 decoder error: {e}")),
-        }));
+        });
         self.next_sample += 1;
         match out {
             Ok(Ok(Some(img))) => {
@@ -355,7 +357,7 @@ impl Mp4Source {
             let (w, h) = (self.info.width, self.info.height);
             let skip_until = self.skip_until;
             let first = self.next_out;
-            let out = catch_unwind(AssertUnwindSafe(|| -> std::result::Result<_, String> {
+            let out = quietly(|| -> std::result::Result<_, String> {
                 let frames = dec
                     .flush_remaining()
                     .map_err(|e| format!("H.264 decoder error while draining: {e}"))?;
@@ -364,7 +366,7 @@ impl Mp4Source {
                     .enumerate()
                     .map(|(k, yuv)| to_rgb(yuv, w, h, first + k >= skip_until))
                     .collect::<std::result::Result<Vec<_>, String>>()
-            }));
+            });
             match out {
                 Ok(Ok(imgs)) => imgs.into_iter().for_each(|img| self.push(img)),
                 Ok(Err(m)) if err.is_none() => {
@@ -508,6 +510,30 @@ fn to_rgb(
     let mut buf = vec![0u8; dw * dh * 3];
     yuv.write_rgb8(&mut buf);
     Ok(RgbImage::from_raw(w, h, buf))
+}
+
+thread_local! {
+    /// Set while [`quietly`] runs on this thread.
+    static CATCHING: Cell<bool> = const { Cell::new(false) };
+}
+
+/// `catch_unwind` for the parser and decoder, whose panics on damaged files are expected and
+/// become errors: the panic hook stays silent for them (the user sees the error, not a panic
+/// message), while every other panic still reaches the previous hook.
+fn quietly<R>(f: impl FnOnce() -> R) -> std::thread::Result<R> {
+    static HOOK: std::sync::Once = std::sync::Once::new();
+    HOOK.call_once(|| {
+        let previous = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            if !CATCHING.with(Cell::get) {
+                previous(info);
+            }
+        }));
+    });
+    let was = CATCHING.with(|c| c.replace(true));
+    let out = catch_unwind(AssertUnwindSafe(f));
+    CATCHING.with(|c| c.set(was));
+    out
 }
 
 pub(crate) fn panic_text(p: &(dyn std::any::Any + Send)) -> String {

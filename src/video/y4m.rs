@@ -84,11 +84,14 @@ impl Y4mSource {
         let mut colour = "420jpeg".to_string();
         let mut full_range = false;
         for t in tokens {
-            let (tag, val) = t.split_at(1);
+            // The tag is the first character, not byte: a damaged header may hold any text.
+            let mut chars = t.chars();
+            let Some(tag) = chars.next() else { continue };
+            let val = chars.as_str();
             match tag {
-                "W" => w = val.parse::<u32>().ok(),
-                "H" => h = val.parse::<u32>().ok(),
-                "F" => {
+                'W' => w = val.parse::<u32>().ok(),
+                'H' => h = val.parse::<u32>().ok(),
+                'F' => {
                     if let Some((n, d)) = val.split_once(':') {
                         if let (Ok(n), Ok(d)) = (n.parse::<u32>(), d.parse::<u32>()) {
                             if n > 0 && d > 0 {
@@ -97,7 +100,7 @@ impl Y4mSource {
                         }
                     }
                 }
-                "C" => {
+                'C' => {
                     colour = val.to_string();
                     layout = match val {
                         "420jpeg" | "420paldv" | "420mpeg2" | "420" => Layout::C420,
@@ -115,7 +118,7 @@ impl Y4mSource {
                         }
                     }
                 }
-                "X" if val.eq_ignore_ascii_case("COLORRANGE=FULL") => full_range = true,
+                'X' if val.eq_ignore_ascii_case("COLORRANGE=FULL") => full_range = true,
                 _ => {}
             }
         }

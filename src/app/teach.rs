@@ -1,0 +1,541 @@
+//! Teaching views (issue 10): watch the method think. Three tabs in one window:
+//! - **ASM search**: the core's own trace of the search on the frame shown ([`search_traced`]),
+//!   the paper's configuration beside facetrace's; step through levels and iterations, pick a
+//!   landmark, see its normal, its candidates' costs and its profile against the model's mean.
+//! - **Shape modes**: one slider per PCA mode of the 2D shape model (±3√λ), the mean morphing.
+//! - **NRSfM**: the factorisation of this clip's own track (on a thread): the singular values of
+//!   W with the rank cut 3(m + 1), the G-fit residual, the per-frame rotations and coefficients,
+//!   and the 3D mean shape from three sides; paper and robust methods side by side.
+
+use super::state::{ClipCache, Entry};
+use crate::asm::trace::{shape_of, SearchTrace, TraceStep};
+use crate::asm::{search_traced, AsmModel, SearchOptions};
+use crate::fit::angles_of;
+use crate::nrsfm::{self, Method, Reconstruction};
+use crate::shape::{Shape, CONTOURS};
+use eframe::egui;
+use egui::{Color32, Pos2, Rect, Stroke};
+use egui_plot::{Legend, Line, Plot, PlotPoints, VLine};
+use std::sync::{Arc, Mutex};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Tab {
+    Asm,
+    Modes,
+    Nrsfm,
+}
+
+/// An NRSfM run on a thread: its progress and, once done, its result.
+#[derive(Default)]
+struct Build {
+    progress: f64,
+    stage: String,
+    result: Option<Result<Reconstruction, String>>,
+}
+
+pub struct Teach {
+    pub open: bool,
+    pub tab: Tab,
+    model: AsmModel,
+    /// (clip, frame) the traces belong to, and the paper's and facetrace's traces.
+    traces: Option<((usize, usize), [SearchTrace; 2])>,
+    /// The frame the traces were made on, uploaded once.
+    frame_tex: Option<egui::TextureHandle>,
+    pub step: [usize; 2],
+    pub landmark: usize,
+    pub modes: Vec<f32>,
+    pub bases: usize,
+    builds: [Option<Arc<Mutex<Build>>>; 2],
+}
+
+impl Default for Teach {
+    fn default() -> Self {
+        let model = AsmModel::default_model();
+        let n = model.shape.eigenvalues.len();
+        Teach {
+            open: false,
+            tab: Tab::Asm,
+            model,
+            traces: None,
+            frame_tex: None,
+            step: [0, 0],
+            landmark: 30,
+            modes: vec![0.0; n],
+            bases: 5,
+            builds: [None, None],
+        }
+    }
+}
+
+impl Teach {
+    /// The step shown on side `side` (0: the paper's search, 1: facetrace's).
+    pub fn shown_step(&self, side: usize) -> Option<&TraceStep> {
+        let (_, traces) = self.traces.as_ref()?;
+        traces.get(side)?.steps.get(self.step[side])
+    }
+
+    /// The shape the mode sliders make (shape-model units, centred).
+    pub fn mode_shape(&self) -> Shape {
+        self.model.shape.instance(&self.modes)
+    }
+
+    /// Whether both NRSfM builds have finished (with a result or an error).
+    pub fn builds_done(&self) -> bool {
+        self.builds.iter().all(|b| {
+            b.as_ref()
+                .is_some_and(|b| b.lock().is_ok_and(|b| b.result.is_some()))
+        })
+    }
+
+    /// The traces of frame `key`, searched from a detector-like start (the mean shape filling
+    /// the box of the tracked landmarks, or the detector's box where it ran).
+    fn traces_for(&mut self, key: (usize, usize), e: &Entry) -> Option<&[SearchTrace; 2]> {
+        if self.traces.as_ref().is_none_or(|(k, _)| *k != key) {
+            let image = e.image.as_ref()?;
+            let init = match (&e.result.track.face_box, &e.result.track.shape) {
+                (Some(b), _) => self.model.shape_in_box(b),
+                (None, Some(s)) => {
+                    let (lo, hi) = bounds(&s.0);
+                    self.model.shape_in_bbox(lo, hi)
+                }
+                (None, None) => return None,
+            };
+            let gray = crate::gray::GrayImage::from_rgb(image);
+            let run = |o: SearchOptions| search_traced(&self.model, &gray, &init, &o).1;
+            let traces = [run(SearchOptions::paper()), run(SearchOptions::default())];
+            self.step = [0, 0];
+            self.traces = Some((key, traces));
+            self.frame_tex = None;
+        }
+        self.traces.as_ref().map(|(_, t)| t)
+    }
+
+    pub fn ui(&mut self, ctx: &egui::Context, clip: &ClipCache, clip_id: usize, current: usize) {
+        let mut open = self.open;
+        egui::Window::new("Teaching views")
+            .open(&mut open)
+            .default_size([900.0, 560.0])
+            .show(ctx, |ui| {
+                ui.horizontal(|ui| {
+                    ui.selectable_value(&mut self.tab, Tab::Asm, "ASM search");
+                    ui.selectable_value(&mut self.tab, Tab::Modes, "Shape modes");
+                    ui.selectable_value(&mut self.tab, Tab::Nrsfm, "NRSfM");
+                });
+                ui.separator();
+                match self.tab {
+                    Tab::Asm => self.asm_ui(ui, clip, clip_id, current),
+                    Tab::Modes => self.modes_ui(ui),
+                    Tab::Nrsfm => self.nrsfm_ui(ui, clip),
+                }
+            });
+        self.open = open;
+    }
+
+    fn asm_ui(&mut self, ui: &mut egui::Ui, clip: &ClipCache, clip_id: usize, current: usize) {
+        let Some(e) = clip.frames.get(current) else {
+            ui.label("no frame yet");
+            return;
+        };
+        let Some(traces) = self.traces_for((clip_id, current), e).cloned() else {
+            ui.label("no face on this frame (or its image is being decoded)");
+            return;
+        };
+        if let (None, Some(img)) = (&self.frame_tex, &e.image) {
+            let ci = super::video_panel::color_image(img);
+            self.frame_tex = Some(ui.ctx().load_texture(
+                "teaching frame",
+                ci,
+                egui::TextureOptions::LINEAR,
+            ));
+        }
+        let frame = self
+            .frame_tex
+            .clone()
+            .zip(e.image.as_ref().map(|i| i.dimensions()));
+        ui.add(egui::Slider::new(&mut self.landmark, 0..=67).text("landmark"));
+        let (step, landmark) = (&mut self.step, self.landmark);
+        ui.columns(2, |cols| {
+            for (j, (col, trace)) in cols.iter_mut().zip(&traces).enumerate() {
+                let title = match trace.method.as_str() {
+                    "paper" => "the paper's ASM (edge-weighted profiles)",
+                    "regression" => "facetrace (regression cascade)",
+                    _ => "profile ASM",
+                };
+                col.strong(title);
+                let last = trace.steps.len().saturating_sub(1);
+                step[j] = step[j].min(last);
+                col.horizontal(|ui| {
+                    if ui.button("< back").clicked() {
+                        step[j] = step[j].saturating_sub(1);
+                    }
+                    if ui.button("step >").clicked() {
+                        step[j] = (step[j] + 1).min(last);
+                    }
+                    ui.add(egui::Slider::new(&mut step[j], 0..=last).text("step"));
+                });
+                let s = &trace.steps[step[j]];
+                col.label(step_label(trace, s));
+                if let Some((tex, size)) = &frame {
+                    draw_step(col, tex, *size, s, landmark);
+                }
+                if let Some(l) = s.landmarks.get(landmark) {
+                    let h = 110.0;
+                    let pts = |v: &[f32]| -> PlotPoints {
+                        l.offsets
+                            .iter()
+                            .zip(v)
+                            .map(|(&o, &c)| [o as f64, c as f64])
+                            .collect()
+                    };
+                    Plot::new(("costs", j))
+                        .height(h)
+                        .legend(Legend::default())
+                        .x_axis_label("offset along the normal (px of the level)")
+                        .show(col, |p| {
+                            p.line(Line::new("Mahalanobis d", pts(&l.mahalanobis)));
+                            if trace.method == "paper" {
+                                let scaled: Vec<f32> = l.score.iter().map(|v| v / 400.0).collect();
+                                p.line(Line::new("(C − K)·d / C", pts(&scaled)));
+                            }
+                            p.vline(VLine::new("chosen", l.offsets[l.chosen] as f64));
+                        });
+                    let series = |v: &[f32]| -> PlotPoints {
+                        v.iter()
+                            .enumerate()
+                            .map(|(i, &y)| [i as f64 - (v.len() / 2) as f64, y as f64])
+                            .collect()
+                    };
+                    Plot::new(("profile", j))
+                        .height(h)
+                        .legend(Legend::default())
+                        .x_axis_label("profile sample")
+                        .show(col, |p| {
+                            p.line(Line::new("profile at the choice", series(&l.profile)));
+                            p.line(Line::new("model mean", series(&l.mean_profile)));
+                        });
+                }
+            }
+        });
+    }
+
+    fn modes_ui(&mut self, ui: &mut egui::Ui) {
+        let sm = &self.model.shape;
+        let total: f32 = sm.eigenvalues.iter().sum();
+        ui.horizontal(|ui| {
+            ui.label("the 2D shape model: mean + Σ b_j φ_j, each b_j within ±3√λ_j");
+            if ui.button("reset").clicked() {
+                self.modes.iter_mut().for_each(|b| *b = 0.0);
+            }
+        });
+        ui.columns(2, |cols| {
+            egui::ScrollArea::vertical().show(&mut cols[0], |ui| {
+                for (j, b) in self.modes.iter_mut().enumerate() {
+                    let sd = sm.eigenvalues[j].max(0.0).sqrt();
+                    ui.horizontal(|ui| {
+                        ui.add(
+                            egui::Slider::new(b, -3.0 * sd..=3.0 * sd)
+                                .text(format!("mode {j}"))
+                                .show_value(false),
+                        );
+                        ui.small(format!(
+                            "{:.1} % of the variance",
+                            100.0 * sm.eigenvalues[j] / total.max(1e-12)
+                        ));
+                    });
+                }
+            });
+            let shape = sm.instance(&self.modes);
+            let (rect, _) = cols[1].allocate_exact_size(
+                egui::vec2(cols[1].available_width(), 320.0),
+                egui::Sense::hover(),
+            );
+            draw_fitted(
+                &cols[1].painter_at(rect),
+                rect,
+                &shape,
+                Color32::LIGHT_GREEN,
+            );
+        });
+    }
+
+    fn nrsfm_ui(&mut self, ui: &mut egui::Ui, clip: &ClipCache) {
+        let shapes: Vec<Option<Shape>> = clip.frames.iter().map(|e| e.result.track.shape).collect();
+        let tracked = shapes.iter().flatten().count();
+        ui.horizontal(|ui| {
+            ui.label(format!(
+                "this clip's own track: {tracked} tracked frames of {}",
+                shapes.len()
+            ));
+            ui.add(egui::Slider::new(&mut self.bases, 0..=nrsfm::PAPER_MAX_BASES).text("m"));
+            let running = self
+                .builds
+                .iter()
+                .flatten()
+                .any(|b| b.lock().is_ok_and(|b| b.result.is_none()));
+            if running {
+                if ui.button("cancel").clicked() {
+                    // The factorisation cannot be interrupted: its result is dropped when done.
+                    self.builds = [None, None];
+                }
+            } else if ui
+                .button("build the bases from this track (paper and robust)")
+                .clicked()
+            {
+                for (k, method) in [Method::Paper, Method::Robust].into_iter().enumerate() {
+                    self.builds[k] = Some(spawn_build(shapes.clone(), self.bases, method));
+                }
+            }
+        });
+        let builds: Vec<Option<Arc<Mutex<Build>>>> = self.builds.to_vec();
+        ui.columns(2, |cols| {
+            for (k, (col, b)) in cols.iter_mut().zip(builds).enumerate() {
+                col.strong(if k == 0 { "paper" } else { "robust" });
+                let Some(b) = b else {
+                    col.label("not built yet");
+                    continue;
+                };
+                let b = b.lock().unwrap_or_else(|e| e.into_inner());
+                match &b.result {
+                    None => {
+                        col.add(egui::ProgressBar::new(b.progress as f32).text(b.stage.clone()));
+                    }
+                    Some(Err(e)) => {
+                        col.colored_label(Color32::from_rgb(230, 90, 80), e);
+                    }
+                    Some(Ok(rec)) => reconstruction_ui(col, rec, k),
+                }
+            }
+        });
+    }
+}
+
+fn spawn_build(shapes: Vec<Option<Shape>>, bases: usize, method: Method) -> Arc<Mutex<Build>> {
+    let build = Arc::new(Mutex::new(Build::default()));
+    let b2 = build.clone();
+    let spawned = std::thread::Builder::new()
+        .name("facetrace-nrsfm".into())
+        .spawn(move || {
+            let r = nrsfm::factorize_shapes(&shapes, bases, method, &mut |p| {
+                if let Ok(mut b) = b2.lock() {
+                    (b.progress, b.stage) = (p.fraction, p.stage);
+                }
+            })
+            .map_err(|e| e.to_string());
+            if let Ok(mut b) = b2.lock() {
+                b.result = Some(r);
+            }
+        });
+    if let Err(e) = spawned {
+        build.lock().expect("not shared yet").result = Some(Err(e.to_string()));
+    }
+    build
+}
+
+fn reconstruction_ui(ui: &mut egui::Ui, rec: &Reconstruction, k: usize) {
+    let d = &rec.diagnostics;
+    let m = rec.model.num_bases();
+    let fit = match rec.method {
+        Method::Paper => format!(
+            "rank cut 3(m + 1) = {}; G-fit residual {:.2e}",
+            3 * (m + 1),
+            d.g_fit_residual
+        ),
+        Method::Robust => format!("m = {m}, 3(m + 1) = {}", 3 * (m + 1)),
+    };
+    ui.label(format!(
+        "{fit}; reprojection RMS {:.2} px; {} iterations",
+        d.reprojection_rms_px, d.iterations
+    ));
+    let h = 120.0;
+    Plot::new(("spectrum", k))
+        .height(h)
+        .legend(Legend::default())
+        .x_axis_label("singular value index")
+        .y_axis_label("log10 σ")
+        .show(ui, |p| {
+            let pts: PlotPoints = d
+                .singular_values
+                .iter()
+                .enumerate()
+                .map(|(i, s)| [i as f64, s.max(1e-12).log10()])
+                .collect();
+            p.line(Line::new("singular values of W", pts));
+            p.vline(VLine::new("rank cut 3(m + 1)", (3 * (m + 1)) as f64 - 0.5));
+        });
+    Plot::new(("rotations", k))
+        .height(h)
+        .legend(Legend::default())
+        .x_axis_label("frame")
+        .y_axis_label("degrees")
+        .show(ui, |p| {
+            let angles: Vec<(usize, [f64; 3])> = rec
+                .frames
+                .iter()
+                .zip(&rec.rotations)
+                .map(|(&f, r)| {
+                    let (a, b, g) = angles_of(&r.as_dmat3());
+                    (f, [a, b, g].map(f64::to_degrees))
+                })
+                .collect();
+            for (c, name) in ["pitch α", "yaw β", "roll γ"].into_iter().enumerate() {
+                let pts: PlotPoints = angles.iter().map(|(f, a)| [*f as f64, a[c]]).collect();
+                p.line(Line::new(name, pts));
+            }
+        });
+    Plot::new(("coefficients", k))
+        .height(h)
+        .legend(Legend::default())
+        .x_axis_label("frame")
+        .show(ui, |p| {
+            for j in 0..m.min(3) {
+                let pts: PlotPoints = rec
+                    .frames
+                    .iter()
+                    .zip(&rec.coefficients)
+                    .map(|(&f, c)| [f as f64, c[j] as f64])
+                    .collect();
+                p.line(Line::new(format!("p{}", j + 1), pts));
+            }
+        });
+    // S₀ from the front (x, y), the side (z, y) and above (x, z).
+    let (rect, _) = ui.allocate_exact_size(
+        egui::vec2(ui.available_width(), 110.0),
+        egui::Sense::hover(),
+    );
+    let painter = ui.painter_at(rect);
+    let w = rect.width() / 3.0;
+    for (v, name) in ["front", "side", "top"].into_iter().enumerate() {
+        let r = Rect::from_min_size(
+            rect.min + egui::vec2(v as f32 * w, 0.0),
+            egui::vec2(w, rect.height()),
+        );
+        let pts: Vec<glam::Vec2> = rec
+            .model
+            .mean
+            .iter()
+            .map(|p| match v {
+                0 => glam::Vec2::new(p.x, p.y),
+                1 => glam::Vec2::new(p.z, p.y),
+                _ => glam::Vec2::new(p.x, p.z),
+            })
+            .collect();
+        draw_points(&painter, r, &pts, Color32::from_rgb(120, 180, 255));
+        painter.text(
+            r.left_top(),
+            egui::Align2::LEFT_TOP,
+            name,
+            egui::FontId::proportional(11.0),
+            Color32::GRAY,
+        );
+    }
+}
+
+fn step_label(trace: &SearchTrace, s: &TraceStep) -> String {
+    if trace.method == "regression" {
+        return format!("stage {} of {}", s.level + 1, trace.steps.len());
+    }
+    let limits = if s.clamped_modes.is_empty() {
+        "no shape parameter at its limit".to_string()
+    } else {
+        format!("at their ±3√λ limit: modes {:?}", s.clamped_modes)
+    };
+    format!(
+        "pyramid level {}, iteration {}; {limits}",
+        s.level,
+        s.iteration + 1
+    )
+}
+
+/// The frame around the face with the step's shapes: before (orange), the candidates chosen
+/// (red), after the projection (green), and the selected landmark's normal.
+fn draw_step(
+    ui: &mut egui::Ui,
+    tex: &egui::TextureHandle,
+    frame_size: (u32, u32),
+    s: &TraceStep,
+    landmark: usize,
+) {
+    let (Some(before), Some(targets), Some(after)) = (
+        shape_of(&s.before),
+        shape_of(&s.targets),
+        shape_of(&s.after),
+    ) else {
+        return;
+    };
+    let (lo, hi) = bounds(&[after.0, before.0].concat());
+    let pad = 0.15 * (hi - lo).max_element();
+    let (lo, hi) = (lo - pad, hi + pad);
+    let size = egui::vec2(ui.available_width(), 220.0);
+    let (rect, _) = ui.allocate_exact_size(size, egui::Sense::hover());
+    let scale = (rect.width() / (hi.x - lo.x)).min(rect.height() / (hi.y - lo.y));
+    let to = |p: glam::Vec2| rect.min + egui::vec2((p.x - lo.x) * scale, (p.y - lo.y) * scale);
+    let painter = ui.painter_at(rect);
+    let (w, h) = (frame_size.0 as f32, frame_size.1 as f32);
+    let full = Rect::from_min_max(
+        to(glam::Vec2::splat(-0.5)),
+        to(glam::Vec2::new(w - 0.5, h - 0.5)),
+    );
+    painter.image(
+        tex.id(),
+        full,
+        Rect::from_min_max(Pos2::ZERO, Pos2::new(1.0, 1.0)),
+        Color32::WHITE,
+    );
+    for (shape, colour) in [
+        (&before, Color32::from_rgb(255, 160, 40)),
+        (&targets, Color32::from_rgb(240, 60, 60)),
+        (&after, Color32::from_rgb(60, 240, 120)),
+    ] {
+        for p in shape.0.iter() {
+            painter.circle_filled(to(*p), 1.8, colour);
+        }
+    }
+    if let Some(l) = s.landmarks.get(landmark) {
+        let n = glam::Vec2::from(l.normal);
+        let p = before[landmark];
+        let reach = *l.offsets.last().unwrap_or(&1) as f32 * (1 << s.level) as f32;
+        painter.line_segment(
+            [to(p - n * reach), to(p + n * reach)],
+            Stroke::new(1.5, Color32::YELLOW),
+        );
+    }
+    painter.circle_stroke(to(after[landmark]), 4.0, Stroke::new(1.5, Color32::WHITE));
+}
+
+/// A shape drawn with its contours, fitted into `rect`.
+fn draw_fitted(painter: &egui::Painter, rect: Rect, shape: &Shape, colour: Color32) {
+    let pts: Vec<glam::Vec2> = shape.0.to_vec();
+    let place = fit_into(rect, &pts);
+    for c in CONTOURS {
+        let mut line: Vec<Pos2> = c.indices().map(|i| place(pts[i])).collect();
+        if c.closed {
+            line.push(line[0]);
+        }
+        painter.line(line, Stroke::new(1.2, colour));
+    }
+}
+
+fn draw_points(painter: &egui::Painter, rect: Rect, pts: &[glam::Vec2], colour: Color32) {
+    let place = fit_into(rect, pts);
+    for p in pts {
+        painter.circle_filled(place(*p), 1.8, colour);
+    }
+}
+
+/// Maps points into `rect` keeping their aspect, with a margin.
+fn fit_into(rect: Rect, pts: &[glam::Vec2]) -> impl Fn(glam::Vec2) -> Pos2 {
+    let (lo, hi) = bounds(pts);
+    let span = (hi - lo).max(glam::Vec2::splat(1e-6));
+    let scale = 0.9 * (rect.width() / span.x).min(rect.height() / span.y);
+    let centre = 0.5 * (lo + hi);
+    let c = rect.center();
+    move |p: glam::Vec2| c + egui::vec2((p.x - centre.x) * scale, (p.y - centre.y) * scale)
+}
+
+/// The corners of the points' bounding box.
+fn bounds(pts: &[glam::Vec2]) -> (glam::Vec2, glam::Vec2) {
+    pts.iter().fold(
+        (glam::Vec2::INFINITY, glam::Vec2::NEG_INFINITY),
+        |(lo, hi), p| (lo.min(*p), hi.max(*p)),
+    )
+}
