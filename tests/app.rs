@@ -234,7 +234,13 @@ fn the_frame_cache_keeps_to_its_budget_and_decodes_dropped_frames_again() {
     use facetrace::synth::{Synth, SynthOptions};
     let opts = SynthOptions::demo();
     let frame_bytes = (opts.size.0 * opts.size.1 * 3) as usize;
-    let w = Worker::start(Input::Demo, 10, 20 * frame_bytes, || {});
+    let w = Worker::start(
+        Input::Demo,
+        facetrace::face3d::default_model(),
+        10,
+        20 * frame_bytes,
+        || {},
+    );
     let start = Instant::now();
     while !w.cache.lock().done {
         assert!(
@@ -363,4 +369,22 @@ fn teaching_views_step_the_search_morph_the_shape_and_show_the_rank_cut() {
     }
     h.step();
     assert!(h.get_all_by_label_contains("3(m + 1) = 18").count() >= 1);
+    // Fit with the robust bases built from the clip: the clip is re-tracked with them.
+    h.get_all_by_label("fit with these bases")
+        .nth(1)
+        .unwrap()
+        .click();
+    h.step();
+    h.step();
+    assert_eq!(h.state().model().num_bases(), 5);
+    assert!(h.state().settings.k <= 5);
+    let start = Instant::now();
+    while h.state().opening() {
+        assert!(start.elapsed() < Duration::from_secs(60), "the re-track never started");
+        h.step();
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    wait_tracked(&mut h, 20);
+    seek(&mut h, 10);
+    assert!(h.state().rms_readout().is_some(), "no fit with the new bases");
 }

@@ -22,6 +22,9 @@ pub enum Command {
     /// once either way).
     Retrack,
     DismissErrors,
+    /// Fit with this 3D model from now on (bases built in the teaching views), re-tracking the
+    /// clip.
+    UseModel(Box<crate::face3d::FaceModel3d>),
     /// Ask where to write an export, in a dialog (on a thread).
     Export(Export),
     /// Write an export to this path.

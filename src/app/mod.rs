@@ -68,13 +68,18 @@ impl App {
         };
         let input = opts.video.map_or(Input::Demo, Input::File);
         let ctx = cc.egui_ctx.clone();
+        let model = crate::face3d::default_model();
         let mut app = App {
-            clip: Worker::start(Input::Demo, settings.k, IMAGE_BUDGET_BYTES, move || {
-                ctx.request_repaint()
-            }),
+            clip: Worker::start(
+                Input::Demo,
+                model.clone(),
+                settings.k,
+                IMAGE_BUDGET_BYTES,
+                move || ctx.request_repaint(),
+            ),
             clip_id: 0,
             settings,
-            model: crate::face3d::default_model(),
+            model,
             pending: None,
             play: Default::default(),
             errors: Vec::new(),
@@ -113,6 +118,11 @@ impl App {
         self.pending.is_some()
     }
 
+    /// The 3D model the fit uses.
+    pub fn model(&self) -> &crate::face3d::FaceModel3d {
+        &self.model
+    }
+
     /// The RMS read-out of the inspector (px) as last drawn.
     pub fn rms_readout(&self) -> Option<f32> {
         self.rms_readout
@@ -132,6 +142,7 @@ impl App {
         let ctx = ctx.clone();
         self.pending = Some(Worker::start(
             input,
+            self.model.clone(),
             self.settings.k,
             IMAGE_BUDGET_BYTES,
             move || ctx.request_repaint(),
@@ -278,6 +289,13 @@ impl App {
                     self.open(ctx, input);
                 }
                 Command::DismissErrors => self.errors.clear(),
+                Command::UseModel(model) => {
+                    self.model = *model;
+                    self.settings.k = self.settings.k.min(self.model.num_bases());
+                    self.inspector.coeff_override = None;
+                    let input = self.clip.input.clone();
+                    self.open(ctx, input);
+                }
                 other => self.play.apply(&other, available),
             }
         }
@@ -480,7 +498,9 @@ impl eframe::App for App {
             });
         });
         if self.teach.open {
-            self.teach.ui(&ctx, &c, self.clip_id, self.play.current);
+            if let Some(model) = self.teach.ui(&ctx, &c, self.clip_id, self.play.current) {
+                self.commands.push(Command::UseModel(Box::new(model)));
+            }
         }
         drop(c);
         self.apply(&ctx, available);

@@ -110,8 +110,16 @@ impl Teach {
         self.traces.as_ref().map(|(_, t)| t)
     }
 
-    pub fn ui(&mut self, ctx: &egui::Context, clip: &ClipCache, clip_id: usize, current: usize) {
+    /// Draws the window; returns a 3D model the user chose to fit with.
+    pub fn ui(
+        &mut self,
+        ctx: &egui::Context,
+        clip: &ClipCache,
+        clip_id: usize,
+        current: usize,
+    ) -> Option<crate::face3d::FaceModel3d> {
         let mut open = self.open;
+        let mut chosen = None;
         egui::Window::new("Teaching views")
             .open(&mut open)
             .default_size([900.0, 560.0])
@@ -125,10 +133,11 @@ impl Teach {
                 match self.tab {
                     Tab::Asm => self.asm_ui(ui, clip, clip_id, current),
                     Tab::Modes => self.modes_ui(ui),
-                    Tab::Nrsfm => self.nrsfm_ui(ui, clip),
+                    Tab::Nrsfm => chosen = self.nrsfm_ui(ui, clip),
                 }
             });
         self.open = open;
+        chosen
     }
 
     fn asm_ui(&mut self, ui: &mut egui::Ui, clip: &ClipCache, clip_id: usize, current: usize) {
@@ -258,7 +267,12 @@ impl Teach {
         });
     }
 
-    fn nrsfm_ui(&mut self, ui: &mut egui::Ui, clip: &ClipCache) {
+    fn nrsfm_ui(
+        &mut self,
+        ui: &mut egui::Ui,
+        clip: &ClipCache,
+    ) -> Option<crate::face3d::FaceModel3d> {
+        let mut chosen = None;
         let shapes: Vec<Option<Shape>> = clip.frames.iter().map(|e| e.result.track.shape).collect();
         let tracked = shapes.iter().flatten().count();
         ui.horizontal(|ui| {
@@ -302,10 +316,22 @@ impl Teach {
                     Some(Err(e)) => {
                         col.colored_label(Color32::from_rgb(230, 90, 80), e);
                     }
-                    Some(Ok(rec)) => reconstruction_ui(col, rec, k),
+                    Some(Ok(rec)) => {
+                        if col
+                            .button("fit with these bases")
+                            .on_hover_text(
+                                "re-tracks the clip with this model instead of the shipped one",
+                            )
+                            .clicked()
+                        {
+                            chosen = Some(rec.model.clone());
+                        }
+                        reconstruction_ui(col, rec, k);
+                    }
                 }
             }
         });
+        chosen
     }
 }
 

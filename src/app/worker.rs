@@ -4,7 +4,7 @@
 
 use super::state::{Entry, Shared};
 use crate::camera::Camera;
-use crate::face3d::{self, FaceModel3d};
+use crate::face3d::FaceModel3d;
 use crate::fit::{pose_and_coeffs, FitOptions, FrameFit};
 use crate::pipeline::Pipeline;
 use crate::synth::score::compare;
@@ -60,10 +60,12 @@ pub struct Worker {
 }
 
 impl Worker {
-    /// Starts tracking `input` with a fit of `k` bases, keeping at most `image_budget_bytes`
-    /// of decoded frames; `wake` is called after every frame (the UI's repaint request).
+    /// Starts tracking `input` with a fit of `k` bases of `model`, keeping at most
+    /// `image_budget_bytes` of decoded frames; `wake` is called after every frame (the UI's
+    /// repaint request).
     pub fn start(
         input: Input,
+        model: FaceModel3d,
         k: usize,
         image_budget_bytes: usize,
         wake: impl Fn() + Send + Sync + 'static,
@@ -86,7 +88,7 @@ impl Worker {
         std::thread::Builder::new()
             .name("facetrace-track".into())
             .spawn(move || {
-                track(input2, k, &c2, &cancel2, &*wake2);
+                track(input2, model, k, &c2, &cancel2, &*wake2);
                 c2.lock().done = true;
                 wake2();
             })
@@ -122,7 +124,14 @@ impl Drop for Worker {
     }
 }
 
-fn track(input: Input, k: usize, cache: &Shared, cancel: &AtomicBool, wake: &dyn Fn()) {
+fn track(
+    input: Input,
+    model: FaceModel3d,
+    k: usize,
+    cache: &Shared,
+    cancel: &AtomicBool,
+    wake: &dyn Fn(),
+) {
     let (mut source, synth) = match open_input(&input) {
         Ok(s) => s,
         Err(e) => {
@@ -136,7 +145,6 @@ fn track(input: Input, k: usize, cache: &Shared, cancel: &AtomicBool, wake: &dyn
         c.size = source.size();
         c.total = source.frame_count();
     }
-    let model: FaceModel3d = face3d::default_model();
     let m = model.num_bases();
     let k = k.min(m);
     let ks = curve_ks(m, k);
