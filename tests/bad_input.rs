@@ -830,6 +830,9 @@ fn projection_and_search_from_degenerate_shapes_stay_finite() {
     for (k, v) in img.data.iter_mut().enumerate() {
         *v = ((k * 7919) % 251) as f32;
     }
+    // Found by fuzzing (fuzz/ asm_model): a candidate point cast from a huge frame coordinate
+    // overflowed `x + 1` in the Sobel filter (a panic where overflow checks are on).
+    assert!(img.sobel_at(isize::MAX, isize::MIN).is_finite());
     for (name, s) in degenerate() {
         let proj = model.shape.project(&s, None, 3.0);
         assert!(

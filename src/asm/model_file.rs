@@ -102,7 +102,7 @@ fn parse(bytes: &[u8]) -> std::result::Result<AsmModel, String> {
         radius: r.f32()?,
         offset: Vec2::new(r.f32()?, r.f32()?),
     };
-    if !(placement.radius > 0.0) {
+    if placement.radius <= 0.0 {
         return Err(format!(
             "box placement radius {} is not positive",
             placement.radius

@@ -146,7 +146,7 @@ pub fn procrustes(shapes: &[Shape]) -> Result<(Vec<Shape>, Shape)> {
                 "shape {k} has coordinates too large to align (up to {size:e})"
             )));
         }
-        if !(s.rms_radius() > 1e-6 * size.max(1e-30)) {
+        if s.rms_radius() <= 1e-6 * size.max(1e-30) {
             return Err(bad(format!(
                 "shape {k} has all its points at one place (RMS radius {})",
                 s.rms_radius()
@@ -298,7 +298,7 @@ impl ShapeModel {
             let x = self.instance(&b);
             let pose = align(&x, target, weights);
             let inv = pose.inverse();
-            if !target.is_finite() || !(inv.a.is_finite() && inv.t.is_finite()) {
+            if !(target.is_finite() && inv.a.is_finite() && inv.t.is_finite()) {
                 return Projection {
                     shape: *target,
                     pose,
