@@ -380,11 +380,104 @@ fn teaching_views_step_the_search_morph_the_shape_and_show_the_rank_cut() {
     assert!(h.state().settings.k <= 5);
     let start = Instant::now();
     while h.state().opening() {
-        assert!(start.elapsed() < Duration::from_secs(60), "the re-track never started");
+        assert!(
+            start.elapsed() < Duration::from_secs(60),
+            "the re-track never started"
+        );
         h.step();
         std::thread::sleep(Duration::from_millis(5));
     }
     wait_tracked(&mut h, 20);
     seek(&mut h, 10);
-    assert!(h.state().rms_readout().is_some(), "no fit with the new bases");
+    assert!(
+        h.state().rms_readout().is_some(),
+        "no fit with the new bases"
+    );
+}
+
+#[test]
+fn a_basis_slider_changes_the_3d_view() {
+    let Some(mut h) = harness() else { return };
+    wait_tracked(&mut h, 30);
+    seek(&mut h, 20);
+    let before = h.state().view_image().expect("a 3D view").clone();
+    h.get_by_role_and_label(Role::Slider, "basis i")
+        .set_value_accesskit(1.0);
+    h.step();
+    h.step();
+    assert_eq!(h.state().settings.basis, 1);
+    h.get_by_role_and_label(Role::Slider, "coefficient")
+        .set_value_accesskit(4.0);
+    for _ in 0..3 {
+        h.step();
+    }
+    let after = h.state().view_image().expect("a 3D view");
+    assert_eq!(before.dimensions(), after.dimensions());
+    let changed = before
+        .pixels()
+        .zip(after.pixels())
+        .filter(|(a, b)| a != b)
+        .count();
+    assert!(
+        changed > 500,
+        "only {changed} pixels of the 3D view changed"
+    );
+}
+
+#[test]
+fn every_kind_of_bad_file_shows_an_error_and_the_clip_stays() {
+    let Some(mut h) = harness() else { return };
+    wait_tracked(&mut h, 10);
+    let dir = std::env::temp_dir().join(format!("facetrace-app-bad-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let png0 = {
+        // A PNG that declares 0 x 0.
+        let mut v = Vec::new();
+        image::RgbImage::new(1, 1)
+            .write_to(&mut std::io::Cursor::new(&mut v), image::ImageFormat::Png)
+            .unwrap();
+        v[16..24].copy_from_slice(&[0; 8]);
+        v
+    };
+    let mut mp4 = vec![0, 0, 0, 24];
+    mp4.extend_from_slice(b"ftypisom\0\0\x02\0isomavc1");
+    let cases: Vec<(&str, Vec<u8>)> = vec![
+        ("empty.mp4", Vec::new()),
+        (
+            "noise.webm",
+            (0..4096u32)
+                .map(|i| (i * 2_654_435_761 >> 13) as u8)
+                .collect(),
+        ),
+        ("header_only.mp4", mp4),
+        ("zero.png", png0),
+        ("cut.gif", b"GIF89a\x10\x00".to_vec()),
+    ];
+    for (name, bytes) in cases {
+        let p = dir.join(name);
+        std::fs::write(&p, bytes).unwrap();
+        h.state_mut().errors.clear();
+        h.state_mut().queue(Command::Open(Input::File(p)));
+        let start = Instant::now();
+        h.step();
+        while h.state().opening() {
+            assert!(
+                start.elapsed() < Duration::from_secs(30),
+                "{name}: still opening"
+            );
+            h.step();
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        h.step();
+        assert!(
+            h.state().errors.iter().any(|e| e.contains(name)),
+            "{name}: {:?}",
+            h.state().errors
+        );
+        assert!(
+            h.state().tracked_frames().0 >= 10,
+            "{name}: the demo clip is gone"
+        );
+    }
+    std::fs::remove_dir_all(&dir).ok();
 }

@@ -118,6 +118,11 @@ impl App {
         self.pending.is_some()
     }
 
+    /// The picture of the 3D view as last rendered.
+    pub fn view_image(&self) -> Option<&image::RgbaImage> {
+        self.view3d.last_image.as_ref()
+    }
+
     /// The 3D model the fit uses.
     pub fn model(&self) -> &crate::face3d::FaceModel3d {
         &self.model
