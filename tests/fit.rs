@@ -528,3 +528,27 @@ fn embedded_default_model_recovers_a_projected_face() {
         );
     }
 }
+
+#[test]
+fn embedded_mean_face_reads_upright_and_frontal_with_the_default_model() {
+    // The default model's frame is upright and frontal (x = 0 its mirror plane, the eye and
+    // mouth corners in a plane facing the camera). The embedded mean face is a 2D average of
+    // frontal-ish photos that leans by a few degrees in the image (a Procrustes mean has no
+    // preferred in-plane angle): its fit reads that lean as the roll, and nothing else.
+    let model = facetrace::face3d::default_model();
+    let (img, shape) = facetrace::meanface::embedded();
+    let camera = Camera::from_frame_size(img.width(), img.height());
+    let eyes = shape.0[45] - shape.0[36];
+    let lean = eyes.y.atan2(eyes.x);
+    let c = shape.centroid();
+    let upright = shape.transformed(1.0, -lean, c - Vec2::from_angle(-lean).rotate(c));
+    let opts = FitOptions::default();
+    for (face, roll) in [(upright, 0.0), (shape, lean.to_degrees())] {
+        let f = fit::pose_and_coeffs(&model, &camera, &face, 20, &opts, None).unwrap();
+        let [pitch, yaw, gamma] = f.pose.angles_deg;
+        assert!(
+            pitch.abs() < 1.0 && yaw.abs() < 0.5 && (gamma - roll).abs() < 0.5,
+            "pitch {pitch}°, yaw {yaw}°, roll {gamma}° (expected {roll}°)"
+        );
+    }
+}

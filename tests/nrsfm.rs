@@ -3,7 +3,7 @@
 
 use facetrace::face3d::{default_model, FaceModel3d, Shape3};
 use facetrace::nrsfm::{self, synthetic, Measurements, Method, Options};
-use facetrace::shape::{Shape, N_POINTS};
+use facetrace::shape::{Shape, MIRROR, N_POINTS};
 use facetrace::Error;
 use glam::{Vec2, Vec3};
 
@@ -87,6 +87,38 @@ fn rigid_shape_is_recovered_exactly_under_random_rotations() {
 }
 
 #[test]
+fn reconstruction_is_in_the_upright_frontal_frame() {
+    // The truth in an arbitrary frame (pitched, turned, rolled): the model frame comes from the
+    // shape alone, not from the input.
+    let turn = glam::Mat3::from_euler(glam::EulerRot::XYZ, 0.4, -0.3, 0.2);
+    let mut model = rigid_model();
+    model.mean = model.mean.map(|p| turn * p);
+    let syn = synthetic::sequence(&model, 40, 0, 0.0, 11);
+    let w = Measurements::from_shapes(&syn.shapes).unwrap();
+    for method in [Method::Paper, Method::Robust] {
+        let s = nrsfm::factorize(&w, 0, method, &mut |_| {})
+            .unwrap()
+            .model
+            .mean;
+        // The default mean is left-right symmetric: x = 0 is its mirror plane.
+        for (j, &mj) in MIRROR.iter().enumerate() {
+            let d = s[j] - Vec3::new(-s[mj].x, s[mj].y, s[mj].z);
+            assert!(
+                d.length() < 1e-3,
+                "{method}: point {j} vs its mirror {mj}: {d}"
+            );
+        }
+        // The eye corners' and mouth corners' centres lie in one plane facing the camera.
+        let centre = |pts: &[usize]| pts.iter().map(|&j| s[j]).sum::<Vec3>() / pts.len() as f32;
+        let down = centre(&[48, 54]) - centre(&[36, 39, 42, 45]);
+        assert!(
+            down.y > 4.0 && down.x.abs() < 1e-3 && down.z.abs() < 1e-3,
+            "{method}: eyes to mouth {down}"
+        );
+    }
+}
+
+#[test]
 fn non_rigid_sequence_from_two_known_bases_is_recovered() {
     let model = two_basis_model();
     let syn = synthetic::sequence(&model, 200, 2, 0.0, 5);
@@ -96,9 +128,10 @@ fn non_rigid_sequence_from_two_known_bases_is_recovered() {
     assert!(sp.e3d < 1e-3 && sp.rotation_deg < 0.1, "paper: {sp:?}");
     let robust = nrsfm::factorize(&w, 2, Method::Robust, &mut |_| {}).unwrap();
     let sr = nrsfm::score(&robust, &syn.truth, &syn.rotations);
-    // EM converges slowly in the pose-versus-deformation direction: about 1.3° after the
-    // default 60 iterations on this sequence (see the report of issue 4).
-    assert!(sr.e3d < 0.01 && sr.rotation_deg < 2.0, "robust: {sr:?}");
+    // Noise-free, EM stops at the default tolerance after 7 iterations with about 0.4° of pose
+    // error: the images hardly tell a turn of the head from a deformation (iterating on drifts
+    // along that trade, to about 1° after 1,000 iterations).
+    assert!(sr.e3d < 0.01 && sr.rotation_deg < 1.0, "robust: {sr:?}");
     // Without the bases the same data is clearly worse: the deformation is really there.
     let rigid = nrsfm::factorize(&w, 0, Method::Robust, &mut |_| {}).unwrap();
     let s0 = nrsfm::score(&rigid, &syn.truth, &syn.rotations);

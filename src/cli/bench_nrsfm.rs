@@ -30,18 +30,30 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let w = Measurements::from_shapes(&syn.shapes)?;
     let build_ms = t.elapsed().as_secs_f64() * 1e3;
     let mut times = Vec::new();
+    let mut cpu_times = Vec::new();
     let mut last = None;
     for _ in 0..a.repeat.max(1) {
+        let c = thread_cpu_ms();
         let t = std::time::Instant::now();
         let rec = nrsfm::factorize(&w, a.bases, a.method, &mut |_| {})?;
         times.push(t.elapsed().as_secs_f64() * 1e3);
+        if let (Some(c0), Some(c1)) = (c, thread_cpu_ms()) {
+            cpu_times.push(c1 - c0);
+        }
         last = Some(rec);
     }
     times.sort_by(|x, y| x.total_cmp(y));
+    cpu_times.sort_by(|x, y| x.total_cmp(y));
+    // On a shared machine the wall time counts other processes' turns; the thread's own CPU
+    // time does not.
+    let cpu = cpu_times
+        .get(cpu_times.len() / 2)
+        .map(|c| format!(", CPU median {c:.1} ms"))
+        .unwrap_or_default();
     let rec = last.expect("at least one run");
     let s = nrsfm::score(&rec, &syn.truth, &syn.rotations);
     println!(
-        "nrsfm {} F={} m={} noise={} px: factorize best {:.1} ms, median {:.1} ms over {} runs (building W {:.1} ms); {} iterations, e3D {:.4}, pose error {:.2}°",
+        "nrsfm {} F={} m={} noise={} px: factorize best {:.1} ms, median {:.1} ms over {} runs{} (building W {:.1} ms); {} iterations, e3D {:.4}, pose error {:.2}°",
         a.method,
         a.frames,
         a.bases,
@@ -49,10 +61,18 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         times[0],
         times[times.len() / 2],
         times.len(),
+        cpu,
         build_ms,
         rec.diagnostics.iterations,
         s.e3d,
         s.rotation_deg
     );
     Ok(())
+}
+
+/// This thread's CPU time so far, ms (Linux: the scheduler's count, in ns); None elsewhere.
+fn thread_cpu_ms() -> Option<f64> {
+    let s = std::fs::read_to_string("/proc/thread-self/schedstat").ok()?;
+    let ns: f64 = s.split_whitespace().next()?.parse().ok()?;
+    Some(ns / 1e6)
 }

@@ -5,7 +5,7 @@
 use super::{Diagnostics, Method, Options, RawFit, Reconstruction};
 use crate::error::{Error, Result};
 use crate::face3d::FaceModel3d;
-use crate::shape::{N_POINTS, OUTER_EYE_CORNERS};
+use crate::shape::{MIRROR, N_POINTS, OUTER_EYE_CORNERS};
 use glam::{DMat3, DVec3, Vec3};
 use nalgebra::{DMatrix, SymmetricEigen};
 
@@ -91,25 +91,9 @@ pub(super) fn finish(
         })
         .collect();
 
-    // 2. Orientation: x along the outer eye corners (36 → 45, image left to right), y from the
-    //    eyes down to the mouth, z = x × y away from the camera.
+    // 2. Orientation, the canonical upright frontal frame (see [`face_axes`]).
     let pt = |s: &[f64], j: usize| DVec3::new(s[3 * j], s[3 * j + 1], s[3 * j + 2]);
-    let x_axis = (pt(&mean, OUTER_EYE_CORNERS.1) - pt(&mean, OUTER_EYE_CORNERS.0)).try_normalize();
-    let eyes = (36..48).map(|j| pt(&mean, j)).sum::<DVec3>() / 12.0;
-    let mouth = (48..68).map(|j| pt(&mean, j)).sum::<DVec3>() / 20.0;
-    let Some(x_axis) = x_axis else {
-        return Err(Error::Numeric {
-            stage: "nrsfm",
-            msg: "the reconstructed outer eye corners coincide".into(),
-        });
-    };
-    let down = mouth - eyes;
-    let Some(y_axis) = (down - down.dot(x_axis) * x_axis).try_normalize() else {
-        return Err(Error::Numeric {
-            stage: "nrsfm",
-            msg: "the reconstructed eyes and mouth are not apart".into(),
-        });
-    };
+    let (x_axis, y_axis) = face_axes(&mean)?;
     let c = rotation_from_rows(x_axis, y_axis);
     // 3. The depth reflection: after turning, the nose tip must be nearer the camera than the
     //    face's centroid (which is the origin).
@@ -238,6 +222,59 @@ pub(super) fn finish(
             .collect(),
         diagnostics: diag,
     })
+}
+
+/// The eye corners (outer and inner, both eyes) and the mouth corners.
+const EYE_CORNERS: [usize; 4] = [36, 39, 42, 45];
+const MOUTH_CORNERS: [usize; 2] = [48, 54];
+
+/// The axes (x, y) of the model frame, for a centred S₀ (point-major), z = x × y:
+/// - x, the normal of S₀'s plane of left-right symmetry, toward the face's left (image right
+///   for a face looking at the camera): the reflection `I − 2 x xᵀ` that best maps each point
+///   onto its mirror partner ([`MIRROR`]) in least squares. That plane passes through the
+///   centroid, so it is x = 0. For a symmetric S₀ x is also the eye line.
+/// - y, down the face: from the eye corners' centre to the mouth corners' centre, made
+///   orthogonal to x. Frontal pitch is therefore the plane through the eye corners and the
+///   mouth corners facing the camera (z, its normal, along the line of sight). A plane
+///   through whole eyes and lips would tilt by some 10°: the lips stand in front of the mouth
+///   corners.
+fn face_axes(mean: &[f64]) -> Result<(DVec3, DVec3)> {
+    let pt = |j: usize| DVec3::new(mean[3 * j], mean[3 * j + 1], mean[3 * j + 2]);
+    // Σ ‖H p_j − p_M(j)‖² = const + 4 xᵀ K x with K the symmetric part of Σ p_M(j) p_jᵀ:
+    // x is K's eigenvector of least eigenvalue.
+    let mut k = nalgebra::Matrix3::<f64>::zeros();
+    for (j, &mj) in MIRROR.iter().enumerate() {
+        let (p, q) = (pt(j), pt(mj));
+        for a in 0..3 {
+            for b in 0..3 {
+                k[(a, b)] += 0.5 * (q[a] * p[b] + p[a] * q[b]);
+            }
+        }
+    }
+    let eig = k.symmetric_eigen();
+    let i = eig.eigenvalues.imin();
+    let e = eig.eigenvectors.column(i);
+    let mut x_axis = DVec3::new(e[0], e[1], e[2]);
+    let eye_line = pt(OUTER_EYE_CORNERS.1) - pt(OUTER_EYE_CORNERS.0);
+    if x_axis.dot(eye_line) < 0.0 {
+        x_axis = -x_axis;
+    }
+    if !(x_axis.is_finite() && x_axis.dot(eye_line) > 0.0) {
+        return Err(Error::Numeric {
+            stage: "nrsfm",
+            msg: "the reconstruction has no left-right symmetry plane across the eyes".into(),
+        });
+    }
+    let centre =
+        |points: &[usize]| points.iter().map(|&j| pt(j)).sum::<DVec3>() / points.len() as f64;
+    let down = centre(&MOUTH_CORNERS) - centre(&EYE_CORNERS);
+    let Some(y_axis) = (down - down.dot(x_axis) * x_axis).try_normalize() else {
+        return Err(Error::Numeric {
+            stage: "nrsfm",
+            msg: "the reconstructed eyes and mouth are not apart".into(),
+        });
+    };
+    Ok((x_axis, y_axis))
 }
 
 /// Removes the centroid of a point-major 3n vector.

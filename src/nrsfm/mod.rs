@@ -13,9 +13,10 @@
 //!   model with orthonormal rotations ([`robust`], after Torresani, Hertzmann & Bregler 2008).
 //!
 //! Both end the same way ([`gauge`]): bases ordered by the variance they explain, each of unit
-//! norm with its coefficient variance kept; the face turned to look at the camera (x toward
-//! image right, y down, the nose toward −z, resolving the depth reflection); metric scale from
-//! a mean outer-eye-corner distance of 9 cm.
+//! norm with its coefficient variance kept; S₀ in an upright frontal frame (x = 0 its plane of
+//! left-right symmetry, x toward image right; y down, in the plane of the eye and mouth corners,
+//! which faces the camera; the nose toward −z, resolving the depth reflection); metric scale
+//! from a mean outer-eye-corner distance of 9 cm.
 //!
 //! ```no_run
 //! use facetrace::nrsfm::{self, Measurements, Method};
@@ -163,8 +164,8 @@ pub struct Diagnostics {
 /// The result of [`factorize`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct Reconstruction {
-    /// S₀ and the bases in cm, in the face's own frame (x toward image right, y down, nose
-    /// toward −z), with the coefficient variances and a provenance string.
+    /// S₀ and the bases in cm, in the face's own upright frontal frame (see the module
+    /// documentation), with the coefficient variances and a provenance string.
     pub model: FaceModel3d,
     pub method: Method,
     /// For each reconstructed frame, its index in the input (lost frames were skipped).

@@ -25,9 +25,11 @@
 //!   eyes), and the rotations take it up. The head's rotation is then that of its most rigid
 //!   part rather than of the whole face with its jaw.
 //!
-//! It stops when an iteration turns the frames by less than `Options::tolerance` degrees on
-//! average. Cost per iteration: the O(F·m·N) parts are matrix products, the per-frame m x m
-//! posteriors are solved four frames at a time in SIMD lanes, nothing is allocated per frame.
+//! The iterations are accelerated by SQUAREM ([`extrapolate`]) and stop when one turns the
+//! frames by less than `Options::tolerance` degrees on average. Cost per iteration: the frames
+//! go through in cache-sized blocks ([`BLOCK`]), the O(F·m·N) parts as matrix products, the
+//! per-frame m x m posteriors solved four frames at a time in SIMD lanes; nothing is allocated
+//! per frame.
 
 use super::measurement::{right_singular, Measurements};
 use super::rigid::{frame_motions, metric_upgrade};
@@ -35,7 +37,7 @@ use super::{Diagnostics, Options, Progress, RawFit};
 use crate::error::{Error, Result};
 use crate::shape::N_POINTS;
 use glam::{DMat3, DQuat, DVec2, DVec3};
-use nalgebra::{DMatrix, DVector, Matrix3, SymmetricEigen};
+use nalgebra::{DMatrix, Matrix3, SymmetricEigen};
 
 const N: usize = N_POINTS;
 /// Rigid alternations before the bases are added.
@@ -51,61 +53,103 @@ struct State {
     scale: Vec<f64>,
     mean: Shape,
     bases: Vec<Shape>,
-    /// Posterior means of the coefficients, per frame.
-    mu: Vec<DVector<f64>>,
-    /// Posterior covariances, per frame.
-    cov: Vec<DMatrix<f64>>,
+    /// m x F: column f is frame f's posterior mean of the coefficients.
+    mu: DMatrix<f64>,
     sigma2: f64,
     /// Floor of σ² (noise-free data would drive it to 0).
     sigma2_floor: f64,
     /// Weight of the Gaussian prior on the bases' entries, relative to the mean diagonal of
     /// the shape M-step's system.
     basis_prior: f64,
-    /// Work space reused by every iteration, so that an iteration allocates nothing per frame.
-    work: Work,
 }
 
-/// Per-iteration work space: the batched products of the E- and M-steps.
+/// Frames processed together: one block's work space (about 0.5 MB at m = 20) stays in cache
+/// from its E-step through its motion step to its share of the shape M-step's sums, rather
+/// than streaming F-wide matrices through memory several times per iteration.
+const BLOCK: usize = 64;
+
+/// Work space reused by every iteration, so that an iteration allocates nothing per frame.
+/// Block-wide matrices have `BLOCK` columns (or rows) of which the block's first `b` are used.
 #[derive(Default)]
 struct Work {
-    /// 3N x F: column f is frame f's observation lifted to 3D, `Rᵀ₂ w_f`, point-major.
-    lifted: DMatrix<f64>,
-    /// `lifted` was computed with the current rotations.
-    lifted_valid: bool,
     /// m x 3N and 3N x m: the bases, one per row and one per column.
     bases_rows: DMatrix<f64>,
     bases_cols: DMatrix<f64>,
-    /// m x F: column f is `B e_f`, then (after the E-step) the posterior means' shapes are
-    /// built from `mu_mat`.
+    /// 3N x BLOCK: column i is the block's frame i observation lifted to 3D, `Rᵀ₂ w_f`,
+    /// point-major.
+    lifted: DMatrix<f64>,
+    /// 7 x BLOCK: column i is `(1, −n nᵀ packed)` of the frame's viewing direction n.
+    nnx: DMatrix<f64>,
+    /// m x BLOCK: column i is `B e_f`.
     proj: DMatrix<f64>,
-    /// m x F: the posterior means.
-    mu_mat: DMatrix<f64>,
-    /// 3N x F: column f is frame f's expected deformation `Σₖ μₖ Sₖ`.
+    /// P x BLOCK (P = (m+1)(m+2)/2 pairs a ≤ b): column i is `tr(C_ab (I − n nᵀ))`.
+    gproj: DMatrix<f64>,
+    /// m(m+1)/2 x BLOCK: column i is the frame's posterior covariance, pairs k ≤ l.
+    covp: DMatrix<f64>,
+    /// 3N x BLOCK: column i is the frame's expected deformation `Σₖ μₖ Sₖ`.
     deform: DMatrix<f64>,
-    /// F x (m + 1): row f is `s_f (1, μ_f)`.
+    /// 9 x BLOCK: column i is `Σ_kl Σ_kl C_kl` (the covariance's share of `E[S Sᵀ]`), by
+    /// columns.
+    phicov: DMatrix<f64>,
+    /// BLOCK x (m + 1): row i is `s_f (1, μ_f)`.
     zs: DMatrix<f64>,
-    /// 3N x (m + 1): `Σ_f s_f z̃_f ⊗ e_f`.
+    /// P x BLOCK: column i is `s² E[z̃_a z̃_b]`.
+    eab: DMatrix<f64>,
+    /// BLOCK x 7: row i is `(n nᵀ packed, 1)`.
+    nnf: DMatrix<f64>,
+    /// The shape M-step's sums over all frames: 3N x (m + 1) `Σ_f s_f z̃_f ⊗ e_f` and P x 7
+    /// `Σ_f s² E[z̃_a z̃_b] (n nᵀ packed, 1)`.
     rhs: DMatrix<f64>,
+    enn: DMatrix<f64>,
+    /// m(m+1)/2: the sum over frames of the posterior covariances, pairs k ≤ l.
+    cov_sum: Vec<f64>,
     /// Scratch of the lane-parallel posterior (m x m and m, per lane).
     a4: Vec<Lanes>,
     u4: Vec<Lanes>,
     y4: Vec<Lanes>,
     x4: Vec<Lanes>,
-    inv4: Vec<Lanes>,
-    /// 7 x F: column f is `(1, −n n ᵀ packed)` of frame f's viewing direction n.
-    nnx: DMatrix<f64>,
-    /// P x F (P = (m+1)(m+2)/2 pairs a ≤ b): column f is `tr(C_ab (I − n nᵀ))` for frame f.
-    gproj: DMatrix<f64>,
-    /// m(m+1)/2 x F: column f is frame f's posterior covariance, pairs k ≤ l.
-    covp: DMatrix<f64>,
-    /// 9 x F: column f is `Σ_kl Σ_kl C_kl` (the covariance's share of `E[S Sᵀ]`), by columns.
-    phicov: DMatrix<f64>,
-    /// P x F: column f is `s² E[z̃_a z̃_b]`.
-    eab: DMatrix<f64>,
-    /// F x 7: row f is `(n n ᵀ packed, 1)`.
-    nnf: DMatrix<f64>,
-    /// P x 7: `Σ_f s² E[z̃_a z̃_b] (n nᵀ packed, 1)`.
-    enn: DMatrix<f64>,
+    cov4: Vec<Lanes>,
+}
+
+impl Work {
+    /// Sizes the work space for m bases and loads the shape; zeroes the sums.
+    fn prepare(&mut self, st: &State) {
+        let m = st.bases.len();
+        let size = m + 1;
+        let dn = 3 * N;
+        let pairs = size * (size + 1) / 2;
+        let mpairs = m * (m + 1) / 2;
+        ensure(&mut self.lifted, dn, BLOCK);
+        ensure(&mut self.deform, dn, BLOCK);
+        ensure(&mut self.zs, BLOCK, size);
+        ensure(&mut self.eab, pairs, BLOCK);
+        ensure(&mut self.nnf, BLOCK, 7);
+        ensure(&mut self.covp, mpairs, BLOCK);
+        ensure(&mut self.rhs, dn, size);
+        ensure(&mut self.enn, pairs, 7);
+        self.rhs.fill(0.0);
+        self.enn.fill(0.0);
+        self.cov_sum.clear();
+        self.cov_sum.resize(mpairs, 0.0);
+        if m == 0 {
+            self.deform.fill(0.0);
+            return;
+        }
+        ensure(&mut self.bases_rows, m, dn);
+        ensure(&mut self.bases_cols, dn, m);
+        ensure(&mut self.nnx, 7, BLOCK);
+        ensure(&mut self.proj, m, BLOCK);
+        ensure(&mut self.gproj, pairs, BLOCK);
+        ensure(&mut self.phicov, 9, BLOCK);
+        for (k, b) in st.bases.iter().enumerate() {
+            for (j, p) in b.iter().enumerate() {
+                for c in 0..3 {
+                    self.bases_rows[(k, 3 * j + c)] = p[c];
+                    self.bases_cols[(3 * j + c, k)] = p[c];
+                }
+            }
+        }
+    }
 }
 
 /// Column c of a (column-major) matrix as a slice.
@@ -233,49 +277,199 @@ pub(super) fn factorize(
         ),
         fraction: 0.05,
     });
+    let mut work = Work::default();
     for _ in 0..RIGID_ITERATIONS {
-        iterate(&mut st)?;
+        iterate(&mut st, &mut work)?;
     }
     diag.rank = 3;
     if m > 0 {
         init_bases(&mut st, m);
     }
-    let mut iterations = 0;
     let max_iter = opts.max_iterations.max(1);
+    let mut iterations = 0;
+    // One EM iteration with its report; returns the frames' mean turn and whether it is the
+    // last.
+    let mut em = |st: &mut State, work: &mut Work, iterations: &mut usize| -> Result<(f64, bool)> {
+        let before = st.rot.clone();
+        iterate(st, work)?;
+        *iterations += 1;
+        let turn = mean_turn_deg(&before, &st.rot);
+        progress(Progress {
+            stage: format!(
+                "robust: EM iteration {iterations}, noise {:.3} px, frames turned {turn:.3}°",
+                st.sigma2.sqrt(),
+            ),
+            fraction: 0.1 + 0.85 * *iterations as f64 / max_iter as f64,
+        });
+        let converged =
+            *iterations >= 3 && (turn < opts.tolerance || st.sigma2 <= st.sigma2_floor * 1.0001);
+        Ok((turn, converged || *iterations >= max_iter))
+    };
+    // SQUAREM (Varadhan & Roland 2008): two EM iterations, a step along their squared
+    // extrapolation, and one more EM iteration from there. EM alone creeps along the depth
+    // ambiguity (out-of-plane turns traded against the bases' depth) at a few percent per
+    // iteration. The extrapolated point is kept only if the iteration from it turns the
+    // frames less than the second plain one did (the turn is the EM's residual); the longest
+    // step doubles after each success at that length and halves after each failure.
+    let mut step_max = INITIAL_STEP;
     if m > 0 {
-        for it in 0..max_iter {
-            iterations = it + 1;
-            let before = st.rot.clone();
-            iterate(&mut st)?;
-            let turn = mean_turn_deg(&before, &st.rot);
-            progress(Progress {
-                stage: format!(
-                    "robust: EM iteration {}, noise {:.3} px, frames turned {:.3}°",
-                    it + 1,
-                    st.sigma2.sqrt(),
-                    turn
-                ),
-                fraction: 0.1 + 0.85 * (it + 1) as f64 / max_iter as f64,
-            });
-            if it >= 2 && (turn < opts.tolerance || st.sigma2 <= st.sigma2_floor * 1.0001) {
+        loop {
+            let p0 = Params::of(&st);
+            let (_, last) = em(&mut st, &mut work, &mut iterations)?;
+            if last {
                 break;
+            }
+            let p1 = Params::of(&st);
+            let (t1, last) = em(&mut st, &mut work, &mut iterations)?;
+            if last {
+                break;
+            }
+            let p2 = Params::of(&st);
+            let alpha = extrapolate(&mut st, &p0, &p1, &p2, step_max);
+            if alpha <= 1.0 {
+                continue;
+            }
+            let (t2, last) = em(&mut st, &mut work, &mut iterations)?;
+            if last {
+                break;
+            }
+            if t2 > t1 {
+                p2.restore(&mut st);
+                step_max = (step_max / 2.0).max(1.0);
+            } else if alpha >= step_max {
+                step_max *= 2.0;
             }
         }
     }
     diag.iterations = iterations + RIGID_ITERATIONS;
     diag.noise_px = st.sigma2.sqrt();
     let mut mean_cov = DMatrix::<f64>::zeros(m, m);
-    for c in &st.cov {
-        mean_cov += c / frames as f64;
+    let mut p = 0;
+    for k in 0..m {
+        for l in k..m {
+            mean_cov[(k, l)] = work.cov_sum[p] / frames as f64;
+            mean_cov[(l, k)] = mean_cov[(k, l)];
+            p += 1;
+        }
     }
     Ok(RawFit {
         rotations: st.rot,
         scales: st.scale,
         mean: st.mean,
         bases: st.bases,
-        coeffs: st.mu.iter().map(|v| v.iter().copied().collect()).collect(),
+        coeffs: st
+            .mu
+            .column_iter()
+            .map(|v| v.iter().copied().collect())
+            .collect(),
         coeff_cov: Some(mean_cov),
     })
+}
+
+/// The first longest SQUAREM step (in units of the EM step).
+const INITIAL_STEP: f64 = 2.0;
+
+/// What one EM iteration maps to the next: the motion, the shape and the noise.
+struct Params {
+    rot: Vec<DMat3>,
+    scale: Vec<f64>,
+    mean: Shape,
+    bases: Vec<Shape>,
+    sigma2: f64,
+}
+
+impl Params {
+    fn of(st: &State) -> Params {
+        Params {
+            rot: st.rot.clone(),
+            scale: st.scale.clone(),
+            mean: st.mean,
+            bases: st.bases.clone(),
+            sigma2: st.sigma2,
+        }
+    }
+
+    fn restore(self, st: &mut State) {
+        st.rot = self.rot;
+        st.scale = self.scale;
+        st.mean = self.mean;
+        st.bases = self.bases;
+        st.sigma2 = self.sigma2;
+    }
+}
+
+/// Sets the state to the SQUAREM point `θ₀ − 2α r + α² v` from three successive EM points,
+/// `r = θ₁ − θ₀`, `v = θ₂ − 2θ₁ + θ₀`, with the step `α = −‖r‖ / ‖v‖` clamped to
+/// `[−step_max, −1]`; returns |α|. At α = −1 that point is θ₂, the state as it stands, which
+/// is left alone. Rotations move in each frame's tangent space
+/// at θ₀ (axis-angle of `R₀ᵀ R`). The norm weighs a change by how far it moves the image
+/// points: a frame's turn or relative scale change δ by `N ρ² δ²` (ρ the RMS radius of S₀),
+/// a shape entry by F (it moves a point in every frame). σ² is θ₂'s.
+fn extrapolate(st: &mut State, p0: &Params, p1: &Params, p2: &Params, step_max: f64) -> f64 {
+    let frames = p0.rot.len();
+    let rho2 = p2.mean.iter().map(|p| p.length_squared()).sum::<f64>() / N as f64;
+    let w_frame = N as f64 * rho2;
+    let w_shape = frames as f64;
+    let (mut rr, mut vv) = (0.0, 0.0);
+    let tangents: Vec<(DVec3, DVec3)> = (0..frames)
+        .map(|f| {
+            let t1 = log_rotation(p0.rot[f].transpose() * p1.rot[f]);
+            let t2 = log_rotation(p0.rot[f].transpose() * p2.rot[f]);
+            let (ds, dv) = (
+                p1.scale[f] - p0.scale[f],
+                p2.scale[f] - 2.0 * p1.scale[f] + p0.scale[f],
+            );
+            rr += w_frame * (t1.length_squared() + ds * ds);
+            vv += w_frame * ((t2 - 2.0 * t1).length_squared() + dv * dv);
+            (t1, t2)
+        })
+        .collect();
+    let shapes = |p: &Params| -> Vec<DVec3> {
+        std::iter::once(&p.mean)
+            .chain(&p.bases)
+            .flat_map(|s| s.iter().copied())
+            .collect()
+    };
+    let (s0, s1, s2) = (shapes(p0), shapes(p1), shapes(p2));
+    for ((a, b), c) in s0.iter().zip(&s1).zip(&s2) {
+        rr += w_shape * (*b - *a).length_squared();
+        vv += w_shape * (*c - 2.0 * *b + *a).length_squared();
+    }
+    let alpha = if vv > 0.0 {
+        (rr / vv).sqrt().clamp(1.0, step_max)
+    } else {
+        1.0
+    };
+    if alpha <= 1.0 {
+        return 1.0;
+    }
+    let (c1, c2) = (2.0 * alpha, alpha * alpha);
+    for (f, (t1, t2)) in tangents.into_iter().enumerate() {
+        let t = c1 * t1 + c2 * (t2 - 2.0 * t1);
+        st.rot[f] = p0.rot[f] * DMat3::from_quat(DQuat::from_scaled_axis(t));
+        let s = p0.scale[f]
+            + c1 * (p1.scale[f] - p0.scale[f])
+            + c2 * (p2.scale[f] - 2.0 * p1.scale[f] + p0.scale[f]);
+        st.scale[f] = s.max(f64::MIN_POSITIVE);
+    }
+    let mut x = s0
+        .iter()
+        .zip(&s1)
+        .zip(&s2)
+        .map(|((a, b), c)| *a + c1 * (*b - *a) + c2 * (*c - 2.0 * *b + *a));
+    for shape in std::iter::once(&mut st.mean).chain(st.bases.iter_mut()) {
+        for p in shape.iter_mut() {
+            *p = x.next().expect("one point per point");
+        }
+    }
+    alpha
+}
+
+/// The rotation vector (axis times angle, at most π) of a rotation.
+fn log_rotation(r: DMat3) -> DVec3 {
+    let q = DQuat::from_mat3(&r).normalize();
+    // q and −q are the same rotation; w ≥ 0 is the one of angle ≤ π.
+    if q.w < 0.0 { -q } else { q }.to_scaled_axis()
 }
 
 /// Mean over the frames of the angle between two rotations of each, degrees.
@@ -336,12 +530,10 @@ fn rigid_start(w: &Measurements, obs: Vec<[DVec2; N]>, diag: &mut Diagnostics) -
         scale,
         mean,
         bases: Vec::new(),
-        mu: vec![DVector::zeros(0); frames],
-        cov: vec![DMatrix::zeros(0, 0); frames],
+        mu: DMatrix::zeros(0, frames),
         sigma2: total / (2 * N * frames) as f64,
         sigma2_floor: 1e-14 * total / (2 * N * frames) as f64,
         basis_prior: 0.0,
-        work: Work::default(),
     };
     normalise_scale(&mut st);
     Ok(st)
@@ -389,8 +581,7 @@ fn init_bases(st: &mut State, m: usize) {
         .sum();
     let s2 = st.scale.iter().map(|s| s * s).sum::<f64>() / frames as f64;
     st.sigma2 = (s2 * rest / (2 * N) as f64).max(st.sigma2_floor);
-    st.mu = vec![DVector::zeros(m); frames];
-    st.cov = vec![DMatrix::zeros(m, m); frames];
+    st.mu = DMatrix::zeros(m, frames);
 }
 
 /// Mean scale to 1 (the scale shared by the cameras and the shape is a gauge).
@@ -408,113 +599,20 @@ fn normalise_scale(st: &mut State) {
 /// One EM iteration: for each frame (the shape fixed) the coefficients' posterior and then the
 /// frame's motion; then the shape M-step for S₀ and the bases, and the noise variance.
 ///
-/// The frames are independent given the shape, so the E-step of every frame, then the motion
-/// step of every frame, gives exactly the frame-by-frame order; the O(F·m·N) parts are then
-/// three matrix products (`B E`, `Bᵀ μ`, `E Z`).
-fn iterate(st: &mut State) -> Result<()> {
+/// The frames are independent given the shape, so the E-step and motion step of one block of
+/// frames after another gives exactly the frame-by-frame order; within a block the O(m·N)
+/// parts are matrix products (`B E`, `Bᵀ μ`, `E Z`).
+fn iterate(st: &mut State, work: &mut Work) -> Result<()> {
     let frames = st.obs.len();
-    let m = st.bases.len();
-    let size = m + 1;
-    let dn = 3 * N;
-    let pairs = size * (size + 1) / 2;
-    let mpairs = m * (m + 1) / 2;
+    let size = st.bases.len() + 1;
     let mom = Moments::new(&st.mean, &st.bases);
-    let mut work = std::mem::take(&mut st.work);
-    ensure(&mut work.deform, dn, frames);
-    ensure(&mut work.zs, frames, size);
-    ensure(&mut work.rhs, dn, size);
-    ensure(&mut work.eab, pairs, frames);
-    ensure(&mut work.nnf, frames, 7);
-    ensure(&mut work.enn, pairs, 7);
-    if !work.lifted_valid || work.lifted.ncols() != frames {
-        ensure(&mut work.lifted, dn, frames);
-        for f in 0..frames {
-            lift(st, f, &mut work.lifted);
-        }
-    }
-    if m > 0 {
-        ensure(&mut work.bases_rows, m, dn);
-        ensure(&mut work.bases_cols, dn, m);
-        ensure(&mut work.proj, m, frames);
-        ensure(&mut work.mu_mat, m, frames);
-        ensure(&mut work.nnx, 7, frames);
-        ensure(&mut work.gproj, pairs, frames);
-        ensure(&mut work.covp, mpairs, frames);
-        ensure(&mut work.phicov, 9, frames);
-        for (k, b) in st.bases.iter().enumerate() {
-            for (j, p) in b.iter().enumerate() {
-                for c in 0..3 {
-                    work.bases_rows[(k, 3 * j + c)] = p[c];
-                    work.bases_cols[(3 * j + c, k)] = p[c];
-                }
-            }
-        }
-        for f in 0..frames {
-            let nn = nn_of(st.rot[f].row(2));
-            work.nnx[(0, f)] = 1.0;
-            for (c, v) in nn.iter().enumerate() {
-                work.nnx[(c + 1, f)] = -v;
-            }
-        }
-        work.proj.gemm(1.0, &work.bases_rows, &work.lifted, 0.0);
-        work.gproj.gemm(1.0, &mom.pmat, &work.nnx, 0.0);
-        // E-step for every frame.
-        for f0 in (0..frames).step_by(LANES) {
-            posterior(st, f0, &mut work)?;
-        }
-        work.deform.gemm(1.0, &work.bases_cols, &work.mu_mat, 0.0);
-        work.phicov.gemm(1.0, &mom.symmat, &work.covp, 0.0);
-    } else {
-        work.deform.fill(0.0);
-    }
-    // Motion M-step for every frame, then the shape M-step's accumulators (after the loop, as
-    // products): Σ_f s² E[z̃_a z̃_b] (n nᵀ, 1) and the right-hand sides Σ_f s z̃_a Rᵀ w_j, with
-    // z̃ = (1, μ) and E[z̃ z̃ᵀ] = z̃ z̃ᵀ + diag(0, Σ).
+    work.prepare(st);
     let mut sq = 0.0;
-    for f in 0..frames {
-        let phi_cov = if m > 0 {
-            let c = work.phicov.column(f);
-            DMat3::from_cols_slice(c.as_slice())
-        } else {
-            DMat3::ZERO
-        };
-        sq += motion_step(st, f, &work.deform, phi_cov);
-        lift(st, f, &mut work.lifted);
-        let nn = nn_of(st.rot[f].row(2));
-        for (c, v) in nn.iter().enumerate() {
-            work.nnf[(f, c)] = *v;
-        }
-        work.nnf[(f, 6)] = 1.0;
-        let s = st.scale[f];
-        let mu = st.mu[f].as_slice();
-        let cov = st.cov[f].as_slice();
-        let s2 = s * s;
-        let col = col_mut(&mut work.eab, f);
-        work.zs[(f, 0)] = s;
-        col[0] = s2;
-        for (c, &zb) in col[1..size].iter_mut().zip(mu) {
-            *c = s2 * zb;
-        }
-        let mut i = size;
-        for a in 1..size {
-            let za = mu[a - 1];
-            work.zs[(f, a)] = s * za;
-            // Row a − 1 of Σ from column a − 1 on, and of μ μᵀ.
-            let crow = &cov[(a - 1) * m + a - 1..a * m];
-            for ((c, &zb), &cv) in col[i..i + size - a].iter_mut().zip(&mu[a - 1..]).zip(crow) {
-                *c = s2 * (za * zb + cv);
-            }
-            i += size - a;
-        }
+    for f0 in (0..frames).step_by(BLOCK) {
+        sq += block(st, &mom, work, f0, BLOCK.min(frames - f0))?;
     }
-    // The rotations change only in the motion step: `lifted` stays valid for the next
-    // iteration's E-step.
-    work.lifted_valid = true;
-    work.rhs.gemm(1.0, &work.lifted, &work.zs, 0.0);
-    work.enn.gemm(1.0, &work.eab, &work.nnf, 0.0);
     st.sigma2 = (sq / (2 * N * frames) as f64).max(st.sigma2_floor);
     if !st.sigma2.is_finite() {
-        st.work = work;
         return Err(Error::Numeric {
             stage: "nrsfm robust method",
             msg: "EM diverged (non-finite noise variance)".into(),
@@ -545,7 +643,6 @@ fn iterate(st: &mut State) -> Result<()> {
         big[(d, d)] += ridge + if d >= 3 { prior } else { 0.0 };
     }
     let Some(ch) = big.cholesky() else {
-        st.work = work;
         return Err(Error::Numeric {
             stage: "nrsfm robust method",
             msg: "the shape update is singular (too few distinct views?)".into(),
@@ -559,7 +656,6 @@ fn iterate(st: &mut State) -> Result<()> {
             }
         }
     }
-    st.work = work;
     let x = ch.solve(&b);
     st.mean = component(&x, 0);
     st.bases = (1..size).map(|a| component(&x, a)).collect();
@@ -568,16 +664,98 @@ fn iterate(st: &mut State) -> Result<()> {
     Ok(())
 }
 
-/// Column f of `lifted`: frame f's observation lifted to 3D by its camera rows, `Rᵀ₂ w_f`.
-fn lift(st: &State, f: usize, lifted: &mut DMatrix<f64>) {
-    let r = st.rot[f];
+/// The E-step and the motion M-step of frames `f0..f0 + b`, and their share of the shape
+/// M-step's sums (`work.rhs`, `work.enn`, `work.cov_sum`): Σ_f s² E[z̃_a z̃_b] (n nᵀ, 1) and
+/// Σ_f s z̃_a Rᵀ w_j, with z̃ = (1, μ) and E[z̃ z̃ᵀ] = z̃ z̃ᵀ + diag(0, Σ). Returns the
+/// frames' expected squared residual.
+fn block(st: &mut State, mom: &Moments, work: &mut Work, f0: usize, b: usize) -> Result<f64> {
+    let m = st.bases.len();
+    let size = m + 1;
+    let mpairs = m * (m + 1) / 2;
+    let frames = f0..f0 + b;
+    for (i, f) in frames.clone().enumerate() {
+        lift(st.rot[f], &st.obs[f], col_mut(&mut work.lifted, i));
+    }
+    if m > 0 {
+        for (i, f) in frames.clone().enumerate() {
+            let nn = nn_of(st.rot[f].row(2));
+            let col = col_mut(&mut work.nnx, i);
+            col[0] = 1.0;
+            for (c, v) in col[1..].iter_mut().zip(nn) {
+                *c = -v;
+            }
+        }
+        work.proj
+            .columns_mut(0, b)
+            .gemm(1.0, &work.bases_rows, &work.lifted.columns(0, b), 0.0);
+        work.gproj
+            .columns_mut(0, b)
+            .gemm(1.0, &mom.pmat, &work.nnx.columns(0, b), 0.0);
+        for i0 in (0..b).step_by(LANES) {
+            posterior(st, work, f0, i0, b)?;
+        }
+        work.deform
+            .columns_mut(0, b)
+            .gemm(1.0, &work.bases_cols, &st.mu.columns(f0, b), 0.0);
+        work.phicov
+            .columns_mut(0, b)
+            .gemm(1.0, &mom.symmat, &work.covp.columns(0, b), 0.0);
+        for col in work.covp.as_slice().chunks_exact(work.covp.nrows()).take(b) {
+            for (acc, v) in work.cov_sum.iter_mut().zip(col) {
+                *acc += v;
+            }
+        }
+    }
+    let mut sq = 0.0;
+    for (i, f) in frames.enumerate() {
+        let phi_cov = if m > 0 {
+            DMat3::from_cols_slice(work.phicov.column(i).as_slice())
+        } else {
+            DMat3::ZERO
+        };
+        sq += motion_step(st, f, work.deform.column(i).as_slice(), phi_cov);
+        lift(st.rot[f], &st.obs[f], col_mut(&mut work.lifted, i));
+        let nn = nn_of(st.rot[f].row(2));
+        for (c, v) in nn.iter().enumerate() {
+            work.nnf[(i, c)] = *v;
+        }
+        work.nnf[(i, 6)] = 1.0;
+        let s = st.scale[f];
+        let s2 = s * s;
+        let mu = st.mu.column(f);
+        let mu = mu.as_slice();
+        work.zs[(i, 0)] = s;
+        for (a, &z) in mu.iter().enumerate() {
+            work.zs[(i, a + 1)] = s * z;
+        }
+        // Pairs (0, b) first, then (a, b ≥ a) for a ≥ 1, in the order of `covp`.
+        let col = col_mut(&mut work.eab, i);
+        col[0] = s2;
+        for (c, &z) in col[1..size].iter_mut().zip(mu) {
+            *c = s2 * z;
+        }
+        let cov = &work.covp.as_slice()[i * mpairs..(i + 1) * mpairs];
+        let mut p = 0;
+        for k in 0..m {
+            for l in k..m {
+                col[size + p] = s2 * (mu[k] * mu[l] + cov[p]);
+                p += 1;
+            }
+        }
+    }
+    work.rhs
+        .gemm(1.0, &work.lifted.columns(0, b), &work.zs.rows(0, b), 1.0);
+    work.enn
+        .gemm(1.0, &work.eab.columns(0, b), &work.nnf.rows(0, b), 1.0);
+    Ok(sq)
+}
+
+/// An observation lifted to 3D by its camera rows, `Rᵀ₂ w`, point-major.
+fn lift(r: DMat3, obs: &[DVec2; N], out: &mut [f64]) {
     let (r1, r2) = (r.row(0), r.row(1));
-    let mut col = lifted.column_mut(f);
-    for (j, o) in st.obs[f].iter().enumerate() {
-        let e = o.x * r1 + o.y * r2;
-        col[3 * j] = e.x;
-        col[3 * j + 1] = e.y;
-        col[3 * j + 2] = e.z;
+    for (o, e) in obs.iter().zip(out.chunks_exact_mut(3)) {
+        let v = o.x * r1 + o.y * r2;
+        e.copy_from_slice(&[v.x, v.y, v.z]);
     }
 }
 
@@ -630,25 +808,25 @@ fn component(x: &DMatrix<f64>, a: usize) -> Shape {
 const LANES: usize = 4;
 type Lanes = [f64; LANES];
 
-/// E-step for frames `f0..f0 + LANES` (those that exist): the Gaussian posterior of each
-/// frame's coefficients given shape and motion, `(G + σ² I) μ = y` and
-/// `Σ = σ² (G + σ² I)⁻¹` (stable as σ² → 0), with `G_kl = s² tr(C_kl (I − n nᵀ))` and
-/// `y_k = s Sₖ · e − s² tr(C_0k (I − n nᵀ))`.
-fn posterior(st: &mut State, f0: usize, work: &mut Work) -> Result<()> {
+/// E-step for the block's frames `i0..i0 + LANES` (those below b; the block starts at frame
+/// f0): the Gaussian posterior of each frame's coefficients given shape and motion,
+/// `(G + σ² I) μ = y` and `Σ = σ² (G + σ² I)⁻¹` (stable as σ² → 0), with
+/// `G_kl = s² tr(C_kl (I − n nᵀ))` and `y_k = s Sₖ · e − s² tr(C_0k (I − n nᵀ))`.
+fn posterior(st: &mut State, work: &mut Work, f0: usize, i0: usize, b: usize) -> Result<()> {
     let m = st.bases.len();
     let size = m + 1;
-    let frames = st.obs.len();
-    let lane_frame: [usize; LANES] = std::array::from_fn(|l| (f0 + l).min(frames - 1));
+    let lane_index: [usize; LANES] = std::array::from_fn(|l| (i0 + l).min(b - 1));
     work.a4.resize(m * m, [0.0; LANES]);
     work.u4.resize(m * m, [0.0; LANES]);
     work.y4.resize(m, [0.0; LANES]);
     work.x4.resize(m, [0.0; LANES]);
-    work.inv4.resize(m * m, [0.0; LANES]);
-    for (l, &f) in lane_frame.iter().enumerate() {
-        let s = st.scale[f];
+    work.cov4.resize(m * (m + 1) / 2, [0.0; LANES]);
+    for (l, &i) in lane_index.iter().enumerate() {
+        let s = st.scale[f0 + i];
         let s2 = s * s;
-        let g = &work.gproj.as_slice()[f * work.gproj.nrows()..(f + 1) * work.gproj.nrows()];
-        let proj = &work.proj.as_slice()[f * m..(f + 1) * m];
+        let g = work.gproj.column(i);
+        let g = g.as_slice();
+        let proj = work.proj.column(i);
         for k in 0..m {
             work.y4[k][l] = s * proj[k] - s2 * g[k + 1];
             // Pairs (k + 1, l + 1), l ≥ k, are contiguous.
@@ -661,56 +839,45 @@ fn posterior(st: &mut State, f0: usize, work: &mut Work) -> Result<()> {
             work.a4[k * m + k][l] += st.sigma2;
         }
     }
-    if let Some(l) = solve_spd(
+    solve_spd(
         &mut work.a4,
         &mut work.u4,
         &work.y4,
         &mut work.x4,
-        &mut work.inv4,
+        &mut work.cov4,
         st.sigma2,
-    ) {
-        return Err(Error::Numeric {
-            stage: "nrsfm robust method",
-            msg: format!(
-                "frame {}: the coefficient posterior is not positive definite",
-                lane_frame[l]
-            ),
-        });
-    }
-    for (l, f) in (f0..(f0 + LANES).min(frames)).enumerate() {
-        let mu = st.mu[f].as_mut_slice();
-        for (v, x) in mu.iter_mut().zip(&work.x4) {
+    )
+    .map_err(|l| Error::Numeric {
+        stage: "nrsfm robust method",
+        msg: format!(
+            "frame {}: the coefficient posterior is not positive definite",
+            f0 + lane_index[l]
+        ),
+    })?;
+    for (l, i) in (i0..(i0 + LANES).min(b)).enumerate() {
+        for (v, x) in col_mut(&mut st.mu, f0 + i).iter_mut().zip(&work.x4) {
             *v = x[l];
         }
-        work.mu_mat.set_column(f, &st.mu[f]);
-        let cov = st.cov[f].as_mut_slice();
-        for (v, x) in cov.iter_mut().zip(&work.inv4) {
+        for (v, x) in col_mut(&mut work.covp, i).iter_mut().zip(&work.cov4) {
             *v = x[l];
-        }
-        let col = col_mut(&mut work.covp, f);
-        let mut i = 0;
-        for k in 0..m {
-            for q in k..m {
-                col[i] = work.inv4[k * m + q][l];
-                i += 1;
-            }
         }
     }
     Ok(())
 }
 
 /// Lane by lane (one system per lane), with `A = L Lᵀ` (Cholesky, in place in `a`, row-major
-/// lower triangle; A is symmetric so its layout does not matter): `x = A⁻¹ y` and
-/// `inv = c A⁻¹`, from `U = L⁻ᵀ` (in `u`: `A⁻¹ = U Uᵀ`). Every inner loop is a contiguous,
-/// lane-parallel dot product. Returns the first lane whose A is not positive definite.
+/// lower triangle; A is symmetric so its layout does not matter): `x = A⁻¹ y` and the upper
+/// triangle of `c A⁻¹` packed row by row in `cov`, from `U = L⁻ᵀ` (in `u`: `A⁻¹ = U Uᵀ`).
+/// Every inner loop is a contiguous, lane-parallel dot product. Err: the first lane whose A
+/// is not positive definite.
 fn solve_spd(
     a: &mut [Lanes],
     u: &mut [Lanes],
     y: &[Lanes],
     x: &mut [Lanes],
-    inv: &mut [Lanes],
+    cov: &mut [Lanes],
     c: f64,
-) -> Option<usize> {
+) -> std::result::Result<(), usize> {
     let m = y.len();
     #[inline(always)]
     fn dot(p: &[Lanes], q: &[Lanes]) -> Lanes {
@@ -726,58 +893,60 @@ fn solve_spd(
         let (head, tail) = a.split_at_mut((j + 1) * m);
         let rj = &mut head[j * m..];
         let dd = dot(&rj[..j], &rj[..j]);
-        let mut d = [0.0; LANES];
+        let mut dinv = [0.0; LANES];
         for l in 0..LANES {
             let v = rj[j][l] - dd[l];
             // Not positive, or NaN.
             if v.is_nan() || v <= 0.0 {
-                return Some(l);
+                return Err(l);
             }
-            d[l] = v.sqrt();
+            dinv[l] = 1.0 / v.sqrt();
         }
-        rj[j] = d;
+        // L's diagonal is kept inverted: every later use multiplies rather than divides.
+        rj[j] = dinv;
         let rj = &head[j * m..j * m + j];
         for ri in tail.chunks_exact_mut(m) {
             let t = dot(&ri[..j], rj);
             for l in 0..LANES {
-                ri[j][l] = (ri[j][l] - t[l]) / d[l];
+                ri[j][l] = (ri[j][l] - t[l]) * dinv[l];
             }
         }
     }
     // U = L⁻ᵀ, row j of U = column j of L⁻¹: u[j][i] = (L⁻¹)_ij for i ≥ j.
     for j in 0..m {
         let uj = &mut u[j * m..(j + 1) * m];
-        uj[j] = std::array::from_fn(|l| 1.0 / a[j * m + j][l]);
+        uj[j] = a[j * m + j];
         for i in j + 1..m {
             let t = dot(&a[i * m + j..i * m + i], &uj[j..i]);
-            uj[i] = std::array::from_fn(|l| -t[l] / a[i * m + i][l]);
+            let dinv = a[i * m + i];
+            uj[i] = std::array::from_fn(|l| -t[l] * dinv[l]);
         }
     }
     // z = L⁻¹ y by forward substitution (in x), then x = L⁻ᵀ z = U z.
     for i in 0..m {
         let t = dot(&a[i * m..i * m + i], &x[..i]);
-        x[i] = std::array::from_fn(|l| (y[i][l] - t[l]) / a[i * m + i][l]);
+        let dinv = a[i * m + i];
+        x[i] = std::array::from_fn(|l| (y[i][l] - t[l]) * dinv[l]);
     }
     for k in 0..m {
         x[k] = dot(&u[k * m + k..(k + 1) * m], &x[k..]);
     }
-    // (A⁻¹)_kl = Σ_{i ≥ max(k, l)} u[k][i] u[l][i].
+    // (A⁻¹)_kl = Σ_{i ≥ l} u[k][i] u[l][i] for k ≤ l.
+    let mut p = 0;
     for k in 0..m {
-        for q in 0..=k {
-            let t = dot(&u[k * m + k..(k + 1) * m], &u[q * m + k..(q + 1) * m]);
-            let v = t.map(|t| c * t);
-            inv[k * m + q] = v;
-            inv[q * m + k] = v;
+        for q in k..m {
+            let t = dot(&u[k * m + q..(k + 1) * m], &u[q * m + q..(q + 1) * m]);
+            cov[p] = t.map(|t| c * t);
+            p += 1;
         }
     }
-    None
+    Ok(())
 }
 
 /// The motion M-step for frame f: its rotation and scale minimising the expected squared
 /// residual under the coefficients' posterior; returns that residual.
-/// `deform` holds, column f, the frame's expected deformation `Σₖ μₖ Sₖ`.
-fn motion_step(st: &mut State, f: usize, deform: &DMatrix<f64>, phi_cov: DMat3) -> f64 {
-    let d = deform.column(f);
+/// `d` is the frame's expected deformation `Σₖ μₖ Sₖ`, point-major.
+fn motion_step(st: &mut State, f: usize, d: &[f64], phi_cov: DMat3) -> f64 {
     let (mut au, mut av) = (DVec3::ZERO, DVec3::ZERO);
     let mut phi = DMat3::ZERO;
     let mut ww = 0.0;
