@@ -211,8 +211,8 @@ fn the_pipeline_recovers_a_moderate_head_path() {
     });
     let (nme, rot) = (s.nme(), s.rotation());
     assert_eq!(s.missed(), 0);
-    // Measured: NME 3.2 %, rotation error 1.5° mean.
-    assert!(nme.mean < 0.04, "NME {:.2} %", 100.0 * nme.mean);
+    // Measured: NME 2.9 %, rotation error 1.4° mean.
+    assert!(nme.mean < 0.035, "NME {:.2} %", 100.0 * nme.mean);
     assert!(rot.mean < 2.0, "rotation error {:.2}°", rot.mean);
 }
 
@@ -226,9 +226,9 @@ fn the_pipeline_follows_the_full_head_path() {
     });
     let (nme, rot) = (s.nme(), s.rotation());
     assert_eq!(s.missed(), 0);
-    // Measured: NME 4.1 %, rotation error 3.6° mean.
-    assert!(nme.mean < 0.05, "NME {:.2} %", 100.0 * nme.mean);
-    assert!(rot.mean < 4.5, "rotation error {:.2}°", rot.mean);
+    // Measured: NME 3.3 %, rotation error 2.7° mean (the bounds: 5 %, 3°).
+    assert!(nme.mean < 0.045, "NME {:.2} %", 100.0 * nme.mean);
+    assert!(rot.mean < 3.0, "rotation error {:.2}°", rot.mean);
 }
 
 #[test]
