@@ -3,7 +3,7 @@
 //! a Vulkan adapter the tests print a skip notice and pass, unless `FACETRACE_REQUIRE_GPU=1` (CI
 //! sets it), when they fail. `UPDATE_SNAPSHOTS=1` rewrites tests/snapshots/app_main.png.
 //!
-//! Ignored (run by hand): `screenshot` writes screenshots/main.png for the README, and
+//! Ignored (run by hand): `screenshot` writes the README's PNGs in screenshots/, and
 //! `frame_time` prints the UI frame time while playing:
 //! `cargo test --release --test app -- --ignored --nocapture`.
 #![cfg(feature = "gui")]
