@@ -446,7 +446,7 @@ fn every_kind_of_bad_file_shows_an_error_and_the_clip_stays() {
         (
             "noise.webm",
             (0..4096u32)
-                .map(|i| (i * 2_654_435_761 >> 13) as u8)
+                .map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8)
                 .collect(),
         ),
         ("header_only.mp4", mp4),
