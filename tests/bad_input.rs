@@ -204,6 +204,31 @@ fn mp4_whose_tables_disagree() {
     expect_error(&p, &["MP4 index is inconsistent"], decode_all);
 }
 
+/// The committed MP4 with a zero size on the metadata item inside `ilst`: re_mp4 loops forever
+/// on it, so the index walk must refuse it first. Found by fuzzing (fuzz/ video, a timeout).
+#[test]
+fn mp4_with_a_zero_size_metadata_item_is_refused_not_hung() {
+    let dir = tmp("ilst");
+    let mut b = std::fs::read(HIGH_MP4).unwrap();
+    let item = find(&b, b"\xa9too").expect("the fixture has an encoder tag") - 4;
+    b[item..item + 4].copy_from_slice(&0u32.to_be_bytes());
+    let p = write(&dir, "zero_item.mp4", &b);
+    // On a thread, so that a regression fails the test instead of hanging it.
+    let (tx, rx) = std::sync::mpsc::channel();
+    let p2 = p.clone();
+    std::thread::spawn(move || {
+        let _ = tx.send(video::open(&p2).err().map(|e| e.to_string()));
+    });
+    let msg = rx
+        .recv_timeout(std::time::Duration::from_secs(30))
+        .expect("opening the file hung")
+        .expect("the file was accepted");
+    assert!(
+        msg.contains("zero_item.mp4") && msg.contains("size 0"),
+        "{msg}"
+    );
+}
+
 /// A PNG file of any declared size: signature, IHDR, one IDAT of an empty deflate stream, IEND
 /// (all with their CRCs), so that a decoder gets as far as sizing its buffer.
 fn png_header(w: u32, h: u32) -> Vec<u8> {

@@ -666,7 +666,9 @@ fn walk_boxes(
         let body_at = at + hlen as u64;
         match &typ {
             b"moov" | b"trak" | b"mdia" | b"minf" | b"stbl" | b"dinf" | b"edts" | b"mvex"
-            | b"moof" | b"traf" | b"udta" => walk_boxes(body, body_at, depth + 1, samples)?,
+            | b"moof" | b"traf" | b"udta" | b"ilst" => {
+                walk_boxes(body, body_at, depth + 1, samples)?
+            }
             // ISO meta has version/flags before its children, QuickTime's does not.
             b"meta" if body.len() >= 8 => {
                 let skip = if &body[4..8] == b"hdlr" { 0 } else { 4 };
