@@ -25,6 +25,7 @@ pub mod plot;
 // The wgpu renderer of the 3D face (feature `gui`).
 #[cfg(feature = "gui")]
 pub mod render;
+pub mod sampling;
 pub mod shape;
 pub mod synth;
 pub mod track;

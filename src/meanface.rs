@@ -11,8 +11,8 @@ use crate::asm::shape_model::{align, procrustes};
 use crate::asm::train::AnnotatedFace;
 use crate::error::{Error, Result};
 use crate::mesh::{self, MeshOptions};
+use crate::sampling::{bilinear, scan_triangle};
 use crate::shape::Shape;
-use crate::synth::raster::sample_bilinear;
 use glam::Vec2;
 use image::RgbImage;
 
@@ -24,24 +24,14 @@ fn triangle_map(
 ) -> Vec<Option<(usize, [f32; 3])>> {
     let mut map = vec![None; (size * size) as usize];
     for (k, t) in triangles.iter().enumerate() {
-        let [a, b, c] = t.map(|i| vertices[i as usize]);
-        let area = (b - a).perp_dot(c - a);
-        if area.abs() < 1e-9 {
-            continue;
-        }
-        let lo = a.min(b).min(c).floor().max(Vec2::ZERO);
-        let hi = a.max(b).max(c).ceil().min(Vec2::splat(size as f32 - 1.0));
-        for y in lo.y as u32..=hi.y.max(lo.y) as u32 {
-            for x in lo.x as u32..=hi.x.max(lo.x) as u32 {
-                let p = Vec2::new(x as f32, y as f32);
-                let w0 = (b - p).perp_dot(c - p) / area;
-                let w1 = (c - p).perp_dot(a - p) / area;
-                let w2 = 1.0 - w0 - w1;
-                if w0 >= 0.0 && w1 >= 0.0 && w2 >= 0.0 {
-                    map[(y * size + x) as usize] = Some((k, [w0, w1, w2]));
-                }
-            }
-        }
+        scan_triangle(
+            t.map(|i| vertices[i as usize]),
+            (size, size),
+            0.0,
+            |x, y, l| {
+                map[(y * size + x) as usize] = Some((k, l));
+            },
+        );
     }
     map
 }
@@ -98,7 +88,9 @@ pub fn build(
                 if img.get_pixel(p.x.round() as u32, p.y.round() as u32).0 == [0, 0, 0] {
                     continue;
                 }
-                let c = sample_bilinear(&img, p);
+                let Some(c) = bilinear(&img, p) else {
+                    continue;
+                };
                 for ch in 0..3 {
                     sum[i][ch] += c[ch];
                 }

@@ -11,6 +11,7 @@
 use super::{build, coarse_vertices, Mesh, MeshOptions, REFERENCE_LAYOUT};
 use crate::error::{Error, Result};
 use crate::face3d::Shape3;
+use crate::sampling::bilinear;
 use crate::shape::{Shape, N_POINTS};
 use glam::{Vec2, Vec3};
 use image::{Rgb, RgbImage};
@@ -104,37 +105,19 @@ impl FrontalTexture {
             let w = cos.powi(4);
             let dst = [a, b, c].map(|i| self.uvs[i] * s - 0.5);
             let src = [a, b, c].map(|i| mesh.uvs[i] * fsize - 0.5);
-            let area = (dst[1] - dst[0]).perp_dot(dst[2] - dst[0]);
-            if area.abs() < 1e-9 {
-                continue;
-            }
-            let lo = dst[0].min(dst[1]).min(dst[2]).floor().max(Vec2::ZERO);
-            let hi = dst[0]
-                .max(dst[1])
-                .max(dst[2])
-                .ceil()
-                .min(Vec2::splat(s - 1.0));
-            for y in lo.y as u32..=hi.y as u32 {
-                for x in lo.x as u32..=hi.x as u32 {
-                    let p = Vec2::new(x as f32, y as f32);
-                    let l0 = (dst[1] - p).perp_dot(dst[2] - p) / area;
-                    let l1 = (dst[2] - p).perp_dot(dst[0] - p) / area;
-                    let l2 = 1.0 - l0 - l1;
-                    // A little past the edges, so neighbouring triangles leave no cracks.
-                    if l0 < -1e-3 || l1 < -1e-3 || l2 < -1e-3 {
-                        continue;
-                    }
-                    let q = l0 * src[0] + l1 * src[1] + l2 * src[2];
-                    let Some(rgb) = bilinear(frame, q) else {
-                        continue;
-                    };
-                    let k = (y * self.size + x) as usize;
-                    for (acc, v) in self.sum[k].iter_mut().zip(rgb) {
-                        *acc += w * v;
-                    }
-                    self.weight[k] += w;
+            let size = (self.size, self.size);
+            // A little past the edges, so neighbouring triangles leave no cracks.
+            crate::sampling::scan_triangle(dst, size, 1e-3, |x, y, l| {
+                let q = l[0] * src[0] + l[1] * src[1] + l[2] * src[2];
+                let Some(rgb) = bilinear(frame, q) else {
+                    return;
+                };
+                let k = (y * self.size + x) as usize;
+                for (acc, v) in self.sum[k].iter_mut().zip(rgb) {
+                    *acc += w * v;
                 }
-            }
+                self.weight[k] += w;
+            });
         }
         self.frames += 1;
         Ok(())
@@ -168,20 +151,4 @@ impl FrontalTexture {
         assert!(i < N_POINTS);
         self.uvs[i] * self.size as f32 - 0.5
     }
-}
-
-/// Bilinear sample at a pixel-centre position; None outside the image.
-fn bilinear(img: &RgbImage, p: Vec2) -> Option<[f32; 3]> {
-    let (w, h) = img.dimensions();
-    if p.x < 0.0 || p.y < 0.0 || p.x > (w - 1) as f32 || p.y > (h - 1) as f32 {
-        return None;
-    }
-    let (x0, y0) = (p.x.floor() as u32, p.y.floor() as u32);
-    let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
-    let (fx, fy) = (p.x - x0 as f32, p.y - y0 as f32);
-    let px = |x, y| img.get_pixel(x, y).0.map(|v| v as f32);
-    let (a, b, c, d) = (px(x0, y0), px(x1, y0), px(x0, y1), px(x1, y1));
-    Some(std::array::from_fn(|ch| {
-        (a[ch] * (1.0 - fx) + b[ch] * fx) * (1.0 - fy) + (c[ch] * (1.0 - fx) + d[ch] * fx) * fy
-    }))
 }

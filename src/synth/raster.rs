@@ -4,6 +4,7 @@
 //! so tests need no GPU.
 
 use crate::camera::Camera;
+use crate::sampling::{bilinear, scan_triangle};
 use glam::{Vec2, Vec3};
 use image::RgbImage;
 
@@ -94,51 +95,29 @@ impl Canvas {
                 continue;
             }
             let inv_z = [1.0 / pa.z, 1.0 / pb.z, 1.0 / pc.z];
-            let area = (s[1] - s[0]).perp_dot(s[2] - s[0]);
-            if area.abs() < 1e-9 {
-                continue;
-            }
-            let lo = s[0].min(s[1]).min(s[2]).ceil().max(Vec2::ZERO);
-            let hi = s[0]
-                .max(s[1])
-                .max(s[2])
-                .floor()
-                .min(Vec2::new(self.width as f32 - 1.0, self.height as f32 - 1.0));
-            if hi.x < lo.x || hi.y < lo.y {
-                continue;
-            }
-            for y in lo.y as u32..=hi.y as u32 {
-                for x in lo.x as u32..=hi.x as u32 {
-                    let p = Vec2::new(x as f32, y as f32);
-                    // Screen-space barycentrics, then perspective-corrected ones.
-                    let w0 = (s[1] - p).perp_dot(s[2] - p) / area;
-                    let w1 = (s[2] - p).perp_dot(s[0] - p) / area;
-                    let w2 = 1.0 - w0 - w1;
-                    if w0 < 0.0 || w1 < 0.0 || w2 < 0.0 {
-                        continue;
-                    }
-                    let q = [w0 * inv_z[0], w1 * inv_z[1], w2 * inv_z[2]];
-                    let sum = q[0] + q[1] + q[2];
-                    let z = 1.0 / sum;
-                    let i = (y * self.width + x) as usize;
-                    if z >= self.depth[i] {
-                        continue;
-                    }
-                    let q = q.map(|v| v / sum);
-                    let n = (q[0] * normals[a] + q[1] * normals[b] + q[2] * normals[c])
-                        .normalize_or_zero();
-                    let base = match material {
-                        Material::Flat(c) => c,
-                        Material::Texture(img) => {
-                            let uv = q[0] * uvs[a] + q[1] * uvs[b] + q[2] * uvs[c];
-                            bilinear(img, uv)
-                        }
-                    };
-                    let k = light.shade(n);
-                    self.depth[i] = z;
-                    self.color[i] = base.map(|c| c * k);
+            let (width, depth, color) = (self.width, &mut self.depth, &mut self.color);
+            scan_triangle(s, (self.width, self.height), 0.0, |x, y, l| {
+                // Screen-space barycentrics to perspective-corrected ones.
+                let q = [l[0] * inv_z[0], l[1] * inv_z[1], l[2] * inv_z[2]];
+                let sum = q[0] + q[1] + q[2];
+                let z = 1.0 / sum;
+                let i = (y * width + x) as usize;
+                if z >= depth[i] {
+                    return;
                 }
-            }
+                let q = q.map(|v| v / sum);
+                let n =
+                    (q[0] * normals[a] + q[1] * normals[b] + q[2] * normals[c]).normalize_or_zero();
+                let base = match material {
+                    Material::Flat(c) => c,
+                    Material::Texture(img) => {
+                        let uv = q[0] * uvs[a] + q[1] * uvs[b] + q[2] * uvs[c];
+                        texel(img, uv)
+                    }
+                };
+                depth[i] = z;
+                color[i] = base.map(|c| c * light.shade(n));
+            });
         }
     }
 
@@ -171,31 +150,10 @@ impl Canvas {
     }
 }
 
-/// Bilinear sample at texture coordinate `uv` ((0, 0) the top-left corner of the image).
-fn bilinear(img: &RgbImage, uv: Vec2) -> [f32; 3] {
-    sample_bilinear(
-        img,
-        Vec2::new(
-            uv.x * img.width() as f32 - 0.5,
-            uv.y * img.height() as f32 - 0.5,
-        ),
-    )
-}
-
-/// Bilinear sample at pixel-centre coordinates `p` (0-based), clamped to the image.
-pub fn sample_bilinear(img: &RgbImage, p: Vec2) -> [f32; 3] {
-    let (w, h) = (img.width() as f32, img.height() as f32);
-    let x = p.x.clamp(0.0, w - 1.0);
-    let y = p.y.clamp(0.0, h - 1.0);
-    let (x0, y0) = (x.floor() as u32, y.floor() as u32);
-    let (x1, y1) = (
-        (x0 + 1).min(img.width() - 1),
-        (y0 + 1).min(img.height() - 1),
-    );
-    let (fx, fy) = (x - x0 as f32, y - y0 as f32);
-    let p = |x, y| img.get_pixel(x, y).0.map(|c| c as f32);
-    let (a, b, c, d) = (p(x0, y0), p(x1, y0), p(x0, y1), p(x1, y1));
-    std::array::from_fn(|k| {
-        (a[k] * (1.0 - fx) + b[k] * fx) * (1.0 - fy) + (c[k] * (1.0 - fx) + d[k] * fx) * fy
-    })
+/// Bilinear sample at texture coordinate `uv` ((0, 0) the image's top-left corner), clamped
+/// to the image.
+fn texel(img: &RgbImage, uv: Vec2) -> [f32; 3] {
+    let max = Vec2::new(img.width() as f32 - 1.0, img.height() as f32 - 1.0);
+    let p = (uv * Vec2::new(img.width() as f32, img.height() as f32) - 0.5).clamp(Vec2::ZERO, max);
+    bilinear(img, p).unwrap_or([0.0; 3])
 }

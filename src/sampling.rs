@@ -1,0 +1,62 @@
+//! Pixel-level helpers shared by everything that resamples images through triangles: the
+//! mesh's frontal texture atlas, the mean face's piecewise-affine warp and the synthetic
+//! renderer.
+
+use glam::Vec2;
+use image::RgbImage;
+
+/// Bilinear colour at pixel-centre coordinates `p` (0-based); None outside the image.
+pub fn bilinear(img: &RgbImage, p: Vec2) -> Option<[f32; 3]> {
+    let (w, h) = img.dimensions();
+    if w == 0
+        || h == 0
+        || !(p.x >= 0.0 && p.y >= 0.0)
+        || p.x > (w - 1) as f32
+        || p.y > (h - 1) as f32
+    {
+        return None;
+    }
+    let (x0, y0) = (p.x.floor() as u32, p.y.floor() as u32);
+    let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
+    let (fx, fy) = (p.x - x0 as f32, p.y - y0 as f32);
+    let px = |x, y| img.get_pixel(x, y).0.map(|v| v as f32);
+    let (a, b, c, d) = (px(x0, y0), px(x1, y0), px(x0, y1), px(x1, y1));
+    Some(std::array::from_fn(|ch| {
+        (a[ch] * (1.0 - fx) + b[ch] * fx) * (1.0 - fy) + (c[ch] * (1.0 - fx) + d[ch] * fx) * fy
+    }))
+}
+
+/// Calls `f(x, y, barycentrics)` for every pixel centre of a `width` x `height` grid inside
+/// triangle `v` (or up to `slack` outside it in barycentric terms, so that neighbouring
+/// triangles leave no cracks). Degenerate or non-finite triangles visit nothing.
+pub fn scan_triangle(
+    v: [Vec2; 3],
+    (width, height): (u32, u32),
+    slack: f32,
+    mut f: impl FnMut(u32, u32, [f32; 3]),
+) {
+    let area = (v[1] - v[0]).perp_dot(v[2] - v[0]);
+    if !(area.abs() >= 1e-9) || width == 0 || height == 0 {
+        return;
+    }
+    let lo = v[0].min(v[1]).min(v[2]).floor().max(Vec2::ZERO);
+    let hi = v[0]
+        .max(v[1])
+        .max(v[2])
+        .ceil()
+        .min(Vec2::new(width as f32 - 1.0, height as f32 - 1.0));
+    if !(hi.x >= lo.x && hi.y >= lo.y) {
+        return;
+    }
+    for y in lo.y as u32..=hi.y as u32 {
+        for x in lo.x as u32..=hi.x as u32 {
+            let p = Vec2::new(x as f32, y as f32);
+            let l0 = (v[1] - p).perp_dot(v[2] - p) / area;
+            let l1 = (v[2] - p).perp_dot(v[0] - p) / area;
+            let l2 = 1.0 - l0 - l1;
+            if l0 >= -slack && l1 >= -slack && l2 >= -slack {
+                f(x, y, [l0, l1, l2]);
+            }
+        }
+    }
+}
