@@ -36,7 +36,8 @@ pub fn scan_triangle(
     mut f: impl FnMut(u32, u32, [f32; 3]),
 ) {
     let area = (v[1] - v[0]).perp_dot(v[2] - v[0]);
-    if !(area.abs() >= 1e-9) || width == 0 || height == 0 {
+    // NaN vertices give a NaN area, which fails this test too.
+    if area.is_nan() || area.abs() < 1e-9 || width == 0 || height == 0 {
         return;
     }
     let lo = v[0].min(v[1]).min(v[2]).floor().max(Vec2::ZERO);
