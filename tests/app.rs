@@ -369,6 +369,13 @@ fn teaching_views_step_the_search_morph_the_shape_and_show_the_rank_cut() {
     }
     h.step();
     assert!(h.get_all_by_label_contains("3(m + 1) = 18").count() >= 1);
+    // Corrected for perspective with the clip's camera by default, and it says so.
+    assert!(h.state().teach.perspective);
+    assert!(
+        h.get_all_by_label_contains("perspective correction (fx")
+            .count()
+            >= 1
+    );
     // Fit with the robust bases built from the clip: the clip is re-tracked with them.
     h.get_all_by_label("fit with these bases")
         .nth(1)

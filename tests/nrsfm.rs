@@ -152,6 +152,43 @@ fn non_rigid_sequence_from_two_known_bases_is_recovered() {
 }
 
 #[test]
+fn perspective_correction_recovers_a_face_close_to_the_camera() {
+    // A 60° camera 640 px wide, the face at 35–46 cm: its depth is a quarter of its distance,
+    // far from weak perspective.
+    let camera = facetrace::camera::Camera::from_frame_size(640, 480);
+    let model = two_basis_model();
+    let syn = synthetic::sequence_seen_by(&model, 200, 2, 0.0, 5, Some(&camera));
+    let w = Measurements::from_shapes(&syn.shapes).unwrap();
+    let weak = nrsfm::factorize(&w, 2, Method::Robust, &mut |_| {}).unwrap();
+    let sw = nrsfm::score(&weak, &syn.truth, &syn.rotations);
+    let opts = Options {
+        camera: Some(camera),
+        ..Options::default()
+    };
+    let mut stages = Vec::new();
+    let corrected =
+        nrsfm::factorize_with(&w, 2, Method::Robust, &opts, &mut |p| stages.push(p)).unwrap();
+    let sc = nrsfm::score(&corrected, &syn.truth, &syn.rotations);
+    // Noise-free, about 0.009 and 0.4° (EM stops at its default tolerance).
+    assert!(sc.e3d < 0.02 && sc.rotation_deg < 1.0, "corrected: {sc:?}");
+    assert!(
+        sw.e3d > 3.0 * sc.e3d && sw.rotation_deg > 2.0 * sc.rotation_deg,
+        "weak {sw:?} vs corrected {sc:?}"
+    );
+    // The passes are reported, and progress still runs from 0 to 1 in order.
+    let note = corrected.diagnostics.notes.join(" ");
+    assert!(note.contains("perspective reprojection RMS"), "{note}");
+    assert!(stages.iter().any(|p| p.stage.starts_with("pass 2 of")));
+    for p in stages.windows(2) {
+        assert!(p[0].fraction <= p[1].fraction + 1e-9, "{p:?}");
+    }
+    assert_eq!(stages.last().unwrap().fraction, 1.0);
+    // Without a camera nothing changes: the paper's weak perspective.
+    let again = nrsfm::factorize_with(&w, 2, Method::Robust, &Options::default(), &mut |_| {});
+    assert_eq!(again.unwrap(), weak);
+}
+
+#[test]
 fn g_fit_residual_is_near_zero_on_noise_free_data() {
     let model = two_basis_model();
     let syn = synthetic::sequence(&model, 120, 2, 0.0, 9);

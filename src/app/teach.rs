@@ -10,6 +10,7 @@
 use super::state::{ClipCache, Entry};
 use crate::asm::trace::{shape_of, SearchTrace, TraceStep};
 use crate::asm::{search_traced, AsmModel, SearchOptions};
+use crate::camera::Camera;
 use crate::fit::angles_of;
 use crate::nrsfm::{self, Method, Reconstruction};
 use crate::shape::{Shape, CONTOURS};
@@ -45,6 +46,9 @@ pub struct Teach {
     pub landmark: usize,
     pub modes: Vec<f32>,
     pub bases: usize,
+    /// Correct the NRSfM input for perspective with the clip's camera (off: the paper's weak
+    /// perspective).
+    pub perspective: bool,
     builds: [Option<Arc<Mutex<Build>>>; 2],
 }
 
@@ -62,6 +66,7 @@ impl Default for Teach {
             landmark: 30,
             modes: vec![0.0; n],
             bases: 5,
+            perspective: true,
             builds: [None, None],
         }
     }
@@ -281,6 +286,12 @@ impl Teach {
                 shapes.len()
             ));
             ui.add(egui::Slider::new(&mut self.bases, 0..=nrsfm::PAPER_MAX_BASES).text("m"));
+            ui.checkbox(&mut self.perspective, "correct for perspective")
+                .on_hover_text(
+                    "re-factorises with each point moved to where weak perspective would have put \
+                     it, using the clip's camera (60° field of view); off: the paper's weak \
+                     perspective",
+                );
             let running = self
                 .builds
                 .iter()
@@ -295,8 +306,19 @@ impl Teach {
                 .button("build the bases from this track (paper and robust)")
                 .clicked()
             {
+                let options = nrsfm::Options {
+                    camera: self
+                        .perspective
+                        .then(|| Camera::from_frame_size(clip.size.0, clip.size.1)),
+                    ..nrsfm::Options::default()
+                };
                 for (k, method) in [Method::Paper, Method::Robust].into_iter().enumerate() {
-                    self.builds[k] = Some(spawn_build(shapes.clone(), self.bases, method));
+                    self.builds[k] = Some(spawn_build(
+                        shapes.clone(),
+                        self.bases,
+                        method,
+                        options.clone(),
+                    ));
                 }
             }
         });
@@ -335,18 +357,26 @@ impl Teach {
     }
 }
 
-fn spawn_build(shapes: Vec<Option<Shape>>, bases: usize, method: Method) -> Arc<Mutex<Build>> {
+fn spawn_build(
+    shapes: Vec<Option<Shape>>,
+    bases: usize,
+    method: Method,
+    options: nrsfm::Options,
+) -> Arc<Mutex<Build>> {
     let build = Arc::new(Mutex::new(Build::default()));
     let b2 = build.clone();
     let spawned = std::thread::Builder::new()
         .name("facetrace-nrsfm".into())
         .spawn(move || {
-            let r = nrsfm::factorize_shapes(&shapes, bases, method, &mut |p| {
-                if let Ok(mut b) = b2.lock() {
-                    (b.progress, b.stage) = (p.fraction, p.stage);
-                }
-            })
-            .map_err(|e| e.to_string());
+            let r = nrsfm::Measurements::from_shapes(&shapes)
+                .and_then(|w| {
+                    nrsfm::factorize_with(&w, bases, method, &options, &mut |p| {
+                        if let Ok(mut b) = b2.lock() {
+                            (b.progress, b.stage) = (p.fraction, p.stage);
+                        }
+                    })
+                })
+                .map_err(|e| e.to_string());
             if let Ok(mut b) = b2.lock() {
                 b.result = Some(r);
             }
@@ -372,6 +402,9 @@ fn reconstruction_ui(ui: &mut egui::Ui, rec: &Reconstruction, k: usize) {
         "{fit}; reprojection RMS {:.2} px; {} iterations",
         d.reprojection_rms_px, d.iterations
     ));
+    for note in &d.notes {
+        ui.small(note);
+    }
     let h = 120.0;
     Plot::new(("spectrum", k))
         .height(h)

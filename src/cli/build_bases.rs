@@ -2,6 +2,7 @@
 //! `.pts` stills) by non-rigid structure from motion.
 
 use anyhow::Context;
+use facetrace::camera::Camera;
 use facetrace::nrsfm::{self, Measurements, Method, Options};
 use facetrace::plot::{LinePlot, Series};
 use facetrace::shape::{read_pts, Shape};
@@ -26,6 +27,14 @@ pub struct Args {
     /// Add each `.pts` face's mirror image too (left-right flipped, point order mirrored).
     #[arg(long)]
     mirror: bool,
+    /// The track's frame size `WxH`: corrects W for perspective with the camera of that frame
+    /// (a 60° horizontal field of view unless --focal) before factorising. Without it, weak
+    /// perspective is assumed, as in the paper. Only with --track (stills have no common camera).
+    #[arg(long, conflicts_with = "pts", value_parser = super::synth::parse_size)]
+    perspective: Option<(u32, u32)>,
+    /// Focal length in pixels for --perspective.
+    #[arg(long, requires = "perspective")]
+    focal: Option<f32>,
     /// Where to write the model (.ftb).
     #[arg(long)]
     out: PathBuf,
@@ -108,9 +117,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             w.num_frames()
         )
     });
+    let camera = a.perspective.map(|(w, h)| match a.focal {
+        Some(f) => Camera::with_focal(f, w, h),
+        None => Camera::from_frame_size(w, h),
+    });
     let opts = Options {
         max_iterations: a.max_iterations,
         provenance,
+        camera,
         ..Options::default()
     };
     let mut last = String::new();

@@ -2,7 +2,7 @@
 //! never saw) are projected through a known full-perspective camera with Gaussian landmark noise;
 //! each is fitted frame by frame, warm-started, and scored by pose error and e3D per k and λ.
 
-use super::fit_common::{ict_nrsfm_model, ict_pca_model, parse_list, summarise};
+use super::fit_common::{ict_nrsfm_model, ict_pca_model, nrsfm_model, parse_list, summarise};
 use anyhow::{bail, Context};
 use facetrace::face3d::FaceModel3d;
 use facetrace::fit::{self, FitOptions};
@@ -28,16 +28,21 @@ pub struct Args {
     /// Test sequences (people), each a different seed from the training people.
     #[arg(long, default_value_t = 3)]
     pub sequences: usize,
-    /// Frames per test sequence.
-    #[arg(long, default_value_t = 200)]
+    /// Frames per test sequence (300, as `eval-nrsfm` and about the paper's 340-frame clip).
+    #[arg(long, default_value_t = 300)]
     pub frames: usize,
-    /// The 3D models to evaluate, comma-separated: `nrsfm` (robust NRSfM of 2D tracks of 4
-    /// other ICT people, 300 frames each), `pca` (PCA of the 3D truth of 20 other ICT people:
-    /// an oracle-quality reference), `default` (the embedded model, from 300-W), `file` (the
-    /// model of --bases). For all but `pca` the model's fixed axes rotation is calibrated on the
-    /// first NRSfM training person.
-    #[arg(long, default_value = "nrsfm,pca")]
+    /// The 3D models to evaluate, comma-separated: `own` (robust NRSfM of the test sequence's
+    /// own 2D track, 20 bases: the paper's protocol, bases from the video they are fitted to),
+    /// `nrsfm` (robust NRSfM of 2D tracks of 4 other ICT people, 300 frames each), `pca` (PCA of
+    /// the 3D truth of 20 other ICT people: an oracle-quality reference), `default` (the
+    /// embedded model, from 300-W), `file` (the model of --bases). For all but `pca` the
+    /// model's fixed axes rotation is calibrated on the first NRSfM training person.
+    #[arg(long, default_value = "own,nrsfm,pca")]
     pub models: String,
+    /// NRSfM for `own` and `nrsfm`: `on` corrects for perspective with the known camera
+    /// (`nrsfm::Options::camera`), `off` assumes weak perspective as the paper does.
+    #[arg(long, default_value = "on")]
+    pub correction: String,
     /// A 3D model file (face3d format) for `--models file`.
     #[arg(long)]
     pub bases: Option<PathBuf>,
@@ -49,6 +54,8 @@ pub struct Args {
 /// Training people use seeds from these up; test sequences use seeds 1..=sequences.
 const TRAIN_SEED: u64 = 10_000;
 const NRSFM_SEED: u64 = 20_000;
+/// Bases of the `own` model.
+const OWN_BASES: usize = 20;
 
 #[derive(serde::Serialize)]
 struct Row {
@@ -58,6 +65,10 @@ struct Row {
     lambda: f32,
     pose_err_deg_mean: f64,
     pose_err_deg_median: f64,
+    /// The mean pose error with each sequence's axes offset fitted on that sequence's own
+    /// truth (as `eval-nrsfm` scores rotations): the per-frame error without the constant
+    /// offset, which 2D data cannot fix.
+    pose_err_deg_sequence_gauge: f64,
     e3d_mean: f64,
     rms_px_mean: f64,
     us_per_frame: f64,
@@ -66,20 +77,37 @@ struct Row {
     failed: usize,
 }
 
+/// Where a model comes from: one for every test sequence, or each sequence's own.
+enum Source {
+    /// The model and its axes rotation (see [`axes_rotation`]).
+    Shared(Box<FaceModel3d>, Mat3),
+    /// NRSfM of the test sequence itself.
+    Own,
+}
+
 pub fn run(args: Args) -> anyhow::Result<()> {
     let ks: Vec<usize> = parse_list(&args.k, "--k")?;
     let lambdas: Vec<f32> = parse_list(&args.lambda, "--lambda")?;
     let sigmas: Vec<f32> = parse_list(&args.sigma, "--sigma")?;
     let names: Vec<String> = parse_list(&args.models, "--models")?;
+    let correct = match args.correction.as_str() {
+        "on" => true,
+        "off" => false,
+        other => bail!("--correction: unknown value {other:?} (expected on or off)"),
+    };
     let ict_model = IctModel::load(&args.ict)?;
     // A model not built from 3D truth sits in its own axes (a factorisation fixes them only up
     // to a rotation). That fixed rotation is estimated from fits to a *training* person (never
     // a test one) whose true rotations are known; the PCA model is in ICT's axes already.
-    let mut models: Vec<(String, FaceModel3d, Mat3)> = Vec::new();
+    let mut models: Vec<(String, Source)> = Vec::new();
     for name in &names {
         let m = match name.as_str() {
+            "own" => {
+                models.push((name.clone(), Source::Own));
+                continue;
+            }
             "pca" => ict_pca_model(&ict_model, 20, 100, 24, TRAIN_SEED)?,
-            "nrsfm" => ict_nrsfm_model(&ict_model, 4, 300, 20, NRSFM_SEED)?,
+            "nrsfm" => ict_nrsfm_model(&ict_model, 4, 300, 20, NRSFM_SEED, correct)?,
             "default" => facetrace::face3d::default_model(),
             "file" => {
                 let path = args
@@ -88,16 +116,17 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     .context("--models file needs --bases FILE")?;
                 FaceModel3d::load(path)?
             }
-            other => bail!("--models: unknown model {other:?} (nrsfm, pca, default, file)"),
+            other => bail!("--models: unknown model {other:?} (own, nrsfm, pca, default, file)"),
         };
         let align = if name == "pca" {
             Mat3::IDENTITY
         } else {
             axes_rotation(&ict_model, &m)?
         };
-        models.push((name.clone(), m, align));
+        models.push((name.clone(), Source::Shared(Box::new(m), align)));
     }
     let mut rows = Vec::new();
+    let mut own_axes = Vec::new();
     for &sigma in &sigmas {
         let seqs: Vec<ict::Sequence> = (1..=args.sequences as u64)
             .map(|seed| {
@@ -113,10 +142,26 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 )
             })
             .collect::<facetrace::Result<_>>()?;
-        for (name, model, align) in &models {
+        for (name, source) in &models {
+            // Per test sequence: the model fitted to it, and its axes rotation.
+            let per_seq: Vec<(FaceModel3d, Mat3)> = match source {
+                Source::Shared(m, a) => seqs.iter().map(|_| ((**m).clone(), *a)).collect(),
+                Source::Own => seqs
+                    .iter()
+                    .enumerate()
+                    .map(|(i, seq)| {
+                        let what = format!("test sequence {} (σ {sigma} px)", i + 1);
+                        let camera = correct.then_some(seq.camera);
+                        let m = nrsfm_model(&seq.shapes2d(), OWN_BASES, &what, camera)?;
+                        let a = axes_rotation(&ict_model, &m)?;
+                        own_axes.push(metrics::rotation_error_deg(&Mat3::IDENTITY, &a));
+                        Ok((m, a))
+                    })
+                    .collect::<anyhow::Result<_>>()?,
+            };
             for &lambda in &lambdas {
                 for &k in &ks {
-                    if k > model.num_bases() {
+                    if per_seq.iter().any(|(m, _)| k > m.num_bases()) {
                         continue;
                     }
                     let opts = FitOptions {
@@ -124,10 +169,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                         ..FitOptions::default()
                     };
                     let mut pose_errs = Vec::new();
+                    let mut gauge_errs = Vec::new();
                     let mut e3ds = Vec::new();
                     let (mut rms, mut us, mut iters, mut failed, mut fitted) =
                         (0.0, 0.0, 0.0, 0, 0);
-                    for seq in &seqs {
+                    for (seq, (model, align)) in seqs.iter().zip(&per_seq) {
                         let out = fit::sequence(model, &seq.camera, &seq.shapes2d(), k, &opts)?;
                         let s = summarise(&out);
                         rms += s.mean_rms * s.fitted as f64;
@@ -135,13 +181,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                         iters += s.mean_iterations * s.fitted as f64;
                         failed += s.failed;
                         fitted += s.fitted;
+                        let mut pairs = Vec::new();
                         for (frame, f) in seq.frames.iter().zip(&out.frames) {
                             let Some(f) = f else { continue };
                             let est = f.pose.rotation() * *align;
                             pose_errs
                                 .push(metrics::rotation_error_deg(&frame.rotation, &est) as f64);
                             e3ds.push(metrics::e3d(&frame.truth, &f.landmarks3d) as f64);
+                            pairs.push((f.pose.rotation(), frame.rotation));
                         }
+                        let q = nearest_offset(&pairs);
+                        gauge_errs.extend(pairs.iter().map(|(est, truth)| {
+                            metrics::rotation_error_deg(truth, &(*est * q)) as f64
+                        }));
                     }
                     let n = fitted.max(1) as f64;
                     rows.push(Row {
@@ -151,6 +203,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                         lambda,
                         pose_err_deg_mean: mean(&pose_errs),
                         pose_err_deg_median: median(&mut pose_errs),
+                        pose_err_deg_sequence_gauge: mean(&gauge_errs),
                         e3d_mean: mean(&e3ds),
                         rms_px_mean: rms / n,
                         us_per_frame: us / n,
@@ -162,43 +215,65 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             }
         }
     }
-    let about: Vec<serde_json::Value> = models
-        .iter()
-        .map(|(name, m, a)| {
-            serde_json::json!({
-                "name": name,
-                "provenance": m.provenance,
-                "bases": m.num_bases(),
-                "axes_vs_ict_deg": metrics::rotation_error_deg(&Mat3::IDENTITY, a),
-            })
-        })
-        .collect();
+    let describe =
+        |source: &Source| -> (String, usize, f32) {
+            match source {
+                Source::Shared(m, a) => (
+                    m.provenance.clone(),
+                    m.num_bases(),
+                    metrics::rotation_error_deg(&Mat3::IDENTITY, a),
+                ),
+                Source::Own => {
+                    (
+                        format!(
+                    "NRSfM (robust{}) of each test sequence's own 2D track, {OWN_BASES} bases",
+                    if correct { ", perspective-corrected" } else { "" }
+                ),
+                        OWN_BASES,
+                        own_axes.iter().sum::<f32>() / own_axes.len().max(1) as f32,
+                    )
+                }
+            }
+        };
     let test = format!(
         "{} ICT people (seeds 1..={}), {} frames each, full perspective, 640x480, face ~200 px \
          wide; warm-started per sequence",
         args.sequences, args.sequences, args.frames
     );
     if args.json {
+        let about: Vec<serde_json::Value> = models
+            .iter()
+            .map(|(name, source)| {
+                let (provenance, bases, axes) = describe(source);
+                serde_json::json!({
+                    "name": name,
+                    "provenance": provenance,
+                    "bases": bases,
+                    "axes_vs_ict_deg": axes,
+                })
+            })
+            .collect();
         let out = serde_json::json!({ "models": about, "test": test, "rows": rows });
         println!("{}", serde_json::to_string_pretty(&out)?);
         return Ok(());
     }
-    for (name, m, a) in &models {
+    for (name, source) in &models {
+        let (provenance, _, axes) = describe(source);
         println!(
-            "model {name}: {} (axes {:.2}° from ICT's, calibrated on a training person)",
-            m.provenance,
-            metrics::rotation_error_deg(&Mat3::IDENTITY, a)
+            "model {name}: {provenance} (axes {axes:.2}° from ICT's, calibrated on a training \
+             person)"
         );
     }
     println!("test: {test}");
     println!(
-        "{:>6} {:>6} {:>4} {:>7} | {:>9} {:>9} {:>7} {:>7} {:>8} {:>6} {:>6}",
+        "{:>6} {:>6} {:>4} {:>7} | {:>9} {:>9} {:>9} {:>7} {:>7} {:>8} {:>6} {:>6}",
         "model",
         "σ px",
         "k",
         "λ",
         "pose° mn",
         "pose° md",
+        "seq-gauge",
         "e3D",
         "RMS px",
         "µs/frame",
@@ -207,13 +282,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     for r in &rows {
         println!(
-            "{:>6} {:>6.2} {:>4} {:>7.2} | {:>9.3} {:>9.3} {:>7.4} {:>7.3} {:>8.1} {:>6.2} {:>6}",
+            "{:>6} {:>6.2} {:>4} {:>7.2} | {:>9.3} {:>9.3} {:>9.3} {:>7.4} {:>7.3} {:>8.1} {:>6.2} {:>6}",
             r.model,
             r.sigma,
             r.k,
             r.lambda,
             r.pose_err_deg_mean,
             r.pose_err_deg_median,
+            r.pose_err_deg_sequence_gauge,
             r.e3d_mean,
             r.rms_px_mean,
             r.us_per_frame,
@@ -224,9 +300,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The fixed rotation Q with `R_true ≈ R_est · Q` for a model in its own axes: the rotation
-/// nearest to `Σ R_estᵀ R_true` over the warm-started fits (k = min(10, m)) of the first
-/// NRSfM training person's sequence.
+/// The fixed rotation Q with `R_true ≈ R_est · Q` for a model in its own axes, from the
+/// warm-started fits (k = min(10, m)) of the first NRSfM training person's sequence.
 fn axes_rotation(ict_model: &IctModel, model: &FaceModel3d) -> anyhow::Result<Mat3> {
     let seq = ict::sample_sequence(
         ict_model,
@@ -246,22 +321,22 @@ fn axes_rotation(ict_model: &IctModel, model: &FaceModel3d) -> anyhow::Result<Ma
         k,
         &FitOptions::default(),
     )?;
-    let mut sum = nalgebra::Matrix3::<f64>::zeros();
-    for (frame, f) in seq.frames.iter().zip(&out.frames) {
-        let Some(f) = f else { continue };
-        let m = f.pose.rotation_d().transpose() * frame.rotation.as_dmat3();
-        sum += nalgebra::Matrix3::from_column_slice(&m.to_cols_array());
-    }
-    let svd = sum.svd(true, true);
-    let (u, vt) = (svd.u.context("SVD")?, svd.v_t.context("SVD")?);
-    let mut q = u * vt;
-    if q.determinant() < 0.0 {
-        let mut d = nalgebra::Matrix3::identity();
-        d[(2, 2)] = -1.0;
-        q = u * d * vt;
-    }
-    let cols: Vec<f32> = q.as_slice().iter().map(|v| *v as f32).collect();
-    Ok(Mat3::from_cols_slice(&cols))
+    let pairs: Vec<(Mat3, Mat3)> = seq
+        .frames
+        .iter()
+        .zip(&out.frames)
+        .filter_map(|(frame, f)| Some((f.as_ref()?.pose.rotation(), frame.rotation)))
+        .collect();
+    Ok(nearest_offset(&pairs))
+}
+
+/// The rotation Q minimising Σ ‖R_est Q − R_true‖²_F over `(R_est, R_true)` pairs: the polar
+/// factor of Σ R_estᵀ R_true.
+fn nearest_offset(pairs: &[(Mat3, Mat3)]) -> Mat3 {
+    let sum = pairs.iter().fold(glam::DMat3::ZERO, |acc, (est, truth)| {
+        acc + est.as_dmat3().transpose() * truth.as_dmat3()
+    });
+    metrics::polar_rotation(&sum).as_mat3()
 }
 
 fn mean(v: &[f64]) -> f64 {

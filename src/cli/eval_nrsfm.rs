@@ -30,6 +30,10 @@ pub struct Args {
     /// Projections: `weak` and/or `perspective` (`full` is accepted too).
     #[arg(long, value_delimiter = ',', default_value = "weak,perspective")]
     projections: Vec<String>,
+    /// For perspective sequences: run without (`off`, the paper's weak perspective) and/or with
+    /// (`on`) the perspective correction from the known camera.
+    #[arg(long, value_delimiter = ',', default_value = "off,on")]
+    correction: Vec<String>,
     /// Seed of the first sequence (each grid cell's sequence derives from it).
     #[arg(long, default_value_t = 1)]
     seed: u64,
@@ -42,6 +46,8 @@ struct Row {
     bases: usize,
     noise_px: f32,
     projection: String,
+    /// Corrected for perspective with the known camera (see `nrsfm::Options::camera`).
+    perspective_corrected: bool,
     e3d: Option<f32>,
     rotation_deg: Option<f32>,
     /// The pose error under the gauge fitted to the shapes instead of the rotations (see
@@ -63,10 +69,18 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             other => anyhow::bail!("unknown projection {other:?} (expected weak or perspective)"),
         });
     }
+    let mut corrections = Vec::new();
+    for c in &a.correction {
+        corrections.push(match c.as_str() {
+            "off" => false,
+            "on" => true,
+            other => anyhow::bail!("--correction: unknown value {other:?} (expected off or on)"),
+        });
+    }
     let mut rows = Vec::new();
     if !a.json {
         println!(
-            "{:<7} {:>6} {:>4} {:>6} {:<12} {:>8} {:>8} {:>9} {:>8}",
+            "{:<7} {:>6} {:>4} {:>6} {:<14} {:>8} {:>8} {:>9} {:>8}",
             "method", "frames", "m", "noise", "projection", "e3D", "rot°", "rot°shape", "seconds"
         );
     }
@@ -88,14 +102,27 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 let truth: Vec<_> = seq.frames.iter().map(|f| f.truth).collect();
                 let rots: Vec<_> = seq.frames.iter().map(|f| f.rotation).collect();
                 let w = Measurements::from_shapes(&seq.shapes2d())?;
+                let corrected: &[bool] = match proj {
+                    Projection::Weak => &[false],
+                    Projection::Perspective => &corrections,
+                };
                 for &method in &a.methods {
-                    for &m in &a.bases {
+                    for (&m, &correct) in a
+                        .bases
+                        .iter()
+                        .flat_map(|m| corrected.iter().map(move |c| (m, c)))
+                    {
+                        let projection =
+                            format!("{}{}", proj.name(), if correct { "+corr" } else { "" });
                         eprint!(
-                            "\r[{cell}] {method} F={frames} m={m} σ={noise} {}        ",
-                            proj.name()
+                            "\r[{cell}] {method} F={frames} m={m} σ={noise} {projection}        "
                         );
+                        let opts = nrsfm::Options {
+                            camera: correct.then_some(seq.camera),
+                            ..nrsfm::Options::default()
+                        };
                         let t = std::time::Instant::now();
-                        let result = nrsfm::factorize(&w, m, method, &mut |_| {});
+                        let result = nrsfm::factorize_with(&w, m, method, &opts, &mut |_| {});
                         let seconds = t.elapsed().as_secs_f64();
                         let (e3d, rotation_deg, rotation_shape_gauge_deg, error) = match result {
                             Ok(rec) => {
@@ -114,7 +141,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                             frames,
                             bases: m,
                             noise_px: noise,
-                            projection: proj.name().into(),
+                            projection,
+                            perspective_corrected: correct,
                             e3d,
                             rotation_deg,
                             rotation_shape_gauge_deg,
@@ -127,7 +155,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                             };
                             eprint!("\r");
                             println!(
-                                "{:<7} {:>6} {:>4} {:>6.1} {:<12} {:>8} {:>8} {:>9} {:>8.3}{}",
+                                "{:<7} {:>6} {:>4} {:>6.1} {:<14} {:>8} {:>8} {:>9} {:>8.3}{}",
                                 row.method,
                                 frames,
                                 m,

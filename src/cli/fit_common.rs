@@ -1,6 +1,7 @@
 //! What the fit commands share: the 3D model they fit with, k and λ lists, per-run summaries.
 
 use anyhow::{bail, Context};
+use facetrace::camera::Camera;
 use facetrace::face3d::{FaceModel3d, Shape3};
 use facetrace::fit::{FrameFit, SequenceFit};
 use facetrace::ict::{self, IctModel, Projection, SequenceConfig};
@@ -124,16 +125,26 @@ pub fn summarise(seq: &SequenceFit) -> RunSummary {
     }
 }
 
-/// A model factorised by NRSfM (robust method) from 2D shapes, with `m` bases.
+/// A model factorised by NRSfM (robust method) from 2D shapes, with `m` bases; corrected for
+/// perspective when the shapes' `camera` is given.
 pub fn nrsfm_model(
     shapes: &[Option<facetrace::shape::Shape>],
     m: usize,
     what: &str,
+    camera: Option<Camera>,
 ) -> anyhow::Result<FaceModel3d> {
     use facetrace::nrsfm::{self, Method, Options};
     let w = nrsfm::Measurements::from_shapes(shapes)?;
     let opts = Options {
-        provenance: format!("NRSfM (robust) of {what}, {m} bases"),
+        provenance: format!(
+            "NRSfM (robust{}) of {what}, {m} bases",
+            if camera.is_some() {
+                ", perspective-corrected"
+            } else {
+                ""
+            }
+        ),
+        camera,
         ..Options::default()
     };
     let rec = nrsfm::factorize_with(&w, m, Method::Robust, &opts, &mut |_| {})
@@ -150,8 +161,10 @@ pub fn ict_nrsfm_model(
     frames: usize,
     m: usize,
     seed: u64,
+    correct: bool,
 ) -> anyhow::Result<FaceModel3d> {
     let mut shapes = Vec::with_capacity(people * frames);
+    let mut camera = None;
     for person in 0..people as u64 {
         let cfg = SequenceConfig {
             frames,
@@ -160,11 +173,13 @@ pub fn ict_nrsfm_model(
             noise_px: 0.5,
             ..SequenceConfig::default()
         };
-        shapes.extend(ict::sample_sequence(ict, &cfg)?.shapes2d());
+        let seq = ict::sample_sequence(ict, &cfg)?;
+        camera = Some(seq.camera);
+        shapes.extend(seq.shapes2d());
     }
     let what = format!(
         "{people} ICT training people (seeds {seed}..{}), {frames} frames each, perspective, 0.5 px noise",
         seed + people as u64 - 1
     );
-    nrsfm_model(&shapes, m, &what)
+    nrsfm_model(&shapes, m, &what, camera.filter(|_| correct))
 }

@@ -43,6 +43,10 @@ pub struct Args {
     /// Frame range `A:B` (0-based, B exclusive) of --train-track.
     #[arg(long)]
     pub train_frames: Option<String>,
+    /// Factorise --train-track under weak perspective, as the paper does, instead of
+    /// correcting it for perspective with this command's camera (`nrsfm::Options::camera`).
+    #[arg(long)]
+    pub weak_nrsfm: bool,
     /// Factorise the model from the 300-W `.pts` files under these folders instead (still
     /// faces of many people, like the paper's training set).
     #[arg(long, num_args = 1..)]
@@ -117,7 +121,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         None => Camera::from_frame_size(w, h),
     };
     let m = ks.iter().copied().max().unwrap_or(0);
-    let model = load_model(&args, m)?;
+    let model = load_model(&args, m, &camera)?;
     let runs = fit_all(&model, &camera, &track.shapes, &ks, &lambdas)?;
     if let Some(path) = &args.out_csv {
         std::fs::write(path, csv(&track, &runs, lambdas.len() > 1))
@@ -201,7 +205,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 
 /// The model to fit with: a face3d file, an NRSfM factorisation of a training track or of 300-W
 /// `.pts` files, a PCA model of ICT faces, else the embedded default model.
-fn load_model(args: &Args, m: usize) -> anyhow::Result<FaceModel3d> {
+fn load_model(args: &Args, m: usize, camera: &Camera) -> anyhow::Result<FaceModel3d> {
     if let Some(p) = &args.bases {
         return Ok(FaceModel3d::load(p)?);
     }
@@ -223,7 +227,8 @@ fn load_model(args: &Args, m: usize) -> anyhow::Result<FaceModel3d> {
             shapes = shapes[a..b].to_vec();
             what = format!("{what} frames {a}..{b}");
         }
-        return nrsfm_model(&shapes, m, &what);
+        let camera = (!args.weak_nrsfm).then_some(*camera);
+        return nrsfm_model(&shapes, m, &what, camera);
     }
     if !args.train_pts.is_empty() {
         let mut files = Vec::new();
@@ -244,6 +249,7 @@ fn load_model(args: &Args, m: usize) -> anyhow::Result<FaceModel3d> {
             &shapes,
             m,
             &format!("{} .pts faces under {}", shapes.len(), dirs.join(", ")),
+            None,
         );
     }
     if args.ict_pca {

@@ -62,11 +62,16 @@ impl SynthArgs {
     }
 }
 
-fn parse_size(s: &str) -> Result<(u32, u32), String> {
+/// A frame size `WIDTHxHEIGHT`, both positive.
+pub fn parse_size(s: &str) -> Result<(u32, u32), String> {
     let (w, h) = s
         .split_once('x')
         .ok_or_else(|| format!("{s:?}: expected WIDTHxHEIGHT, e.g. 480x360"))?;
-    let n = |v: &str| v.parse::<u32>().map_err(|e| format!("{s:?}: {e}"));
+    let n = |v: &str| match v.parse::<u32>() {
+        Ok(0) => Err(format!("{s:?}: a side of 0 pixels")),
+        Ok(n) => Ok(n),
+        Err(e) => Err(format!("{s:?}: {e}")),
+    };
     Ok((n(w)?, n(h)?))
 }
 

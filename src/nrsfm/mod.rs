@@ -31,6 +31,7 @@ mod evaluate;
 mod gauge;
 mod measurement;
 mod paper;
+mod perspective;
 mod rigid;
 mod robust;
 pub mod synthetic;
@@ -38,6 +39,7 @@ pub mod synthetic;
 pub use evaluate::{score, Score};
 pub use measurement::Measurements;
 
+use crate::camera::Camera;
 use crate::error::{Error, Result};
 use crate::face3d::{FaceModel3d, Shape3};
 use crate::shape::{Shape, N_POINTS};
@@ -49,6 +51,9 @@ pub const PAPER_MAX_BASES: usize = (N_POINTS - 1) / 3 - 1;
 /// The largest m the robust method allows: the dimension of 68-point 3D shapes modulo
 /// rotation, translation and scale (3·68 − 7).
 pub const ROBUST_MAX_BASES: usize = 3 * N_POINTS - 7;
+
+/// The perspective correction stops when its largest point move falls below this, pixels.
+pub const PERSPECTIVE_TOLERANCE_PX: f64 = 0.05;
 
 /// Which factorisation to run.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
@@ -106,6 +111,13 @@ pub struct Options {
     pub eye_distance_cm: f64,
     /// Provenance text for the model; empty for a generic one naming the method and data size.
     pub provenance: String,
+    /// The camera the measurements were taken with. With one, W is corrected for perspective
+    /// and factorised again, `perspective_passes` times ([`perspective`]); without one (the
+    /// paper), weak perspective is assumed throughout.
+    pub camera: Option<Camera>,
+    /// The most passes of the perspective correction when `camera` is given; they stop
+    /// earlier once no point moves by more than [`PERSPECTIVE_TOLERANCE_PX`].
+    pub perspective_passes: usize,
 }
 
 impl Default for Options {
@@ -116,6 +128,8 @@ impl Default for Options {
             basis_prior: 0.2,
             eye_distance_cm: 9.0,
             provenance: String::new(),
+            camera: None,
+            perspective_passes: 8,
         }
     }
 }
@@ -236,19 +250,76 @@ pub fn factorize_with(
             opts.eye_distance_cm
         )));
     }
-    let mut diag = Diagnostics {
-        singular_values: w.singular_values(),
-        ..Diagnostics::default()
-    };
+    // The share of the progress bar the spectrum of W takes.
+    const SPECTRUM_FRACTION: f64 = 0.02;
+    let singular_values = w.singular_values();
     progress(Progress {
         stage: "spectrum of W".into(),
-        fraction: 0.02,
+        fraction: SPECTRUM_FRACTION,
     });
-    let raw = match method {
-        Method::Paper => paper::factorize(w, bases, opts, &mut diag, progress)?,
-        Method::Robust => robust::factorize(w, bases, opts, &mut diag, progress)?,
+    let passes = 1 + opts.camera.map_or(0, |_| opts.perspective_passes);
+    let mut pass_progress = |pass: usize, p: Progress| {
+        progress(Progress {
+            stage: if passes > 1 {
+                format!("pass {} of {passes}: {}", pass + 1, p.stage)
+            } else {
+                p.stage
+            },
+            fraction: SPECTRUM_FRACTION
+                + (1.0 - SPECTRUM_FRACTION) * (pass as f64 + p.fraction) / passes as f64,
+        })
     };
-    let rec = gauge::finish(w, raw, method, opts, diag)?;
+    let once = |w: &Measurements, progress: &mut dyn FnMut(Progress)| -> Result<Reconstruction> {
+        let mut diag = Diagnostics {
+            singular_values: singular_values.clone(),
+            ..Diagnostics::default()
+        };
+        let raw = match method {
+            Method::Paper => paper::factorize(w, bases, opts, &mut diag, progress)?,
+            Method::Robust => robust::factorize(w, bases, opts, &mut diag, progress)?,
+        };
+        gauge::finish(w, raw, method, opts, diag)
+    };
+    let mut rec = once(w, &mut |p| pass_progress(0, p))?;
+    if let Some(camera) = &opts.camera {
+        // Each pass must lower the full-perspective reprojection error against the original
+        // measurements; a pass that does not (a poor reconstruction's depths can mislead the
+        // correction) is dropped and the correction stops there.
+        let mut input = w.clone();
+        let mut best = perspective::reprojection_rms(w, &input, &rec, camera);
+        let mut errors = vec![format!("{best:.3}")];
+        let mut stop = "the passes ran out";
+        for pass in 1..passes {
+            let (next, moved) = perspective::corrected(w, &rec, camera, &input);
+            if moved < PERSPECTIVE_TOLERANCE_PX {
+                stop = "converged";
+                break;
+            }
+            let candidate = once(&next, &mut |p| pass_progress(pass, p))?;
+            let error = perspective::reprojection_rms(w, &next, &candidate, camera);
+            errors.push(format!("{error:.3}"));
+            let improved = error < best;
+            if improved {
+                (input, rec) = (next, candidate);
+            }
+            if error > best * (1.0 - 1e-3) {
+                stop = if improved {
+                    "converged"
+                } else {
+                    "the last pass did not lower it and was dropped"
+                };
+                break;
+            }
+            best = error;
+        }
+        rec.diagnostics.notes.push(format!(
+            "perspective correction (fx {:.0} px): perspective reprojection RMS per pass, \
+             uncorrected first: {} px; {stop}. The reprojection RMS above is against the \
+             corrected W",
+            camera.fx,
+            errors.join(", ")
+        ));
+    }
     progress(Progress {
         stage: "done".into(),
         fraction: 1.0,

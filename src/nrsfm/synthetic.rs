@@ -1,7 +1,9 @@
 //! Synthetic NRSfM input with known truth, needing no data files: a linear 3D model
-//! (`S₀ + Σ pₖ Sₖ`) seen under random head poses by a weak-perspective camera. For tests and
-//! the benchmark; the ICT sampler ([`crate::ict`]) is the evaluation against real 3D faces.
+//! (`S₀ + Σ pₖ Sₖ`) seen under random head poses by a weak-perspective camera, or by a pinhole
+//! one. For tests and the benchmark; the ICT sampler ([`crate::ict`]) is the evaluation
+//! against real 3D faces.
 
+use crate::camera::Camera;
 use crate::face3d::{FaceModel3d, Shape3};
 use crate::ict::{rotation_from_angles, Rng};
 use crate::shape::Shape;
@@ -31,6 +33,20 @@ pub fn sequence(
     noise_px: f32,
     seed: u64,
 ) -> Synthetic {
+    sequence_seen_by(model, frames, bases, noise_px, seed, None)
+}
+
+/// [`sequence`] seen by `camera` when one is given: each face at the depth `f / scale` where
+/// its scale is right (35–46 cm for a 60° camera 640 px wide: strong perspective), its centroid
+/// on the ray through the drawn image position.
+pub fn sequence_seen_by(
+    model: &FaceModel3d,
+    frames: usize,
+    bases: usize,
+    noise_px: f32,
+    seed: u64,
+    camera: Option<&Camera>,
+) -> Synthetic {
     let mut rng = Rng::new(seed);
     let bases = bases.min(model.num_bases());
     let mut out = Synthetic {
@@ -56,11 +72,16 @@ pub fn sequence(
             200.0 + 100.0 * rng.uniform() as f32,
             150.0 + 100.0 * rng.uniform() as f32,
         );
+        let centre = truth.iter().copied().sum::<Vec3>() / truth.len() as f32;
         let mut s = Shape::default();
         for (out_p, q) in s.0.iter_mut().zip(truth.iter()) {
-            let p: Vec3 = r * *q;
+            let p: Vec3 = r * (*q - centre);
             let noise = Vec2::new(rng.gaussian() as f32, rng.gaussian() as f32) * noise_px;
-            *out_p = t + scale * Vec2::new(p.x, p.y) + noise;
+            let image = match camera {
+                Some(c) => c.project(p + c.unproject(t, c.fx / scale)),
+                None => t + scale * Vec2::new(p.x, p.y),
+            };
+            *out_p = image + noise;
         }
         out.shapes.push(Some(s));
         out.truth.push(truth);
