@@ -189,6 +189,39 @@ fn perspective_correction_recovers_a_face_close_to_the_camera() {
 }
 
 #[test]
+fn mirror_images_follow_their_shapes_and_keep_the_camera_geometry() {
+    let camera = facetrace::camera::Camera::from_frame_size(640, 480);
+    let model = two_basis_model();
+    let mut syn = synthetic::sequence_seen_by(&model, 120, 2, 0.0, 9, Some(&camera));
+    syn.shapes[3] = None;
+    let both = nrsfm::with_mirror_images(&syn.shapes, Some(camera.cx));
+    assert_eq!(both.len(), 2 * syn.shapes.len());
+    assert!(both[6].is_none() && both[7].is_none());
+    let (s, m) = (both[0].unwrap(), both[1].unwrap());
+    assert_eq!(s, syn.shapes[0].unwrap());
+    // Left and right swap about the principal point's column; twice is the identity.
+    let nose = 30;
+    assert!((m.0[nose].x - (2.0 * camera.cx - s.0[nose].x)).abs() < 1e-4);
+    assert_eq!(m.0[36].y, s.0[MIRROR[36]].y);
+    let twice = nrsfm::with_mirror_images(&[Some(m)], Some(camera.cx))[1].unwrap();
+    assert!(twice.0.iter().zip(&s.0).all(|(a, b)| a.distance(*b) < 1e-3));
+    // The mirrored scene is seen by the same camera: the corrected factorisation of the pairs
+    // still reconstructs this face, whose model is nearly symmetric.
+    let w = Measurements::from_shapes(&both).unwrap();
+    let opts = Options {
+        camera: Some(camera),
+        ..Options::default()
+    };
+    let rec = nrsfm::factorize_with(&w, 2, Method::Robust, &opts, &mut |_| {}).unwrap();
+    let originals: Vec<f32> = (0..rec.frames.len())
+        .filter(|&i| rec.frames[i].is_multiple_of(2))
+        .map(|i| facetrace::metrics::e3d(&syn.truth[rec.frames[i] / 2], &rec.frame_shape(i)))
+        .collect();
+    let e = originals.iter().sum::<f32>() / originals.len() as f32;
+    assert!(e < 0.03, "e3D of the original frames {e}");
+}
+
+#[test]
 fn g_fit_residual_is_near_zero_on_noise_free_data() {
     let model = two_basis_model();
     let syn = synthetic::sequence(&model, 120, 2, 0.0, 9);

@@ -5,7 +5,7 @@ use anyhow::Context;
 use facetrace::camera::Camera;
 use facetrace::nrsfm::{self, Measurements, Method, Options};
 use facetrace::plot::{LinePlot, Series};
-use facetrace::shape::{read_pts, Shape};
+use facetrace::shape::read_pts;
 use facetrace::track_csv::read_track;
 use std::path::{Path, PathBuf};
 
@@ -24,7 +24,8 @@ pub struct Args {
     /// `paper` (SVD + corrective matrix) or `robust` (rigid start + EM-PPCA).
     #[arg(long, default_value = "robust")]
     method: Method,
-    /// Add each `.pts` face's mirror image too (left-right flipped, point order mirrored).
+    /// Add each face's mirror image too (left-right flipped, point order mirrored; about the
+    /// principal point's column with --perspective).
     #[arg(long)]
     mirror: bool,
     /// The track's frame size `WxH`: corrects W for perspective with the camera of that frame
@@ -63,7 +64,15 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         if lost == t.rows.len() {
             anyhow::bail!("{}: the track has no tracked frame", track.display());
         }
-        (t.shapes(), format!("the track {}", file_name(track)))
+        let mirrored = if a.mirror {
+            " and its mirror image"
+        } else {
+            ""
+        };
+        (
+            t.shapes(),
+            format!("the track {}{mirrored}", file_name(track)),
+        )
     } else {
         let mut shapes = Vec::new();
         let mut files = 0;
@@ -78,11 +87,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 anyhow::bail!("{}: no .pts files", dir.display());
             }
             for p in &paths {
-                let s = read_pts(p)?;
-                shapes.push(Some(s));
-                if a.mirror {
-                    shapes.push(Some(mirror(&s)));
-                }
+                shapes.push(Some(read_pts(p)?));
             }
             files += paths.len();
         }
@@ -107,6 +112,15 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             ),
         )
     };
+    let camera = a.perspective.map(|(w, h)| match a.focal {
+        Some(f) => Camera::with_focal(f, w, h),
+        None => Camera::from_frame_size(w, h),
+    });
+    let shapes = if a.mirror {
+        nrsfm::with_mirror_images(&shapes, camera.map(|c| c.cx))
+    } else {
+        shapes
+    };
     let w = Measurements::from_shapes(&shapes)?;
     let provenance = a.provenance.clone().unwrap_or_else(|| {
         format!(
@@ -116,10 +130,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             source,
             w.num_frames()
         )
-    });
-    let camera = a.perspective.map(|(w, h)| match a.focal {
-        Some(f) => Camera::with_focal(f, w, h),
-        None => Camera::from_frame_size(w, h),
     });
     let opts = Options {
         max_iterations: a.max_iterations,
@@ -239,9 +249,4 @@ fn file_name(p: &Path) -> String {
     p.file_name()
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_else(|| p.display().to_string())
-}
-
-/// The mirror image about the shape's own centroid.
-fn mirror(s: &Shape) -> Shape {
-    s.mirrored(s.centroid().x)
 }

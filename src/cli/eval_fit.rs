@@ -43,6 +43,10 @@ pub struct Args {
     /// (`nrsfm::Options::camera`), `off` assumes weak perspective as the paper does.
     #[arg(long, default_value = "on")]
     pub correction: String,
+    /// NRSfM for `own` and `nrsfm`: `on` adds every 2D shape's mirror image (mirrored about
+    /// the principal point's column), as the shipped model's build does; `off` does not.
+    #[arg(long, default_value = "off")]
+    pub mirror: String,
     /// A 3D model file (face3d format) for `--models file`.
     #[arg(long)]
     pub bases: Option<PathBuf>,
@@ -90,11 +94,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let lambdas: Vec<f32> = parse_list(&args.lambda, "--lambda")?;
     let sigmas: Vec<f32> = parse_list(&args.sigma, "--sigma")?;
     let names: Vec<String> = parse_list(&args.models, "--models")?;
-    let correct = match args.correction.as_str() {
-        "on" => true,
-        "off" => false,
-        other => bail!("--correction: unknown value {other:?} (expected on or off)"),
-    };
+    let correct = on_off(&args.correction, "--correction")?;
+    let mirror = on_off(&args.mirror, "--mirror")?;
     let ict_model = IctModel::load(&args.ict)?;
     // A model not built from 3D truth sits in its own axes (a factorisation fixes them only up
     // to a rotation). That fixed rotation is estimated from fits to a *training* person (never
@@ -107,7 +108,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 continue;
             }
             "pca" => ict_pca_model(&ict_model, 20, 100, 24, TRAIN_SEED)?,
-            "nrsfm" => ict_nrsfm_model(&ict_model, 4, 300, 20, NRSFM_SEED, correct)?,
+            "nrsfm" => ict_nrsfm_model(&ict_model, 4, 300, 20, NRSFM_SEED, correct, mirror)?,
             "default" => facetrace::face3d::default_model(),
             "file" => {
                 let path = args
@@ -152,7 +153,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     .map(|(i, seq)| {
                         let what = format!("test sequence {} (σ {sigma} px)", i + 1);
                         let camera = correct.then_some(seq.camera);
-                        let m = nrsfm_model(&seq.shapes2d(), OWN_BASES, &what, camera)?;
+                        let m = nrsfm_model(&seq.shapes2d(), OWN_BASES, &what, camera, mirror)?;
                         let a = axes_rotation(&ict_model, &m)?;
                         own_axes.push(metrics::rotation_error_deg(&Mat3::IDENTITY, &a));
                         Ok((m, a))
@@ -223,16 +224,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     m.num_bases(),
                     metrics::rotation_error_deg(&Mat3::IDENTITY, a),
                 ),
-                Source::Own => {
-                    (
-                        format!(
-                    "NRSfM (robust{}) of each test sequence's own 2D track, {OWN_BASES} bases",
-                    if correct { ", perspective-corrected" } else { "" }
+                Source::Own => (
+                    format!(
+                    "NRSfM (robust{}{}) of each test sequence's own 2D track, {OWN_BASES} bases",
+                    if correct { ", perspective-corrected" } else { "" },
+                    if mirror { ", with mirror images" } else { "" }
                 ),
-                        OWN_BASES,
-                        own_axes.iter().sum::<f32>() / own_axes.len().max(1) as f32,
-                    )
-                }
+                    OWN_BASES,
+                    own_axes.iter().sum::<f32>() / own_axes.len().max(1) as f32,
+                ),
             }
         };
     let test = format!(
@@ -337,6 +337,14 @@ fn nearest_offset(pairs: &[(Mat3, Mat3)]) -> Mat3 {
         acc + est.as_dmat3().transpose() * truth.as_dmat3()
     });
     metrics::polar_rotation(&sum).as_mat3()
+}
+
+fn on_off(value: &str, what: &str) -> anyhow::Result<bool> {
+    match value {
+        "on" => Ok(true),
+        "off" => Ok(false),
+        other => bail!("{what}: unknown value {other:?} (expected on or off)"),
+    }
 }
 
 fn mean(v: &[f64]) -> f64 {

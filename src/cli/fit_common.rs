@@ -126,23 +126,33 @@ pub fn summarise(seq: &SequenceFit) -> RunSummary {
 }
 
 /// A model factorised by NRSfM (robust method) from 2D shapes, with `m` bases; corrected for
-/// perspective when the shapes' `camera` is given.
+/// perspective when the shapes' `camera` is given; with every shape's mirror image added when
+/// `mirror` (see `nrsfm::with_mirror_images`).
 pub fn nrsfm_model(
     shapes: &[Option<facetrace::shape::Shape>],
     m: usize,
     what: &str,
     camera: Option<Camera>,
+    mirror: bool,
 ) -> anyhow::Result<FaceModel3d> {
     use facetrace::nrsfm::{self, Method, Options};
+    let mirrored;
+    let shapes = if mirror {
+        mirrored = nrsfm::with_mirror_images(shapes, camera.map(|c| c.cx));
+        &mirrored
+    } else {
+        shapes
+    };
     let w = nrsfm::Measurements::from_shapes(shapes)?;
     let opts = Options {
         provenance: format!(
-            "NRSfM (robust{}) of {what}, {m} bases",
+            "NRSfM (robust{}{}) of {what}, {m} bases",
             if camera.is_some() {
                 ", perspective-corrected"
             } else {
                 ""
-            }
+            },
+            if mirror { ", with mirror images" } else { "" }
         ),
         camera,
         ..Options::default()
@@ -162,6 +172,7 @@ pub fn ict_nrsfm_model(
     m: usize,
     seed: u64,
     correct: bool,
+    mirror: bool,
 ) -> anyhow::Result<FaceModel3d> {
     let mut shapes = Vec::with_capacity(people * frames);
     let mut camera = None;
@@ -181,5 +192,5 @@ pub fn ict_nrsfm_model(
         "{people} ICT training people (seeds {seed}..{}), {frames} frames each, perspective, 0.5 px noise",
         seed + people as u64 - 1
     );
-    nrsfm_model(&shapes, m, &what, camera.filter(|_| correct))
+    nrsfm_model(&shapes, m, &what, camera.filter(|_| correct), mirror)
 }

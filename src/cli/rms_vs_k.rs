@@ -47,6 +47,10 @@ pub struct Args {
     /// correcting it for perspective with this command's camera (`nrsfm::Options::camera`).
     #[arg(long)]
     pub weak_nrsfm: bool,
+    /// Add every --train-track shape's mirror image before factorising (see build-bases
+    /// --mirror).
+    #[arg(long)]
+    pub train_mirror: bool,
     /// Factorise the model from the 300-W `.pts` files under these folders instead (still
     /// faces of many people, like the paper's training set).
     #[arg(long, num_args = 1..)]
@@ -228,7 +232,7 @@ fn load_model(args: &Args, m: usize, camera: &Camera) -> anyhow::Result<FaceMode
             what = format!("{what} frames {a}..{b}");
         }
         let camera = (!args.weak_nrsfm).then_some(*camera);
-        return nrsfm_model(&shapes, m, &what, camera);
+        return nrsfm_model(&shapes, m, &what, camera, args.train_mirror);
     }
     if !args.train_pts.is_empty() {
         let mut files = Vec::new();
@@ -250,6 +254,7 @@ fn load_model(args: &Args, m: usize, camera: &Camera) -> anyhow::Result<FaceMode
             m,
             &format!("{} .pts faces under {}", shapes.len(), dirs.join(", ")),
             None,
+            false,
         );
     }
     if args.ict_pca {

@@ -327,6 +327,21 @@ pub fn factorize_with(
     Ok(rec)
 }
 
+/// Each shape followed by its mirror image (left and right swapped, [`Shape::mirrored`]): a
+/// mirrored face is a face too, and the pairs tell the factorisation that faces are nearly
+/// symmetric. The mirror is about the image column `axis_x` when given (the principal point's,
+/// so that the same perspective camera sees the mirrored scene), else about each shape's own
+/// centroid (the same thing under weak perspective). A lost frame stays lost, twice.
+pub fn with_mirror_images(shapes: &[Option<Shape>], axis_x: Option<f32>) -> Vec<Option<Shape>> {
+    shapes
+        .iter()
+        .flat_map(|s| {
+            let m = s.map(|s| s.mirrored(axis_x.unwrap_or_else(|| s.centroid().x)));
+            [*s, m]
+        })
+        .collect()
+}
+
 /// Builds W from `shapes` (lost frames `None`) and runs [`factorize`].
 pub fn factorize_shapes(
     shapes: &[Option<Shape>],
