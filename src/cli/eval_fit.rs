@@ -2,7 +2,9 @@
 //! never saw) are projected through a known full-perspective camera with Gaussian landmark noise;
 //! each is fitted frame by frame, warm-started, and scored by pose error and e3D per k and λ.
 
-use super::fit_common::{ict_nrsfm_model, ict_pca_model, nrsfm_model, parse_list, summarise};
+use super::fit_common::{
+    ict_nrsfm_model, ict_pca_model, nrsfm_model, on_off, parse_list, summarise,
+};
 use anyhow::{bail, Context};
 use facetrace::face3d::FaceModel3d;
 use facetrace::fit::{self, FitOptions};
@@ -144,9 +146,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             })
             .collect::<facetrace::Result<_>>()?;
         for (name, source) in &models {
-            // Per test sequence: the model fitted to it, and its axes rotation.
-            let per_seq: Vec<(FaceModel3d, Mat3)> = match source {
-                Source::Shared(m, a) => seqs.iter().map(|_| ((**m).clone(), *a)).collect(),
+            // The sequences' own models, built here; then, per test sequence, the model fitted
+            // to it and its axes rotation.
+            let own: Vec<(FaceModel3d, Mat3)> = match source {
+                Source::Shared(..) => Vec::new(),
                 Source::Own => seqs
                     .iter()
                     .enumerate()
@@ -159,6 +162,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                         Ok((m, a))
                     })
                     .collect::<anyhow::Result<_>>()?,
+            };
+            let per_seq: Vec<(&FaceModel3d, Mat3)> = match source {
+                Source::Shared(m, a) => seqs.iter().map(|_| (&**m, *a)).collect(),
+                Source::Own => own.iter().map(|(m, a)| (m, *a)).collect(),
             };
             for &lambda in &lambdas {
                 for &k in &ks {
@@ -337,14 +344,6 @@ fn nearest_offset(pairs: &[(Mat3, Mat3)]) -> Mat3 {
         acc + est.as_dmat3().transpose() * truth.as_dmat3()
     });
     metrics::polar_rotation(&sum).as_mat3()
-}
-
-fn on_off(value: &str, what: &str) -> anyhow::Result<bool> {
-    match value {
-        "on" => Ok(true),
-        "off" => Ok(false),
-        other => bail!("{what}: unknown value {other:?} (expected on or off)"),
-    }
 }
 
 fn mean(v: &[f64]) -> f64 {

@@ -3,6 +3,7 @@
 //! reconstructed by each method for each m, and scored by e3D and pose error (DESIGN.md §3;
 //! the gauge rotation is fitted once per sequence, see `nrsfm::score`).
 
+use super::fit_common::on_off;
 use facetrace::ict::{sample_sequence, IctModel, Projection, SequenceConfig};
 use facetrace::nrsfm::{self, Measurements, Method};
 use std::path::PathBuf;
@@ -69,14 +70,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             other => anyhow::bail!("unknown projection {other:?} (expected weak or perspective)"),
         });
     }
-    let mut corrections = Vec::new();
-    for c in &a.correction {
-        corrections.push(match c.as_str() {
-            "off" => false,
-            "on" => true,
-            other => anyhow::bail!("--correction: unknown value {other:?} (expected off or on)"),
-        });
-    }
+    let corrections: Vec<bool> = a
+        .correction
+        .iter()
+        .map(|c| on_off(c, "--correction"))
+        .collect::<anyhow::Result<_>>()?;
     let mut rows = Vec::new();
     if !a.json {
         println!(

@@ -28,6 +28,15 @@ pub fn parse_list<T: std::str::FromStr>(text: &str, what: &str) -> anyhow::Resul
     Ok(v)
 }
 
+/// An `on` / `off` switch.
+pub fn on_off(value: &str, what: &str) -> anyhow::Result<bool> {
+    match value {
+        "on" => Ok(true),
+        "off" => Ok(false),
+        other => bail!("{what}: unknown value {other:?} (expected on or off)"),
+    }
+}
+
 /// A 3D face model by PCA of ICT landmark shapes: `people` sampled people (random identities,
 /// seeds `seed..seed + people`), each making `frames` random expressions, every shape centred
 /// on its centroid; S₀ their mean, S₁..S_m the top principal directions (unit norm over the 204

@@ -82,6 +82,13 @@ impl Measurements {
         values
     }
 
+    /// Frame f as 68 image points, pixels: the centred pairs of [`Measurements::frame`] plus
+    /// the centroid taken off.
+    pub(crate) fn image_frame(&self, f: usize) -> [DVec2; N_POINTS] {
+        let c = self.centroids[f].as_dvec2();
+        self.frame(f).map(|p| p + c)
+    }
+
     /// Frame f as 68 (u, v) pairs.
     pub(crate) fn frame(&self, f: usize) -> [DVec2; N_POINTS] {
         let mut out = [DVec2::ZERO; N_POINTS];

@@ -14,6 +14,24 @@ use crate::camera::Camera;
 use crate::shape::N_POINTS;
 use glam::{DVec2, DVec3, Vec2};
 
+/// Frame `f` of `rec` in the camera: its 68 points turned by the frame's rotation about their
+/// centroid, and the distance `T_z = f / s` at which its weak-perspective scale is exact.
+fn frame_in_camera(rec: &Reconstruction, f: usize, camera: &Camera) -> ([DVec3; N_POINTS], f64) {
+    let shape = rec.frame_shape(f);
+    let centre = shape.iter().map(|p| p.as_dvec3()).sum::<DVec3>() / N_POINTS as f64;
+    let r = rec.rotations[f].as_dmat3();
+    let turned = shape.map(|p| r * (p.as_dvec3() - centre));
+    (turned, focal(camera) / rec.scales[f] as f64)
+}
+
+fn focal(camera: &Camera) -> f64 {
+    0.5 * (camera.fx as f64 + camera.fy as f64)
+}
+
+fn principal(camera: &Camera) -> DVec2 {
+    DVec2::new(camera.cx as f64, camera.cy as f64)
+}
+
 /// The measurements `w` moved to where weak perspective would have put them, given the
 /// reconstruction `rec` of an earlier pass (its frames those of `w`, in order) and the camera.
 /// Also returns the largest move relative to the previous pass's input `previous`, pixels.
@@ -23,31 +41,19 @@ pub(crate) fn corrected(
     camera: &Camera,
     previous: &Measurements,
 ) -> (Measurements, f64) {
-    let focal = 0.5 * (camera.fx as f64 + camera.fy as f64);
-    let principal = DVec2::new(camera.cx as f64, camera.cy as f64);
+    let c0 = principal(camera);
     let mut out = w.clone();
     let mut largest_move = 0.0f64;
     for f in 0..w.num_frames() {
-        let shape = rec.frame_shape(f);
-        let centre = shape.iter().map(|p| p.as_dvec3()).sum::<DVec3>() / N_POINTS as f64;
-        let depth_row = rec.rotations[f].row(2).as_dvec3();
-        // T_z = f / s: the distance at which the frame's weak-perspective scale is exact.
-        let distance = focal / rec.scales[f] as f64;
-        let centroid = w.centroids[f].as_dvec2();
-        let mut moved = [DVec2::ZERO; N_POINTS];
-        for (j, m) in moved.iter_mut().enumerate() {
-            let z = depth_row.dot(shape[j].as_dvec3() - centre);
-            let u = DVec2::new(w.w[(2 * f, j)], w.w[(2 * f + 1, j)]) + centroid;
-            *m = principal + (u - principal) * (1.0 + z / distance);
-        }
+        let (turned, distance) = frame_in_camera(rec, f, camera);
+        let original = w.image_frame(f);
+        let moved: [DVec2; N_POINTS] =
+            std::array::from_fn(|j| c0 + (original[j] - c0) * (1.0 + turned[j].z / distance));
         let c = moved.iter().sum::<DVec2>() / N_POINTS as f64;
-        let before = previous.centroids[f].as_dvec2();
-        for (j, m) in moved.iter().enumerate() {
-            let d = *m - c;
-            let old = DVec2::new(previous.w[(2 * f, j)], previous.w[(2 * f + 1, j)]) + before;
+        for (j, (m, old)) in moved.iter().zip(previous.image_frame(f)).enumerate() {
             largest_move = largest_move.max(m.distance(old));
-            out.w[(2 * f, j)] = d.x;
-            out.w[(2 * f + 1, j)] = d.y;
+            out.w[(2 * f, j)] = m.x - c.x;
+            out.w[(2 * f + 1, j)] = m.y - c.y;
         }
         out.centroids[f] = Vec2::new(c.x as f32, c.y as f32);
     }
@@ -65,21 +71,13 @@ pub(crate) fn reprojection_rms(
     rec: &Reconstruction,
     camera: &Camera,
 ) -> f64 {
-    let focal = 0.5 * (camera.fx as f64 + camera.fy as f64);
-    let principal = DVec2::new(camera.cx as f64, camera.cy as f64);
     let mut sq = 0.0;
     for f in 0..w.num_frames() {
-        let shape = rec.frame_shape(f);
-        let centre = shape.iter().map(|p| p.as_dvec3()).sum::<DVec3>() / N_POINTS as f64;
-        let r = rec.rotations[f].as_dmat3();
-        let distance = focal / rec.scales[f] as f64;
-        let xy = (input.centroids[f].as_dvec2() - principal) * distance / focal;
+        let (turned, distance) = frame_in_camera(rec, f, camera);
+        let xy = (input.centroids[f].as_dvec2() - principal(camera)) * distance / focal(camera);
         let origin = DVec3::new(xy.x, xy.y, distance);
-        let centroid = w.centroids[f].as_dvec2();
-        for (j, p) in shape.iter().enumerate() {
-            let q = camera.project_d(r * (p.as_dvec3() - centre) + origin);
-            let u = DVec2::new(w.w[(2 * f, j)], w.w[(2 * f + 1, j)]) + centroid;
-            sq += q.distance_squared(u);
+        for (p, u) in turned.iter().zip(w.image_frame(f)) {
+            sq += camera.project_d(*p + origin).distance_squared(u);
         }
     }
     (sq / (w.num_frames() * N_POINTS).max(1) as f64).sqrt()
