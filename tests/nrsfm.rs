@@ -175,6 +175,18 @@ fn perspective_correction_recovers_a_face_close_to_the_camera() {
         sw.e3d > 3.0 * sc.e3d && sw.rotation_deg > 2.0 * sc.rotation_deg,
         "weak {sw:?} vs corrected {sc:?}"
     );
+    // Later passes go on from the previous pass's fit rather than from a rigid start: the
+    // result took fewer EM iterations than the first, uncorrected factorisation.
+    assert!(
+        corrected.diagnostics.iterations < weak.diagnostics.iterations,
+        "{} vs {}",
+        corrected.diagnostics.iterations,
+        weak.diagnostics.iterations
+    );
+    assert_eq!(
+        corrected.diagnostics.g_fit_residual,
+        weak.diagnostics.g_fit_residual
+    );
     // The passes are reported, and progress still runs from 0 to 1 in order.
     let note = corrected.diagnostics.notes.join(" ");
     assert!(note.contains("perspective reprojection RMS"), "{note}");

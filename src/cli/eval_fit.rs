@@ -47,7 +47,7 @@ pub struct Args {
     pub correction: String,
     /// NRSfM for `own` and `nrsfm`: `on` adds every 2D shape's mirror image (mirrored about
     /// the principal point's column), as the shipped model's build does; `off` does not.
-    #[arg(long, default_value = "off")]
+    #[arg(long, default_value = "on")]
     pub mirror: String,
     /// A 3D model file (face3d format) for `--models file`.
     #[arg(long)]

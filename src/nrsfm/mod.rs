@@ -269,18 +269,33 @@ pub fn factorize_with(
                 + (1.0 - SPECTRUM_FRACTION) * (pass as f64 + p.fraction) / passes as f64,
         })
     };
-    let once = |w: &Measurements, progress: &mut dyn FnMut(Progress)| -> Result<Reconstruction> {
-        let mut diag = Diagnostics {
-            singular_values: singular_values.clone(),
-            ..Diagnostics::default()
+    // One factorisation of `w`. A later pass of the perspective correction starts the robust
+    // method's EM from the previous pass's fit (W changes little between passes) and keeps
+    // the rigid start's diagnostics of the first.
+    let once = |w: &Measurements,
+                start: Option<(&RawFit, &Diagnostics)>,
+                progress: &mut dyn FnMut(Progress)|
+     -> Result<(Reconstruction, RawFit)> {
+        let mut diag = match start {
+            Some((_, d)) => Diagnostics {
+                notes: Vec::new(),
+                ..d.clone()
+            },
+            None => Diagnostics {
+                singular_values: singular_values.clone(),
+                ..Diagnostics::default()
+            },
         };
         let raw = match method {
             Method::Paper => paper::factorize(w, bases, opts, &mut diag, progress)?,
-            Method::Robust => robust::factorize(w, bases, opts, &mut diag, progress)?,
+            Method::Robust => {
+                let start = start.map(|(raw, _)| raw);
+                robust::factorize(w, bases, opts, &mut diag, progress, start)?
+            }
         };
-        gauge::finish(w, raw, method, opts, diag)
+        Ok((gauge::finish(w, raw.clone(), method, opts, diag)?, raw))
     };
-    let mut rec = once(w, &mut |p| pass_progress(0, p))?;
+    let (mut rec, mut raw) = once(w, None, &mut |p| pass_progress(0, p))?;
     if let Some(camera) = &opts.camera {
         // Each pass must lower the full-perspective reprojection error against the original
         // measurements; a pass that does not (a poor reconstruction's depths can mislead the
@@ -295,12 +310,15 @@ pub fn factorize_with(
                 stop = "converged";
                 break;
             }
-            let candidate = once(&next, &mut |p| pass_progress(pass, p))?;
+            let (candidate, candidate_raw) =
+                once(&next, Some((&raw, &rec.diagnostics)), &mut |p| {
+                    pass_progress(pass, p)
+                })?;
             let error = perspective::reprojection_rms(w, &next, &candidate, camera);
             errors.push(format!("{error:.3}"));
             let improved = error < best;
             if improved {
-                (input, rec) = (next, candidate);
+                (input, rec, raw) = (next, candidate, candidate_raw);
             }
             if error > best * (1.0 - 1e-3) {
                 stop = if improved {
@@ -354,6 +372,7 @@ pub fn factorize_shapes(
 }
 
 /// The factorisation before the gauge is fixed: per-frame motion and a linear shape model.
+#[derive(Clone)]
 pub(crate) struct RawFit {
     /// Proper rotations; rows 0 and 1 project.
     pub rotations: Vec<glam::DMat3>,

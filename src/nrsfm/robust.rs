@@ -265,26 +265,34 @@ pub(super) fn factorize(
     opts: &Options,
     diag: &mut Diagnostics,
     progress: &mut dyn FnMut(Progress),
+    start: Option<&RawFit>,
 ) -> Result<RawFit> {
     let frames = w.num_frames();
     let obs: Vec<[DVec2; N]> = (0..frames).map(|f| w.frame(f)).collect();
-    let mut st = rigid_start(w, obs, diag)?;
-    st.basis_prior = opts.basis_prior.max(0.0);
-    progress(Progress {
-        stage: format!(
-            "robust: rigid start, orthonormality residual {:.2e}",
-            diag.g_fit_residual
-        ),
-        fraction: 0.05,
-    });
     let mut work = Work::default();
-    for _ in 0..RIGID_ITERATIONS {
-        iterate(&mut st, &mut work)?;
-    }
+    let (mut st, rigid_iterations) = match start.filter(|s| s.bases.len() == m) {
+        Some(s) => (warm_start(obs, s), 0),
+        None => {
+            let mut st = rigid_start(w, obs, diag)?;
+            st.basis_prior = opts.basis_prior.max(0.0);
+            progress(Progress {
+                stage: format!(
+                    "robust: rigid start, orthonormality residual {:.2e}",
+                    diag.g_fit_residual
+                ),
+                fraction: 0.05,
+            });
+            for _ in 0..RIGID_ITERATIONS {
+                iterate(&mut st, &mut work)?;
+            }
+            if m > 0 {
+                init_bases(&mut st, m);
+            }
+            (st, RIGID_ITERATIONS)
+        }
+    };
+    st.basis_prior = opts.basis_prior.max(0.0);
     diag.rank = 3;
-    if m > 0 {
-        init_bases(&mut st, m);
-    }
     let max_iter = opts.max_iterations.max(1);
     let mut iterations = 0;
     // One EM iteration with its report; returns the frames' mean turn and whether it is the
@@ -341,7 +349,7 @@ pub(super) fn factorize(
             }
         }
     }
-    diag.iterations = iterations + RIGID_ITERATIONS;
+    diag.iterations = iterations + rigid_iterations;
     diag.noise_px = st.sigma2.sqrt();
     let mut mean_cov = DMatrix::<f64>::zeros(m, m);
     let mut p = 0;
@@ -519,11 +527,7 @@ fn rigid_start(w: &Measurements, obs: Vec<[DVec2; N]>, diag: &mut Diagnostics) -
     for (j, p) in mean.iter_mut().enumerate() {
         *p = DVec3::new(s0[(0, j)], s0[(1, j)], s0[(2, j)]);
     }
-    let total: f64 = obs
-        .iter()
-        .flat_map(|o| o.iter())
-        .map(|p| p.length_squared())
-        .sum();
+    let spread = mean_square(&obs);
     let mut st = State {
         obs,
         rot,
@@ -531,12 +535,55 @@ fn rigid_start(w: &Measurements, obs: Vec<[DVec2; N]>, diag: &mut Diagnostics) -
         mean,
         bases: Vec::new(),
         mu: DMatrix::zeros(0, frames),
-        sigma2: total / (2 * N * frames) as f64,
-        sigma2_floor: 1e-14 * total / (2 * N * frames) as f64,
+        sigma2: spread,
+        sigma2_floor: 1e-14 * spread,
         basis_prior: 0.0,
     };
     normalise_scale(&mut st);
     Ok(st)
+}
+
+/// The mean square of the centred image coordinates, px².
+fn mean_square(obs: &[[DVec2; N]]) -> f64 {
+    let total: f64 = obs
+        .iter()
+        .flat_map(|o| o.iter())
+        .map(|p| p.length_squared())
+        .sum();
+    total / (2 * N * obs.len().max(1)) as f64
+}
+
+/// The state of an earlier factorisation of nearly the same W (the previous pass of the
+/// perspective correction), for `obs`: EM goes on from there instead of from a rigid start.
+/// σ² is the mean square residual of that state on `obs`.
+fn warm_start(obs: Vec<[DVec2; N]>, start: &RawFit) -> State {
+    let m = start.bases.len();
+    let frames = obs.len();
+    let mut sq = 0.0;
+    for (f, o) in obs.iter().enumerate() {
+        let r = start.rotations[f];
+        let (r1, r2) = (r.row(0), r.row(1));
+        for (j, p) in o.iter().enumerate() {
+            let mut x = start.mean[j];
+            for (b, z) in start.bases.iter().zip(&start.coeffs[f]) {
+                x += *z * b[j];
+            }
+            sq += (*p - start.scales[f] * DVec2::new(r1.dot(x), r2.dot(x))).length_squared();
+        }
+    }
+    let spread = mean_square(&obs);
+    let floor = 1e-14 * spread;
+    State {
+        rot: start.rotations.clone(),
+        scale: start.scales.clone(),
+        mean: start.mean,
+        bases: start.bases.clone(),
+        mu: DMatrix::from_fn(m, frames, |k, f| start.coeffs[f][k]),
+        sigma2: (sq / (2 * N * frames.max(1)) as f64).max(floor),
+        sigma2_floor: floor,
+        basis_prior: 0.0,
+        obs,
+    }
 }
 
 /// The bases' start: PCA of each frame's rigid residual, lifted to 3D by the transpose of its
