@@ -165,7 +165,8 @@ pub struct Diagnostics {
     pub reprojection_rms_px: f64,
     /// Robust method: the estimated noise standard deviation, pixels.
     pub noise_px: f64,
-    /// Iterations run (EM for the robust method, LM for the paper's G fit).
+    /// Iterations run (EM for the robust method, LM for the paper's G fit), over all the
+    /// passes of the perspective correction.
     pub iterations: usize,
     /// Share of the deformation variance each basis explains (sums to 1 when m > 0).
     pub variance_share: Vec<f64>,
@@ -304,6 +305,7 @@ pub fn factorize_with(
         let mut best = perspective::reprojection_rms(w, &input, &rec, camera);
         let mut errors = vec![format!("{best:.3}")];
         let mut stop = "the passes ran out";
+        let mut iterations = rec.diagnostics.iterations;
         for pass in 1..passes {
             let (next, moved) = perspective::corrected(w, &rec, camera, &input);
             if moved < PERSPECTIVE_TOLERANCE_PX {
@@ -314,6 +316,7 @@ pub fn factorize_with(
                 once(&next, Some((&raw, &rec.diagnostics)), &mut |p| {
                     pass_progress(pass, p)
                 })?;
+            iterations += candidate.diagnostics.iterations;
             let error = perspective::reprojection_rms(w, &next, &candidate, camera);
             errors.push(format!("{error:.3}"));
             let improved = error < best;
@@ -330,6 +333,7 @@ pub fn factorize_with(
             }
             best = error;
         }
+        rec.diagnostics.iterations = iterations;
         rec.diagnostics.notes.push(format!(
             "perspective correction (fx {:.0} px): perspective reprojection RMS per pass, \
              uncorrected first: {} px; {stop}. The reprojection RMS above is against the \
