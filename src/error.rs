@@ -38,6 +38,9 @@ pub enum Error {
     /// A request that cannot be met with the given arguments (too few frames, k above m, ...).
     #[error("{0}")]
     Invalid(String),
+    /// The caller asked a long computation to stop (see `nrsfm::CancelFlag`).
+    #[error("{0}: cancelled")]
+    Cancelled(&'static str),
 }
 
 pub type Result<T> = std::result::Result<T, Error>;

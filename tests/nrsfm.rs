@@ -242,6 +242,42 @@ fn mirror_images_follow_their_shapes_and_keep_the_camera_geometry() {
 }
 
 #[test]
+fn a_raised_cancel_flag_stops_either_method() {
+    let camera = facetrace::camera::Camera::from_frame_size(640, 480);
+    let syn = synthetic::sequence_seen_by(&two_basis_model(), 200, 2, 0.5, 3, Some(&camera));
+    let w = Measurements::from_shapes(&syn.shapes).unwrap();
+    for method in [Method::Paper, Method::Robust] {
+        // Raised before the start, and raised by the first progress report past the start.
+        for raise_at in [0.0, 0.1] {
+            let opts = Options {
+                camera: Some(camera),
+                ..Options::default()
+            };
+            let flag = opts.cancel.clone();
+            if raise_at == 0.0 {
+                flag.cancel();
+            }
+            let mut reports_after = 0;
+            let r = nrsfm::factorize_with(&w, 2, method, &opts, &mut |p| {
+                if flag.is_cancelled() {
+                    reports_after += 1;
+                } else if p.fraction > raise_at {
+                    flag.cancel();
+                }
+            });
+            assert!(
+                matches!(r, Err(Error::Cancelled(_))),
+                "{method} raised at {raise_at}: {r:?}"
+            );
+            assert!(
+                reports_after <= 2,
+                "{method}: {reports_after} reports after"
+            );
+        }
+    }
+}
+
+#[test]
 fn g_fit_residual_is_near_zero_on_noise_free_data() {
     let model = two_basis_model();
     let syn = synthetic::sequence(&model, 120, 2, 0.0, 9);

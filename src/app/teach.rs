@@ -50,6 +50,8 @@ pub struct Teach {
     /// perspective).
     pub perspective: bool,
     builds: [Option<Arc<Mutex<Build>>>; 2],
+    /// Stops the running builds (both share it).
+    build_cancel: nrsfm::CancelFlag,
 }
 
 impl Default for Teach {
@@ -68,6 +70,7 @@ impl Default for Teach {
             bases: 5,
             perspective: true,
             builds: [None, None],
+            build_cancel: nrsfm::CancelFlag::default(),
         }
     }
 }
@@ -299,17 +302,19 @@ impl Teach {
                 .any(|b| b.lock().is_ok_and(|b| b.result.is_none()));
             if running {
                 if ui.button("cancel").clicked() {
-                    // The factorisation cannot be interrupted: its result is dropped when done.
+                    self.build_cancel.cancel();
                     self.builds = [None, None];
                 }
             } else if ui
                 .button("build the bases from this track (paper and robust)")
                 .clicked()
             {
+                self.build_cancel = nrsfm::CancelFlag::default();
                 let options = nrsfm::Options {
                     camera: self
                         .perspective
                         .then(|| Camera::from_frame_size(clip.size.0, clip.size.1)),
+                    cancel: self.build_cancel.clone(),
                     ..nrsfm::Options::default()
                 };
                 for (k, method) in [Method::Paper, Method::Robust].into_iter().enumerate() {

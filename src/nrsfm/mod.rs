@@ -44,6 +44,8 @@ use crate::error::{Error, Result};
 use crate::face3d::{FaceModel3d, Shape3};
 use crate::shape::{Shape, N_POINTS};
 use glam::Mat3;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 
 /// The largest m the paper's method allows: a centred 68-point W has rank at most 67, and
 /// 3(m + 1) ≤ 67.
@@ -92,6 +94,38 @@ impl std::fmt::Display for Method {
     }
 }
 
+/// A flag another thread raises to stop a factorisation: it is checked at every EM or LM
+/// iteration and between the passes of the perspective correction, and the factorisation then
+/// returns [`Error::Cancelled`]. Clones share the flag; two flags are equal when they are the
+/// same flag.
+#[derive(Clone, Debug, Default)]
+pub struct CancelFlag(Arc<AtomicBool>);
+
+impl CancelFlag {
+    pub fn cancel(&self) {
+        self.0.store(true, Ordering::Relaxed);
+    }
+
+    pub fn is_cancelled(&self) -> bool {
+        self.0.load(Ordering::Relaxed)
+    }
+
+    /// `Err(Cancelled)` once the flag is raised.
+    pub(crate) fn check(&self) -> Result<()> {
+        if self.is_cancelled() {
+            Err(Error::Cancelled("nrsfm"))
+        } else {
+            Ok(())
+        }
+    }
+}
+
+impl PartialEq for CancelFlag {
+    fn eq(&self, other: &CancelFlag) -> bool {
+        Arc::ptr_eq(&self.0, &other.0)
+    }
+}
+
 /// Tuning that rarely needs changing.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Options {
@@ -118,6 +152,8 @@ pub struct Options {
     /// The most passes of the perspective correction when `camera` is given; they stop
     /// earlier once no point moves by more than [`PERSPECTIVE_TOLERANCE_PX`].
     pub perspective_passes: usize,
+    /// Raised by the caller to stop early.
+    pub cancel: CancelFlag,
 }
 
 impl Default for Options {
@@ -130,6 +166,7 @@ impl Default for Options {
             provenance: String::new(),
             camera: None,
             perspective_passes: 8,
+            cancel: CancelFlag::default(),
         }
     }
 }
@@ -307,6 +344,7 @@ pub fn factorize_with(
         let mut stop = "the passes ran out";
         let mut iterations = rec.diagnostics.iterations;
         for pass in 1..passes {
+            opts.cancel.check()?;
             let (next, moved) = perspective::corrected(w, &rec, camera, &input);
             if moved < PERSPECTIVE_TOLERANCE_PX {
                 stop = "converged";

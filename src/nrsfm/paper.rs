@@ -16,7 +16,7 @@
 
 use super::measurement::{right_singular, Measurements};
 use super::rigid::{frame_motions, metric_upgrade};
-use super::{Diagnostics, Options, Progress, RawFit};
+use super::{CancelFlag, Diagnostics, Options, Progress, RawFit};
 use crate::error::{Error, Result};
 use crate::shape::N_POINTS;
 use glam::DVec3;
@@ -64,7 +64,14 @@ pub(super) fn factorize(
     diag.q_clipped = up.clipped;
     let mut g = DMatrix::<f64>::zeros(k, 3);
     g.view_mut((0, 0), (3, 3)).copy_from(&up.g);
-    let g = fit_rotation_triple(&mt, g, opts.max_iterations.max(20), diag, progress)?;
+    let g = fit_rotation_triple(
+        &mt,
+        g,
+        opts.max_iterations.max(20),
+        &opts.cancel,
+        diag,
+        progress,
+    )?;
 
     // Rotations and scales of the frames.
     let p = &mt * &g; // 2F x 3
@@ -222,6 +229,7 @@ fn fit_rotation_triple(
     mt: &DMatrix<f64>,
     g0: DMatrix<f64>,
     max_iter: usize,
+    cancel: &CancelFlag,
     diag: &mut Diagnostics,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<DMatrix<f64>> {
@@ -278,6 +286,7 @@ fn fit_rotation_triple(
     let mut lambda = 1e-3;
     let mut iterations = 0;
     for it in 0..max_iter {
+        cancel.check()?;
         iterations = it + 1;
         let (_, j) = eval(&g, true);
         let j = j.expect("jacobian requested");

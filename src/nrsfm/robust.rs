@@ -283,6 +283,7 @@ pub(super) fn factorize(
                 fraction: 0.05,
             });
             for _ in 0..RIGID_ITERATIONS {
+                opts.cancel.check()?;
                 iterate(&mut st, &mut work)?;
             }
             if m > 0 {
@@ -298,6 +299,7 @@ pub(super) fn factorize(
     // One EM iteration with its report; returns the frames' mean turn and whether it is the
     // last.
     let mut em = |st: &mut State, work: &mut Work, iterations: &mut usize| -> Result<(f64, bool)> {
+        opts.cancel.check()?;
         let before = st.rot.clone();
         iterate(st, work)?;
         *iterations += 1;
