@@ -270,11 +270,11 @@ pub(super) fn factorize(
     let frames = w.num_frames();
     let obs: Vec<[DVec2; N]> = (0..frames).map(|f| w.frame(f)).collect();
     let mut work = Work::default();
+    let basis_prior = opts.basis_prior.max(0.0);
     let (mut st, rigid_iterations) = match start.filter(|s| s.bases.len() == m) {
-        Some(s) => (warm_start(obs, s), 0),
+        Some(s) => (warm_start(obs, s, basis_prior), 0),
         None => {
-            let mut st = rigid_start(w, obs, diag)?;
-            st.basis_prior = opts.basis_prior.max(0.0);
+            let mut st = rigid_start(w, obs, basis_prior, diag)?;
             progress(Progress {
                 stage: format!(
                     "robust: rigid start, orthonormality residual {:.2e}",
@@ -292,7 +292,6 @@ pub(super) fn factorize(
             (st, RIGID_ITERATIONS)
         }
     };
-    st.basis_prior = opts.basis_prior.max(0.0);
     diag.rank = 3;
     let max_iter = opts.max_iterations.max(1);
     let mut iterations = 0;
@@ -504,7 +503,12 @@ fn mean_turn_deg(a: &[DMat3], b: &[DMat3]) -> f64 {
 }
 
 /// Tomasi–Kanade on the leading three singular vectors: rotations, scales and a rigid S₀.
-fn rigid_start(w: &Measurements, obs: Vec<[DVec2; N]>, diag: &mut Diagnostics) -> Result<State> {
+fn rigid_start(
+    w: &Measurements,
+    obs: Vec<[DVec2; N]>,
+    basis_prior: f64,
+    diag: &mut Diagnostics,
+) -> Result<State> {
     let frames = obs.len();
     let (sigma, v) = right_singular(&w.w);
     if !(sigma.len() >= 3 && sigma[2] > 1e-9 * sigma[0]) {
@@ -539,7 +543,7 @@ fn rigid_start(w: &Measurements, obs: Vec<[DVec2; N]>, diag: &mut Diagnostics) -
         mu: DMatrix::zeros(0, frames),
         sigma2: spread,
         sigma2_floor: 1e-14 * spread,
-        basis_prior: 0.0,
+        basis_prior,
     };
     normalise_scale(&mut st);
     Ok(st)
@@ -558,7 +562,7 @@ fn mean_square(obs: &[[DVec2; N]]) -> f64 {
 /// The state of an earlier factorisation of nearly the same W (the previous pass of the
 /// perspective correction), for `obs`: EM goes on from there instead of from a rigid start.
 /// σ² is the mean square residual of that state on `obs`.
-fn warm_start(obs: Vec<[DVec2; N]>, start: &RawFit) -> State {
+fn warm_start(obs: Vec<[DVec2; N]>, start: &RawFit, basis_prior: f64) -> State {
     let m = start.bases.len();
     let frames = obs.len();
     let mut sq = 0.0;
@@ -583,7 +587,7 @@ fn warm_start(obs: Vec<[DVec2; N]>, start: &RawFit) -> State {
         mu: DMatrix::from_fn(m, frames, |k, f| start.coeffs[f][k]),
         sigma2: (sq / (2 * N * frames.max(1)) as f64).max(floor),
         sigma2_floor: floor,
-        basis_prior: 0.0,
+        basis_prior,
         obs,
     }
 }
