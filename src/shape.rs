@@ -13,6 +13,15 @@ pub const N_POINTS: usize = 68;
 /// The outer eye corners that normalise the 300-W error (0-based).
 pub const OUTER_EYE_CORNERS: (usize, usize) = (36, 45);
 
+/// Points nearly fixed to the skull when the 68 points are fixed on the face (a 3D scan's
+/// vertices, markers): the top of the face contour by the ears (0, 1, 15, 16), the nose from
+/// bridge to tip (27–30) and the eye corners (36, 39, 42, 45). On ICT's expressions they move
+/// 0.03–0.13 cm (s.d.), against 0.3–2 cm for the mouth, the chin and the brows, and the wide
+/// contour points make a turn well determined about every axis. In 300-W's annotations (and so
+/// in every tracker trained on them) the contour lies on the face's silhouette instead, and
+/// slides over the face as the head turns.
+pub const SKULL_POINTS: [usize; 12] = [0, 1, 15, 16, 27, 28, 29, 30, 36, 39, 42, 45];
+
 /// A contour of the iBUG 68 scheme: a run of consecutive point indices, open or closed.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Contour {

@@ -54,6 +54,24 @@ fn harness() -> Option<Harness<'static, App>> {
 }
 
 /// Steps until the worker has `n` frames (or has finished).
+/// Clicks the teaching view's NRSfM build button and waits for both builds.
+fn build_bases(h: &mut Harness<'_, App>) {
+    h.get_by_label("build the bases from this track (paper and robust)")
+        .click();
+    // The click starts the builds on the next frame (earlier builds may still read as done).
+    h.step();
+    let start = Instant::now();
+    while !h.state().teach.builds_done() {
+        assert!(
+            start.elapsed() < Duration::from_secs(120),
+            "NRSfM never finished"
+        );
+        h.step();
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    h.step();
+}
+
 fn wait_tracked(h: &mut Harness<'_, App>, n: usize) {
     let start = Instant::now();
     loop {
@@ -186,12 +204,7 @@ fn screenshot() {
     h.state_mut().teach.tab = Tab::Nrsfm;
     h.state_mut().teach.bases = 5;
     h.step();
-    h.get_by_label("build the bases from this track (paper and robust)")
-        .click();
-    while !h.state().teach.builds_done() {
-        h.step();
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    build_bases(&mut h);
     for _ in 0..3 {
         h.step();
     }
@@ -356,18 +369,7 @@ fn teaching_views_step_the_search_morph_the_shape_and_show_the_rank_cut() {
     h.state_mut().teach.tab = Tab::Nrsfm;
     h.state_mut().teach.bases = 5;
     h.step();
-    h.get_by_label("build the bases from this track (paper and robust)")
-        .click();
-    let start = Instant::now();
-    while !h.state().teach.builds_done() {
-        assert!(
-            start.elapsed() < Duration::from_secs(120),
-            "NRSfM never finished"
-        );
-        h.step();
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    h.step();
+    build_bases(&mut h);
     assert!(h.get_all_by_label_contains("3(m + 1) = 18").count() >= 1);
     // Corrected for perspective with the clip's camera by default, and it says so.
     assert!(h.state().teach.perspective);
@@ -376,6 +378,15 @@ fn teaching_views_step_the_search_morph_the_shape_and_show_the_rank_cut() {
             .count()
             >= 1
     );
+    // The skull anchor is off by default (the paper's bases); ticked, the robust build reports
+    // the turn it moved into the rotations, and the paper's build is left as it was.
+    assert!(!h.state().teach.skull_anchor);
+    assert_eq!(h.query_all_by_label_contains("skull anchor:").count(), 0);
+    h.get_by_label("anchor on the skull").click();
+    h.step();
+    assert!(h.state().teach.skull_anchor);
+    build_bases(&mut h);
+    assert_eq!(h.get_all_by_label_contains("skull anchor:").count(), 1);
     // Fit with the robust bases built from the clip: the clip is re-tracked with them.
     h.get_all_by_label("fit with these bases")
         .nth(1)

@@ -3,7 +3,7 @@
 
 use facetrace::face3d::{default_model, FaceModel3d, Shape3};
 use facetrace::nrsfm::{self, synthetic, Measurements, Method, Options};
-use facetrace::shape::{Shape, MIRROR, N_POINTS};
+use facetrace::shape::{Shape, MIRROR, N_POINTS, SKULL_POINTS};
 use facetrace::Error;
 use glam::{Vec2, Vec3};
 
@@ -149,6 +149,165 @@ fn non_rigid_sequence_from_two_known_bases_is_recovered() {
     // The per-frame shapes are a linear model: recovered shapes have the truth's e3D.
     let e = facetrace::metrics::mean_e3d(syn.truth.iter().zip(recovered_shapes(&paper).iter()));
     assert!((e - sp.e3d).abs() < 1e-6);
+}
+
+/// Speech-like data with known truth: 300 weak-perspective views (14 px/cm, σ = 0.5 px) of the
+/// default mean face under smooth head motion, with 8 deformations, each a small turn of one
+/// part of the face (jaw, mouth, a brow, a lid...) about a pivot of its own, zero on the skull
+/// points, and each on a third of the time.
+fn speech_like_sequence() -> synthetic::Synthetic {
+    let mean = default_model().mean;
+    let regions: [Vec<usize>; 8] = [
+        (3..=13).chain(55..=59).chain(64..=67).collect(),
+        (48..=67).collect(),
+        (17..=21).collect(),
+        (22..=26).collect(),
+        vec![37, 38, 40, 41],
+        vec![43, 44, 46, 47],
+        (31..=35).chain(48..=54).collect(),
+        (2..=14).collect(),
+    ];
+    let mut rng = facetrace::ict::Rng::new(3);
+    let mut gaussian3 = || {
+        Vec3::new(
+            rng.gaussian() as f32,
+            rng.gaussian() as f32,
+            rng.gaussian() as f32,
+        )
+    };
+    let mut bases = Vec::new();
+    for region in &regions {
+        let axis = gaussian3().normalize();
+        let centre = region.iter().map(|&j| mean[j]).sum::<Vec3>() / region.len() as f32;
+        let pivot = centre + 3.0 * gaussian3();
+        let shift = 0.3 * gaussian3();
+        let mut b = [Vec3::ZERO; N_POINTS];
+        for &j in region.iter().filter(|j| !SKULL_POINTS.contains(j)) {
+            b[j] = 0.15 * axis.cross(mean[j] - pivot) + shift;
+        }
+        bases.push(b);
+    }
+    let model = FaceModel3d {
+        mean,
+        variances: vec![1.0; bases.len()],
+        bases,
+        provenance: "test".into(),
+    };
+    let mut rng = facetrace::ict::Rng::new(4);
+    let waves: Vec<(f64, f64)> = (0..model.num_bases())
+        .map(|_| {
+            (
+                30.0 + 60.0 * rng.uniform(),
+                std::f64::consts::TAU * rng.uniform(),
+            )
+        })
+        .collect();
+    let mut out = synthetic::Synthetic {
+        shapes: vec![],
+        truth: vec![],
+        rotations: vec![],
+        coefficients: vec![],
+    };
+    for f in 0..300 {
+        let wave =
+            |period: f64, phase: f64| (std::f64::consts::TAU * f as f64 / period + phase).sin();
+        let yaw = 30.0 * wave(120.0, 0.0);
+        let r = facetrace::ict::rotation_from_angles(
+            yaw,
+            15.0 * wave(90.0, 1.0),
+            8.0 * wave(150.0, 2.0),
+        )
+        .as_mat3();
+        let coeffs: Vec<f32> = waves
+            .iter()
+            .map(|&(period, phase)| (1.5 * (wave(period, phase) - 0.3)).max(0.0) as f32)
+            .collect();
+        let truth = model.shape(&coeffs);
+        let c = truth.iter().copied().sum::<Vec3>() / N_POINTS as f32;
+        let mut shape = Shape::default();
+        for (o, q) in shape.0.iter_mut().zip(&truth) {
+            let p = r * (*q - c);
+            let noise = 0.5 * Vec2::new(rng.gaussian() as f32, rng.gaussian() as f32);
+            *o = Vec2::new(320.0, 240.0) + 14.0 * Vec2::new(p.x, p.y) + noise;
+        }
+        out.shapes.push(Some(shape));
+        out.truth.push(truth);
+        out.rotations.push(r);
+        out.coefficients.push(coeffs);
+    }
+    out
+}
+
+/// The turn a basis gives the skull points, linearised: `Σ (sⱼ − s̄) × (bⱼ − b̄)` over them,
+/// zero exactly when the least-squares rigid motion of those points under `basis` has no turn.
+fn skull_torque(mean: &Shape3, basis: &Shape3) -> (f32, f32) {
+    let n = SKULL_POINTS.len() as f32;
+    let sbar = SKULL_POINTS.iter().map(|&j| mean[j]).sum::<Vec3>() / n;
+    let bbar = SKULL_POINTS.iter().map(|&j| basis[j]).sum::<Vec3>() / n;
+    let (mut torque, mut scale) = (Vec3::ZERO, 0.0);
+    for &j in &SKULL_POINTS {
+        let (s, b) = (mean[j] - sbar, basis[j] - bbar);
+        torque += s.cross(b);
+        scale += s.length() * b.length();
+    }
+    (torque.length(), scale)
+}
+
+#[test]
+fn skull_anchor_gives_the_head_turn_to_the_rotations() {
+    // The deformations leave the skull points still, as expressions do. Unanchored, the
+    // robust method's bases carry part of the head's turn and its rotations err by 1.5° (0.5°
+    // anchored).
+    let syn = speech_like_sequence();
+    let w = Measurements::from_shapes(&syn.shapes).unwrap();
+    let run = |method, skull_anchor| {
+        let opts = Options {
+            skull_anchor,
+            ..Options::default()
+        };
+        nrsfm::factorize_with(&w, 8, method, &opts, &mut |_| {}).unwrap()
+    };
+    let (anchored, raw) = (run(Method::Robust, true), run(Method::Robust, false));
+    let (sa, sr) = (
+        nrsfm::score(&anchored, &syn.truth, &syn.rotations),
+        nrsfm::score(&raw, &syn.truth, &syn.rotations),
+    );
+    assert!(
+        sa.rotation_deg < 0.8 && sa.rotation_deg < 0.5 * sr.rotation_deg,
+        "anchored {sa:?} vs raw {sr:?}"
+    );
+    // The same shapes up to each frame's turn: e3D and the reprojection barely change.
+    assert!((sa.e3d - sr.e3d).abs() < 1e-3, "{sa:?} vs {sr:?}");
+    let (da, dr) = (&anchored.diagnostics, &raw.diagnostics);
+    assert!(
+        (da.reprojection_rms_px - dr.reprojection_rms_px).abs() < 0.01,
+        "{} vs {} px",
+        da.reprojection_rms_px,
+        dr.reprojection_rms_px
+    );
+    assert!(da.notes.iter().any(|n| n.starts_with("skull anchor")));
+    assert!(!dr.notes.iter().any(|n| n.starts_with("skull anchor")));
+    // The anchored bases do not turn the skull points; the raw ones do.
+    for (rec, anchored) in [(&anchored, true), (&raw, false)] {
+        let worst = rec
+            .model
+            .bases
+            .iter()
+            .map(|b| {
+                let (torque, scale) = skull_torque(&rec.model.mean, b);
+                torque / scale
+            })
+            .fold(0.0f32, f32::max);
+        assert!(
+            (worst < 1e-4) == anchored,
+            "anchored {anchored}: relative torque {worst}"
+        );
+    }
+    // The paper's method is never anchored.
+    assert_eq!(
+        run(Method::Paper, true).model,
+        run(Method::Paper, false).model
+    );
 }
 
 #[test]

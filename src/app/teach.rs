@@ -49,6 +49,8 @@ pub struct Teach {
     /// Correct the NRSfM input for perspective with the clip's camera (off: the paper's weak
     /// perspective).
     pub perspective: bool,
+    /// Anchor the bases on the skull points (off: the bases as factorised, as in the paper).
+    pub skull_anchor: bool,
     builds: [Option<Arc<Mutex<Build>>>; 2],
     /// Stops the running builds (both share it).
     build_cancel: nrsfm::CancelFlag,
@@ -69,6 +71,7 @@ impl Default for Teach {
             modes: vec![0.0; n],
             bases: 5,
             perspective: true,
+            skull_anchor: false,
             builds: [None, None],
             build_cancel: nrsfm::CancelFlag::default(),
         }
@@ -295,6 +298,14 @@ impl Teach {
                      it, using the clip's camera (60° field of view); off: the paper's weak \
                      perspective",
                 );
+            ui.checkbox(&mut self.skull_anchor, "anchor on the skull")
+                .on_hover_text(
+                    "robust method: takes out of each basis the turn it gives the points fixed \
+                     to the skull (contour by the ears, nose, eye corners) and gives it to the \
+                     frame's rotation, so that expressions are not read as head turns. For \
+                     landmarks fixed on the face; a tracked contour lies on the silhouette and \
+                     its errors then go into the pose. Off: the bases as factorised (the paper)",
+                );
             let running = self
                 .builds
                 .iter()
@@ -314,6 +325,7 @@ impl Teach {
                     camera: self
                         .perspective
                         .then(|| Camera::from_frame_size(clip.size.0, clip.size.1)),
+                    skull_anchor: self.skull_anchor,
                     cancel: self.build_cancel.clone(),
                     ..nrsfm::Options::default()
                 };

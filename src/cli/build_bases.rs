@@ -33,6 +33,11 @@ pub struct Args {
     /// perspective is assumed, as in the paper. Only with --track (stills have no common camera).
     #[arg(long, conflicts_with = "pts", value_parser = super::synth::parse_size)]
     perspective: Option<(u32, u32)>,
+    /// Robust method: `on` anchors the bases on the skull points, so that the head's turn is
+    /// the turn of those points (for landmarks fixed on the face, not silhouette contours; see
+    /// `nrsfm::Options::skull_anchor`); `off`: the bases as factorised, as in the paper.
+    #[arg(long, default_value = "off", value_parser = ["on", "off"])]
+    skull_anchor: String,
     /// Focal length in pixels for --perspective.
     #[arg(long, requires = "perspective")]
     focal: Option<f32>,
@@ -135,6 +140,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         max_iterations: a.max_iterations,
         provenance,
         camera,
+        skull_anchor: a.skull_anchor == "on",
         ..Options::default()
     };
     let mut last = String::new();

@@ -3,7 +3,7 @@
 //! each is fitted frame by frame, warm-started, and scored by pose error and e3D per k and λ.
 
 use super::fit_common::{
-    ict_nrsfm_model, ict_pca_model, nrsfm_model, on_off, parse_list, summarise,
+    ict_nrsfm_model, ict_pca_model, nrsfm_model, on_off, parse_list, summarise, NrsfmChoices,
 };
 use anyhow::{bail, Context};
 use facetrace::face3d::FaceModel3d;
@@ -49,6 +49,10 @@ pub struct Args {
     /// the principal point's column), as the shipped model's build does; `off` does not.
     #[arg(long, default_value = "on")]
     pub mirror: String,
+    /// NRSfM for `own` and `nrsfm`: `on` anchors the bases on the skull points
+    /// (`nrsfm::Options::skull_anchor`), `off` leaves them as factorised (the paper).
+    #[arg(long, default_value = "off")]
+    pub skull_anchor: String,
     /// A 3D model file (face3d format) for `--models file`.
     #[arg(long)]
     pub bases: Option<PathBuf>,
@@ -97,7 +101,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let sigmas: Vec<f32> = parse_list(&args.sigma, "--sigma")?;
     let names: Vec<String> = parse_list(&args.models, "--models")?;
     let correct = on_off(&args.correction, "--correction")?;
-    let mirror = on_off(&args.mirror, "--mirror")?;
+    let choices = NrsfmChoices {
+        mirror: on_off(&args.mirror, "--mirror")?,
+        skull_anchor: on_off(&args.skull_anchor, "--skull-anchor")?,
+    };
     let ict_model = IctModel::load(&args.ict)?;
     // A model not built from 3D truth sits in its own axes (a factorisation fixes them only up
     // to a rotation). That fixed rotation is estimated from fits to a *training* person (never
@@ -110,7 +117,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 continue;
             }
             "pca" => ict_pca_model(&ict_model, 20, 100, 24, TRAIN_SEED)?,
-            "nrsfm" => ict_nrsfm_model(&ict_model, 4, 300, 20, NRSFM_SEED, correct, mirror)?,
+            "nrsfm" => ict_nrsfm_model(&ict_model, 4, 300, 20, NRSFM_SEED, correct, choices)?,
             "default" => facetrace::face3d::default_model(),
             "file" => {
                 let path = args
@@ -156,7 +163,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     .map(|(i, seq)| {
                         let what = format!("test sequence {} (σ {sigma} px)", i + 1);
                         let camera = correct.then_some(seq.camera);
-                        let m = nrsfm_model(&seq.shapes2d(), OWN_BASES, &what, camera, mirror)?;
+                        let m = nrsfm_model(&seq.shapes2d(), OWN_BASES, &what, camera, choices)?;
                         let a = axes_rotation(&ict_model, &m)?;
                         own_axes.push(metrics::rotation_error_deg(&Mat3::IDENTITY, &a));
                         Ok((m, a))
@@ -233,9 +240,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 ),
                 Source::Own => (
                     format!(
-                    "NRSfM (robust{}{}) of each test sequence's own 2D track, {OWN_BASES} bases",
+                    "NRSfM (robust{}{}{}) of each test sequence's own 2D track, {OWN_BASES} bases",
                     if correct { ", perspective-corrected" } else { "" },
-                    if mirror { ", with mirror images" } else { "" }
+                    if choices.mirror { ", with mirror images" } else { "" },
+                    if choices.skull_anchor { ", skull-anchored" } else { "" }
                 ),
                     OWN_BASES,
                     own_axes.iter().sum::<f32>() / own_axes.len().max(1) as f32,

@@ -35,6 +35,11 @@ pub struct Args {
     /// (`on`) the perspective correction from the known camera.
     #[arg(long, value_delimiter = ',', default_value = "off,on")]
     correction: Vec<String>,
+    /// Robust method: anchor the bases on the skull points (`on`, see
+    /// `nrsfm::Options::skull_anchor`) and/or leave them as factorised (`off`). The paper's
+    /// method is never anchored.
+    #[arg(long, value_delimiter = ',', default_value = "off")]
+    skull_anchor: Vec<String>,
     /// Seed of the first sequence (each grid cell's sequence derives from it).
     #[arg(long, default_value_t = 1)]
     seed: u64,
@@ -49,6 +54,8 @@ struct Row {
     projection: String,
     /// Corrected for perspective with the known camera (see `nrsfm::Options::camera`).
     perspective_corrected: bool,
+    /// The bases anchored on the skull points (see `nrsfm::Options::skull_anchor`).
+    skull_anchor: bool,
     e3d: Option<f32>,
     rotation_deg: Option<f32>,
     /// The pose error under the gauge fitted to the shapes instead of the rotations (see
@@ -75,10 +82,15 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         .iter()
         .map(|c| on_off(c, "--correction"))
         .collect::<anyhow::Result<_>>()?;
+    let anchors: Vec<bool> = a
+        .skull_anchor
+        .iter()
+        .map(|c| on_off(c, "--skull-anchor"))
+        .collect::<anyhow::Result<_>>()?;
     let mut rows = Vec::new();
     if !a.json {
         println!(
-            "{:<7} {:>6} {:>4} {:>6} {:<14} {:>8} {:>8} {:>9} {:>8}",
+            "{:<7} {:>6} {:>4} {:>6} {:<27} {:>8} {:>8} {:>9} {:>8}",
             "method", "frames", "m", "noise", "projection", "e3D", "rot°", "rot°shape", "seconds"
         );
     }
@@ -105,18 +117,31 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                     Projection::Perspective => &corrections,
                 };
                 for &method in &a.methods {
-                    for (&m, &correct) in a
-                        .bases
-                        .iter()
-                        .flat_map(|m| corrected.iter().map(move |c| (m, c)))
-                    {
-                        let projection =
-                            format!("{}{}", proj.name(), if correct { "+corr" } else { "" });
+                    let mut grid = Vec::new();
+                    for &m in &a.bases {
+                        for &correct in corrected {
+                            // The paper's method is never anchored.
+                            let anchors = if method == Method::Paper {
+                                &[false][..]
+                            } else {
+                                &anchors
+                            };
+                            grid.extend(anchors.iter().map(|&anchor| (m, correct, anchor)));
+                        }
+                    }
+                    for (m, correct, anchor) in grid {
+                        let projection = format!(
+                            "{}{}{}",
+                            proj.name(),
+                            if correct { "+corr" } else { "" },
+                            if anchor { "+anchor" } else { "" }
+                        );
                         eprint!(
                             "\r[{cell}] {method} F={frames} m={m} σ={noise} {projection}        "
                         );
                         let opts = nrsfm::Options {
                             camera: correct.then_some(seq.camera),
+                            skull_anchor: anchor,
                             ..nrsfm::Options::default()
                         };
                         let t = std::time::Instant::now();
@@ -141,6 +166,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                             noise_px: noise,
                             projection,
                             perspective_corrected: correct,
+                            skull_anchor: anchor,
                             e3d,
                             rotation_deg,
                             rotation_shape_gauge_deg,
@@ -153,7 +179,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                             };
                             eprint!("\r");
                             println!(
-                                "{:<7} {:>6} {:>4} {:>6.1} {:<14} {:>8} {:>8} {:>9} {:>8.3}{}",
+                                "{:<7} {:>6} {:>4} {:>6.1} {:<27} {:>8} {:>8} {:>9} {:>8.3}{}",
                                 row.method,
                                 frames,
                                 m,

@@ -134,17 +134,29 @@ pub fn summarise(seq: &SequenceFit) -> RunSummary {
     }
 }
 
+/// How [`nrsfm_model`] factorises, beyond its data and m.
+#[derive(Clone, Copy, Debug)]
+pub struct NrsfmChoices {
+    /// Add every shape's mirror image (see `nrsfm::with_mirror_images`).
+    pub mirror: bool,
+    /// Anchor the bases on the skull points (`nrsfm::Options::skull_anchor`).
+    pub skull_anchor: bool,
+}
+
 /// A model factorised by NRSfM (robust method) from 2D shapes, with `m` bases; corrected for
-/// perspective when the shapes' `camera` is given; with every shape's mirror image added when
-/// `mirror` (see `nrsfm::with_mirror_images`).
+/// perspective when the shapes' `camera` is given.
 pub fn nrsfm_model(
     shapes: &[Option<facetrace::shape::Shape>],
     m: usize,
     what: &str,
     camera: Option<Camera>,
-    mirror: bool,
+    choices: NrsfmChoices,
 ) -> anyhow::Result<FaceModel3d> {
     use facetrace::nrsfm::{self, Method, Options};
+    let NrsfmChoices {
+        mirror,
+        skull_anchor,
+    } = choices;
     let mirrored;
     let shapes = if mirror {
         mirrored = nrsfm::with_mirror_images(shapes, camera.map(|c| c.cx));
@@ -155,15 +167,17 @@ pub fn nrsfm_model(
     let w = nrsfm::Measurements::from_shapes(shapes)?;
     let opts = Options {
         provenance: format!(
-            "NRSfM (robust{}{}) of {what}, {m} bases",
+            "NRSfM (robust{}{}{}) of {what}, {m} bases",
             if camera.is_some() {
                 ", perspective-corrected"
             } else {
                 ""
             },
-            if mirror { ", with mirror images" } else { "" }
+            if mirror { ", with mirror images" } else { "" },
+            if skull_anchor { ", skull-anchored" } else { "" }
         ),
         camera,
+        skull_anchor,
         ..Options::default()
     };
     let rec = nrsfm::factorize_with(&w, m, Method::Robust, &opts, &mut |_| {})
@@ -181,7 +195,7 @@ pub fn ict_nrsfm_model(
     m: usize,
     seed: u64,
     correct: bool,
-    mirror: bool,
+    choices: NrsfmChoices,
 ) -> anyhow::Result<FaceModel3d> {
     let mut shapes = Vec::with_capacity(people * frames);
     let mut camera = None;
@@ -201,5 +215,5 @@ pub fn ict_nrsfm_model(
         "{people} ICT training people (seeds {seed}..{}), {frames} frames each, perspective, 0.5 px noise",
         seed + people as u64 - 1
     );
-    nrsfm_model(&shapes, m, &what, camera.filter(|_| correct), mirror)
+    nrsfm_model(&shapes, m, &what, camera.filter(|_| correct), choices)
 }

@@ -3,7 +3,7 @@
 //! per k), the mean per k, and a held-out error: the fit on 58 points, the error on the 10 left
 //! out ([`fit::HELDOUT_POINTS`]), which tells a better face from mere overfitting.
 
-use super::fit_common::{model_from_ict, nrsfm_model, parse_list};
+use super::fit_common::{model_from_ict, nrsfm_model, parse_list, NrsfmChoices};
 use anyhow::{bail, Context};
 use facetrace::camera::Camera;
 use facetrace::face3d::FaceModel3d;
@@ -232,7 +232,11 @@ fn load_model(args: &Args, m: usize, camera: &Camera) -> anyhow::Result<FaceMode
             what = format!("{what} frames {a}..{b}");
         }
         let camera = (!args.weak_nrsfm).then_some(*camera);
-        return nrsfm_model(&shapes, m, &what, camera, args.train_mirror);
+        let choices = NrsfmChoices {
+            mirror: args.train_mirror,
+            skull_anchor: false,
+        };
+        return nrsfm_model(&shapes, m, &what, camera, choices);
     }
     if !args.train_pts.is_empty() {
         let mut files = Vec::new();
@@ -254,7 +258,10 @@ fn load_model(args: &Args, m: usize, camera: &Camera) -> anyhow::Result<FaceMode
             m,
             &format!("{} .pts faces under {}", shapes.len(), dirs.join(", ")),
             None,
-            false,
+            NrsfmChoices {
+                mirror: false,
+                skull_anchor: false,
+            },
         );
     }
     if args.ict_pca {

@@ -5,7 +5,7 @@
 use super::{Diagnostics, Method, Options, RawFit, Reconstruction};
 use crate::error::{Error, Result};
 use crate::face3d::FaceModel3d;
-use crate::shape::{MIRROR, N_POINTS, OUTER_EYE_CORNERS};
+use crate::shape::{MIRROR, N_POINTS, OUTER_EYE_CORNERS, SKULL_POINTS};
 use glam::{DMat3, DVec3, Vec3};
 use nalgebra::{DMatrix, SymmetricEigen};
 
@@ -63,7 +63,7 @@ pub(super) fn finish(
             v[(i, k)] = x;
         }
     }
-    let (bases_flat, variances, coeff_map) = if m > 0 {
+    let (mut bases_flat, mut variances, coeff_map) = if m > 0 {
         let qr = v.clone().qr();
         let (q, r) = (qr.q(), qr.r());
         let inner = &r * &cov * r.transpose();
@@ -90,6 +90,47 @@ pub(super) fn finish(
             (&coeff_map * dz).iter().copied().collect()
         })
         .collect();
+
+    // 1b. The skull anchor (`Options::skull_anchor`): each basis loses the turn it gives the
+    //     skull points, and each frame's rotation takes up its coefficients' share of those
+    //     turns, so that to first order the frames' shapes in the camera stay where they were.
+    //     Basis by basis, so that the first k bases and a rotation reach the same shapes as
+    //     before for every k; each is scaled back to unit norm. The paper's method keeps its
+    //     bases as factorised: they are far from real deformations (e3D 0.3–0.7 on ICT), so
+    //     their turns are not small and the first-order hand-over fails.
+    let raw_rotations: Vec<DMat3> = if opts.skull_anchor && method == Method::Robust && m > 0 {
+        let turns = anchor_on_skull(&mean, &mut bases_flat)?;
+        let mut total_sq = 0.0;
+        let rotations = raw
+            .rotations
+            .iter()
+            .zip(&coeffs)
+            .map(|(r, p)| {
+                let omega: DVec3 = turns.iter().zip(p).map(|(w, p)| *w * *p).sum();
+                total_sq += omega.length_squared();
+                match omega.try_normalize() {
+                    Some(axis) => *r * DMat3::from_axis_angle(axis, omega.length()),
+                    None => *r,
+                }
+            })
+            .collect();
+        for k in 0..m {
+            let norm = bases_flat.column(k).norm();
+            if norm > 0.0 {
+                bases_flat.column_mut(k).unscale_mut(norm);
+                variances[k] *= norm * norm;
+                coeffs.iter_mut().for_each(|p| p[k] *= norm);
+            }
+        }
+        diag.notes.push(format!(
+            "skull anchor: the bases' turn of the skull points, {:.2}° RMS over the frames, \
+             moved into the frames' rotations",
+            (total_sq / frames.max(1) as f64).sqrt().to_degrees()
+        ));
+        rotations
+    } else {
+        raw.rotations.clone()
+    };
 
     // 2. Orientation, the canonical upright frontal frame (see [`face_axes`]).
     let pt = |s: &[f64], j: usize| DVec3::new(s[3 * j], s[3 * j + 1], s[3 * j + 2]);
@@ -120,8 +161,7 @@ pub(super) fn finish(
     }
     // W_f = s R P S = s (R Tᵀ)(T P S): the camera rows follow with T's inverse (its transpose,
     // as T is orthogonal). The third row is rebuilt so that each stays a proper rotation.
-    let rotations: Vec<DMat3> = raw
-        .rotations
+    let rotations: Vec<DMat3> = raw_rotations
         .iter()
         .map(|r| {
             let rt = *r * t.transpose();
@@ -275,6 +315,60 @@ fn face_axes(mean: &[f64]) -> Result<(DVec3, DVec3)> {
         });
     };
     Ok((x_axis, y_axis))
+}
+
+/// Takes out of each column of `v` (a basis, point-major, centred) the rigid motion
+/// `ω × S₀ + t` that best matches it on the skull points ([`SKULL_POINTS`]) in least squares,
+/// then centres it again; returns each column's ω (radians per unit coefficient). `mean` is
+/// the centred S₀. Whatever remains moves the skull points without turning them.
+fn anchor_on_skull(mean: &[f64], v: &mut DMatrix<f64>) -> Result<Vec<DVec3>> {
+    let n = SKULL_POINTS.len();
+    // Rows of ω × s and of t for one point: ω × s = −[s]ₓ ω.
+    let mut a = DMatrix::<f64>::zeros(3 * n, 6);
+    for (r, &j) in SKULL_POINTS.iter().enumerate() {
+        let (x, y, z) = (mean[3 * j], mean[3 * j + 1], mean[3 * j + 2]);
+        let cross = [[0.0, z, -y], [-z, 0.0, x], [y, -x, 0.0]];
+        for c in 0..3 {
+            for k in 0..3 {
+                a[(3 * r + c, k)] = cross[c][k];
+            }
+            a[(3 * r + c, 3 + c)] = 1.0;
+        }
+    }
+    let solve = a
+        .clone()
+        .pseudo_inverse(1e-12)
+        .map_err(|e| Error::Numeric {
+            stage: "nrsfm",
+            msg: format!("the skull points of the mean shape are degenerate ({e})"),
+        })?;
+    let mut turns = Vec::with_capacity(v.ncols());
+    for k in 0..v.ncols() {
+        let y = nalgebra::DVector::from_iterator(
+            3 * n,
+            SKULL_POINTS
+                .iter()
+                .flat_map(|&j| (0..3).map(move |c| (j, c)))
+                .map(|(j, c)| v[(3 * j + c, k)]),
+        );
+        let sol = &solve * y;
+        let w = DVec3::new(sol[0], sol[1], sol[2]);
+        let t = DVec3::new(sol[3], sol[4], sol[5]);
+        let mut col: Vec<f64> = v.column(k).iter().copied().collect();
+        for (j, p) in col.chunks_exact_mut(3).enumerate() {
+            let s = DVec3::new(mean[3 * j], mean[3 * j + 1], mean[3 * j + 2]);
+            let d = w.cross(s) + t;
+            for c in 0..3 {
+                p[c] -= d[c];
+            }
+        }
+        centre(&mut col);
+        for (i, x) in col.into_iter().enumerate() {
+            v[(i, k)] = x;
+        }
+        turns.push(w);
+    }
+    Ok(turns)
 }
 
 /// Removes the centroid of a point-major 3n vector.

@@ -16,7 +16,8 @@
 //! norm with its coefficient variance kept; S₀ in an upright frontal frame (x = 0 its plane of
 //! left-right symmetry, x toward image right; y down, in the plane of the eye and mouth corners,
 //! which faces the camera; the nose toward −z, resolving the depth reflection); metric scale
-//! from a mean outer-eye-corner distance of 9 cm.
+//! from a mean outer-eye-corner distance of 9 cm. The robust method's bases can also be
+//! anchored on the skull points ([`Options::skull_anchor`]).
 //!
 //! ```no_run
 //! use facetrace::nrsfm::{self, Measurements, Method};
@@ -141,6 +142,18 @@ pub struct Options {
     /// Without it EM overfits depth: more iterations raise the reprojection fit and the 3D
     /// error together. 0 turns it off.
     pub basis_prior: f64,
+    /// Robust method: anchor the bases on the skull ([`crate::shape::SKULL_POINTS`]), taking
+    /// out of each basis the small rigid motion it gives those points and turning each frame's
+    /// rotation by it instead. A factorisation cannot tell a turn of the head from a
+    /// deformation that turns the whole face, and without the anchor its bases carry some of
+    /// the head's rotation, so a fit reads expressions (a jaw opening) as a nod. The first k
+    /// bases and a rotation reach the same shapes either way, for every k. For landmarks fixed
+    /// on the face (ICT: the fit's pose error with the sequence's own bases falls from 1.51° to
+    /// 1.20°); off by default (the paper, and the shipped model), because in tracked faces the
+    /// contour points sit on the silhouette, and anchoring on them puts the tracker's contour
+    /// errors into the pose (the demo clip: 2.74° to 3.64°). The paper's method is never
+    /// anchored (see the gauge step).
+    pub skull_anchor: bool,
     /// Mean outer-eye-corner distance (points 36 and 45) the result is scaled to, cm.
     pub eye_distance_cm: f64,
     /// Provenance text for the model; empty for a generic one naming the method and data size.
@@ -162,6 +175,7 @@ impl Default for Options {
             max_iterations: 60,
             tolerance: 0.02,
             basis_prior: 0.2,
+            skull_anchor: false,
             eye_distance_cm: 9.0,
             provenance: String::new(),
             camera: None,
