@@ -3,7 +3,8 @@
 //! each is fitted frame by frame, warm-started, and scored by pose error and e3D per k and λ.
 
 use super::fit_common::{
-    ict_nrsfm_model, ict_pca_model, nrsfm_model, on_off, parse_list, summarise, NrsfmChoices,
+    ict_nrsfm_model, ict_pca_model, nrsfm_model, on_off, parse_list, pca_model, summarise,
+    NrsfmChoices,
 };
 use anyhow::{bail, Context};
 use facetrace::face3d::FaceModel3d;
@@ -35,6 +36,8 @@ pub struct Args {
     pub frames: usize,
     /// The 3D models to evaluate, comma-separated: `own` (robust NRSfM of the test sequence's
     /// own 2D track, 20 bases: the paper's protocol, bases from the video they are fitted to),
+    /// `own-truth` (PCA of the test sequence's own 3D truth, 20 bases: the best the `own`
+    /// protocol could get from this person's expressions, an oracle),
     /// `nrsfm` (robust NRSfM of 2D tracks of 4 other ICT people, 300 frames each), `pca` (PCA of
     /// the 3D truth of 20 other ICT people: an oracle-quality reference), `default` (the
     /// embedded model, from 300-W), `file` (the model of --bases). For all but `pca` the
@@ -93,6 +96,8 @@ enum Source {
     Shared(Box<FaceModel3d>, Mat3),
     /// NRSfM of the test sequence itself.
     Own,
+    /// PCA of the test sequence's own 3D truth (in ICT's axes).
+    OwnTruth,
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
@@ -116,6 +121,10 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 models.push((name.clone(), Source::Own));
                 continue;
             }
+            "own-truth" => {
+                models.push((name.clone(), Source::OwnTruth));
+                continue;
+            }
             "pca" => ict_pca_model(&ict_model, 20, 100, 24, TRAIN_SEED)?,
             "nrsfm" => ict_nrsfm_model(&ict_model, 4, 300, 20, NRSFM_SEED, correct, choices)?,
             "default" => facetrace::face3d::default_model(),
@@ -126,7 +135,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     .context("--models file needs --bases FILE")?;
                 FaceModel3d::load(path)?
             }
-            other => bail!("--models: unknown model {other:?} (own, nrsfm, pca, default, file)"),
+            other => bail!(
+                "--models: unknown model {other:?} (own, own-truth, nrsfm, pca, default, file)"
+            ),
         };
         let align = if name == "pca" {
             Mat3::IDENTITY
@@ -169,10 +180,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                         Ok((m, a))
                     })
                     .collect::<anyhow::Result<_>>()?,
+                Source::OwnTruth => seqs
+                    .iter()
+                    .enumerate()
+                    .map(|(i, seq)| {
+                        let truth: Vec<_> = seq.frames.iter().map(|f| f.truth).collect();
+                        let what = format!("PCA of test sequence {}'s 3D truth", i + 1);
+                        (pca_model(&truth, OWN_BASES, what), Mat3::IDENTITY)
+                    })
+                    .collect(),
             };
             let per_seq: Vec<(&FaceModel3d, Mat3)> = match source {
                 Source::Shared(m, a) => seqs.iter().map(|_| (&**m, *a)).collect(),
-                Source::Own => own.iter().map(|(m, a)| (m, *a)).collect(),
+                Source::Own | Source::OwnTruth => own.iter().map(|(m, a)| (m, *a)).collect(),
             };
             for &lambda in &lambdas {
                 for &k in &ks {
@@ -248,6 +268,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     OWN_BASES,
                     own_axes.iter().sum::<f32>() / own_axes.len().max(1) as f32,
                 ),
+                Source::OwnTruth => (
+                    format!("PCA of each test sequence's own 3D truth, {OWN_BASES} bases"),
+                    OWN_BASES,
+                    0.0,
+                ),
             }
         };
     let test = format!(
@@ -281,7 +306,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     println!("test: {test}");
     println!(
-        "{:>6} {:>6} {:>4} {:>7} | {:>9} {:>9} {:>9} {:>7} {:>7} {:>8} {:>6} {:>6}",
+        "{:>9} {:>6} {:>4} {:>7} | {:>9} {:>9} {:>9} {:>7} {:>7} {:>8} {:>6} {:>6}",
         "model",
         "σ px",
         "k",
@@ -297,7 +322,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     for r in &rows {
         println!(
-            "{:>6} {:>6.2} {:>4} {:>7.2} | {:>9.3} {:>9.3} {:>9.3} {:>7.4} {:>7.3} {:>8.1} {:>6.2} {:>6}",
+            "{:>9} {:>6.2} {:>4} {:>7.2} | {:>9.3} {:>9.3} {:>9.3} {:>7.4} {:>7.3} {:>8.1} {:>6.2} {:>6}",
             r.model,
             r.sigma,
             r.k,

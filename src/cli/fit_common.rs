@@ -49,7 +49,7 @@ pub fn ict_pca_model(
     m: usize,
     seed: u64,
 ) -> anyhow::Result<FaceModel3d> {
-    let mut rows: Vec<[f64; 3 * N_POINTS]> = Vec::with_capacity(people * frames);
+    let mut shapes = Vec::with_capacity(people * frames);
     for person in 0..people as u64 {
         let cfg = SequenceConfig {
             frames,
@@ -58,22 +58,41 @@ pub fn ict_pca_model(
             ..SequenceConfig::default()
         };
         let seq = ict::sample_sequence(ict, &cfg)?;
-        for f in &seq.frames {
-            let c = f.truth.iter().copied().sum::<Vec3>() / N_POINTS as f32;
+        shapes.extend(seq.frames.iter().map(|f| f.truth));
+    }
+    Ok(pca_model(
+        &shapes,
+        m,
+        format!(
+            "PCA of ICT-68 3D landmark truth: {people} people (seeds {seed}..{}), {frames} \
+             random expressions each, {m} bases",
+            seed + people as u64 - 1
+        ),
+    ))
+}
+
+/// A 3D face model by PCA of `shapes`, each centred on its centroid: S₀ their mean, S₁..S_m
+/// the top principal directions (unit norm over the 204 coordinates), variances the PCA
+/// eigenvalues (cm²).
+pub fn pca_model(shapes: &[Shape3], m: usize, provenance: String) -> FaceModel3d {
+    let rows: Vec<[f64; 3 * N_POINTS]> = shapes
+        .iter()
+        .map(|s| {
+            let c = s.iter().copied().sum::<Vec3>() / N_POINTS as f32;
             let mut row = [0.0; 3 * N_POINTS];
-            for (i, p) in f.truth.iter().enumerate() {
+            for (i, p) in s.iter().enumerate() {
                 let q = *p - c;
                 row[3 * i..3 * i + 3].copy_from_slice(&[q.x as f64, q.y as f64, q.z as f64]);
             }
-            rows.push(row);
-        }
-    }
+            row
+        })
+        .collect();
     let n = rows.len();
     let dim = 3 * N_POINTS;
     let mut mean = vec![0.0f64; dim];
     for r in &rows {
         for (m, v) in mean.iter_mut().zip(r) {
-            *m += v / n as f64;
+            *m += v / n.max(1) as f64;
         }
     }
     let x = DMatrix::from_fn(n, dim, |i, j| rows[i][j] - mean[j]);
@@ -86,24 +105,19 @@ pub fn ict_pca_model(
             Vec3::new(v(3 * i) as f32, v(3 * i + 1) as f32, v(3 * i + 2) as f32)
         })
     };
-    let bases = order[..m]
-        .iter()
-        .map(|&c| to_shape(&|j| eig.eigenvectors[(j, c)]))
-        .collect();
-    let variances = order[..m]
-        .iter()
-        .map(|&c| eig.eigenvalues[c] as f32)
-        .collect();
-    Ok(FaceModel3d {
+    let m = m.min(dim);
+    FaceModel3d {
         mean: to_shape(&|j| mean[j]),
-        bases,
-        variances,
-        provenance: format!(
-            "PCA of ICT-68 3D landmark truth: {people} people (seeds {seed}..{}), {frames} \
-             random expressions each, {m} bases",
-            seed + people as u64 - 1
-        ),
-    })
+        bases: order[..m]
+            .iter()
+            .map(|&c| to_shape(&|j| eig.eigenvectors[(j, c)]))
+            .collect(),
+        variances: order[..m]
+            .iter()
+            .map(|&c| eig.eigenvalues[c] as f32)
+            .collect(),
+        provenance,
+    }
 }
 
 /// The model the fit commands use: an ICT PCA model built from `ict_path` with 24 bases.
