@@ -18,7 +18,8 @@ pub type Shape3 = [Vec3; N_POINTS];
 pub struct FaceModel3d {
     /// S₀, centred on its centroid.
     pub mean: Shape3,
-    /// S₁..S_m, ordered by the variance they explain (largest first).
+    /// S₁..S_m, ordered by the variance they explain (largest first; in a skull-anchored model,
+    /// see `nrsfm::Options::skull_anchor`, the order they had before the anchor).
     pub bases: Vec<Shape3>,
     /// The variance of each basis coefficient over the data the model was built from.
     pub variances: Vec<f32>,
