@@ -296,3 +296,46 @@ fn the_synth_command_writes_a_video_and_its_truth() {
     assert!((shape[30] - truth.landmarks.unwrap()[30]).length() < 0.01);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn the_demo_fits_with_a_model_file_and_names_a_bad_one() {
+    let dir = std::env::temp_dir().join(format!("facetrace-demo-bases-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let demo = |extra: &[&std::ffi::OsStr]| {
+        std::process::Command::new(env!("CARGO_BIN_EXE_facetrace"))
+            .args([
+                "demo",
+                "--frames",
+                "15",
+                "--always-present",
+                "--k",
+                "5",
+                "--json",
+            ])
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    // The embedded model written to a file fits exactly as the embedded one.
+    let file = dir.join("model.ftb");
+    facetrace::face3d::default_model().save(&file).unwrap();
+    let embedded = demo(&[]);
+    let from_file = demo(&["--bases".as_ref(), file.as_os_str()]);
+    assert!(
+        from_file.status.success(),
+        "{}",
+        String::from_utf8_lossy(&from_file.stderr)
+    );
+    let rotation = |out: &std::process::Output| {
+        let r: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        r["rotation_deg"]["mean"].as_f64().unwrap()
+    };
+    assert_eq!(rotation(&embedded), rotation(&from_file));
+    // A corrupt model file is an error that names it.
+    let bad = dir.join("bad.ftb");
+    std::fs::write(&bad, b"not a model").unwrap();
+    let out = demo(&["--bases".as_ref(), bad.as_os_str()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("bad.ftb"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -16,6 +16,11 @@ pub struct Args {
     /// Basis count of the 3D fit.
     #[arg(long, default_value_t = 10)]
     k: usize,
+    /// Fit with this 3D model (face3d format) instead of the embedded one the head is made
+    /// from, e.g. bases built from this clip's own track. Its axes may differ from the truth's
+    /// by a fixed rotation, which the rotation error then includes.
+    #[arg(long)]
+    bases: Option<PathBuf>,
     #[command(flatten)]
     tracker: TrackerArgs,
     /// Write every frame with its landmarks drawn (PNG) into this folder.
@@ -48,7 +53,10 @@ fn memory_mb() -> Option<(f64, f64)> {
 pub fn run(a: Args) -> anyhow::Result<()> {
     let start = std::time::Instant::now();
     let synth = Synth::new(a.clip.options())?;
-    let model = synth.model.clone();
+    let model = match &a.bases {
+        Some(path) => facetrace::face3d::FaceModel3d::load(path)?,
+        None => synth.model.clone(),
+    };
     if a.k > model.num_bases() {
         anyhow::bail!(
             "--k {}: the model has only {} bases",
