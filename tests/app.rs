@@ -53,25 +53,27 @@ fn harness() -> Option<Harness<'static, App>> {
     Some(h)
 }
 
-/// Steps until the worker has `n` frames (or has finished).
+/// Steps the UI while `busy` holds, failing with `what` after `limit_s` seconds.
+fn step_while(h: &mut Harness<'_, App>, limit_s: u64, what: &str, busy: impl Fn(&App) -> bool) {
+    let start = Instant::now();
+    while busy(h.state()) {
+        assert!(start.elapsed() < Duration::from_secs(limit_s), "{what}");
+        h.step();
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
 /// Clicks the teaching view's NRSfM build button and waits for both builds.
 fn build_bases(h: &mut Harness<'_, App>) {
     h.get_by_label("build the bases from this track (paper and robust)")
         .click();
     // The click starts the builds on the next frame (earlier builds may still read as done).
     h.step();
-    let start = Instant::now();
-    while !h.state().teach.builds_done() {
-        assert!(
-            start.elapsed() < Duration::from_secs(120),
-            "NRSfM never finished"
-        );
-        h.step();
-        std::thread::sleep(Duration::from_millis(20));
-    }
+    step_while(h, 120, "NRSfM never finished", |a| !a.teach.builds_done());
     h.step();
 }
 
+/// Steps until the worker has `n` frames (or has finished).
 fn wait_tracked(h: &mut Harness<'_, App>, n: usize) {
     let start = Instant::now();
     loop {
@@ -160,13 +162,8 @@ fn a_bad_file_shows_an_error_and_the_app_keeps_working() {
     let bad = dir.join("broken.mp4");
     std::fs::write(&bad, b"this is not a video at all, just some bytes").unwrap();
     h.state_mut().queue(Command::Open(Input::File(bad.clone())));
-    let start = Instant::now();
     h.step();
-    while h.state().opening() {
-        assert!(start.elapsed() < Duration::from_secs(30), "still opening");
-        h.step();
-        std::thread::sleep(Duration::from_millis(5));
-    }
+    step_while(&mut h, 30, "still opening", App::opening);
     h.step();
     assert_eq!(h.state().errors.len(), 1, "{:?}", h.state().errors);
     assert!(h.state().errors[0].contains("broken.mp4"));
@@ -396,15 +393,7 @@ fn teaching_views_step_the_search_morph_the_shape_and_show_the_rank_cut() {
     h.step();
     assert_eq!(h.state().model().num_bases(), 5);
     assert!(h.state().settings.k <= 5);
-    let start = Instant::now();
-    while h.state().opening() {
-        assert!(
-            start.elapsed() < Duration::from_secs(60),
-            "the re-track never started"
-        );
-        h.step();
-        std::thread::sleep(Duration::from_millis(5));
-    }
+    step_while(&mut h, 60, "the re-track never started", App::opening);
     wait_tracked(&mut h, 20);
     seek(&mut h, 10);
     assert!(
@@ -476,16 +465,8 @@ fn every_kind_of_bad_file_shows_an_error_and_the_clip_stays() {
         std::fs::write(&p, bytes).unwrap();
         h.state_mut().errors.clear();
         h.state_mut().queue(Command::Open(Input::File(p)));
-        let start = Instant::now();
         h.step();
-        while h.state().opening() {
-            assert!(
-                start.elapsed() < Duration::from_secs(30),
-                "{name}: still opening"
-            );
-            h.step();
-            std::thread::sleep(Duration::from_millis(5));
-        }
+        step_while(&mut h, 30, &format!("{name}: still opening"), App::opening);
         h.step();
         assert!(
             h.state().errors.iter().any(|e| e.contains(name)),
