@@ -36,7 +36,7 @@ pub struct Args {
     /// Robust method: `on` anchors the bases on the skull points, so that the head's turn is
     /// the turn of those points (for landmarks fixed on the face, not silhouette contours; see
     /// `nrsfm::Options::skull_anchor`); `off`: the bases as factorised, as in the paper.
-    #[arg(long, default_value = "off", value_parser = ["on", "off"])]
+    #[arg(long, default_value = "off")]
     skull_anchor: String,
     /// Focal length in pixels for --perspective.
     #[arg(long, requires = "perspective")]
@@ -140,7 +140,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         max_iterations: a.max_iterations,
         provenance,
         camera,
-        skull_anchor: a.skull_anchor == "on",
+        skull_anchor: super::fit_common::on_off(&a.skull_anchor, "--skull-anchor")?,
         ..Options::default()
     };
     let mut last = String::new();

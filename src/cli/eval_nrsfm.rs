@@ -117,15 +117,15 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                     Projection::Perspective => &corrections,
                 };
                 for &method in &a.methods {
+                    // The paper's method is never anchored.
+                    let anchors: &[bool] = if method == Method::Paper {
+                        &[false]
+                    } else {
+                        &anchors
+                    };
                     let mut grid = Vec::new();
                     for &m in &a.bases {
                         for &correct in corrected {
-                            // The paper's method is never anchored.
-                            let anchors = if method == Method::Paper {
-                                &[false][..]
-                            } else {
-                                &anchors
-                            };
                             grid.extend(anchors.iter().map(|&anchor| (m, correct, anchor)));
                         }
                     }

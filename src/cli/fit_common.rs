@@ -148,8 +148,8 @@ pub fn summarise(seq: &SequenceFit) -> RunSummary {
     }
 }
 
-/// How [`nrsfm_model`] factorises, beyond its data and m.
-#[derive(Clone, Copy, Debug)]
+/// How [`nrsfm_model`] factorises, beyond its data and m (default: neither, as the paper).
+#[derive(Clone, Copy, Debug, Default)]
 pub struct NrsfmChoices {
     /// Add every shape's mirror image (see `nrsfm::with_mirror_images`).
     pub mirror: bool,

@@ -234,7 +234,7 @@ fn load_model(args: &Args, m: usize, camera: &Camera) -> anyhow::Result<FaceMode
         let camera = (!args.weak_nrsfm).then_some(*camera);
         let choices = NrsfmChoices {
             mirror: args.train_mirror,
-            skull_anchor: false,
+            ..NrsfmChoices::default()
         };
         return nrsfm_model(&shapes, m, &what, camera, choices);
     }
@@ -258,10 +258,7 @@ fn load_model(args: &Args, m: usize, camera: &Camera) -> anyhow::Result<FaceMode
             m,
             &format!("{} .pts faces under {}", shapes.len(), dirs.join(", ")),
             None,
-            NrsfmChoices {
-                mirror: false,
-                skull_anchor: false,
-            },
+            NrsfmChoices::default(),
         );
     }
     if args.ict_pca {
