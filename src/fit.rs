@@ -830,10 +830,46 @@ pub struct SequenceFit {
     pub failures: Vec<(usize, String)>,
 }
 
-/// Fits every frame of a track in order, each warm-started from the previous good fit; a lost
-/// frame (`None`) makes the next one start cold. Per-frame numeric failures are recorded in
-/// [`SequenceFit::failures`], not returned; an invalid request (k above the model's bases, ...)
-/// is an error.
+/// One basis count's fit along a sequence of frames, the one warm-start rule of the pipeline,
+/// the app's refits and [`sequence`]: each frame starts from the last good fit; a lost face ends
+/// the warm start, and a frame the caller marks cold (a re-detection: the old pose may be far
+/// off) starts from the closed form. A failed fit keeps the last good one as the next start.
+#[derive(Clone, Debug)]
+pub struct Chain {
+    pub k: usize,
+    last: Option<FrameFit>,
+}
+
+impl Chain {
+    pub fn new(k: usize) -> Chain {
+        Chain { k, last: None }
+    }
+
+    /// Fits `shape` with this chain's k; None for a lost face (`shape` None).
+    pub fn step(
+        &mut self,
+        model: &FaceModel3d,
+        camera: &Camera,
+        shape: Option<&Shape>,
+        cold: bool,
+        opts: &FitOptions,
+    ) -> Option<Result<FrameFit>> {
+        let Some(shape) = shape else {
+            self.last = None;
+            return None;
+        };
+        let warm = if cold { None } else { self.last.as_ref() };
+        let r = pose_and_coeffs(model, camera, shape, self.k, opts, warm);
+        if let Ok(f) = &r {
+            self.last = Some(f.clone());
+        }
+        Some(r)
+    }
+}
+
+/// Fits every frame of a track in order along one [`Chain`]. Per-frame numeric failures are
+/// recorded in [`SequenceFit::failures`], not returned; an invalid request (k above the model's
+/// bases, ...) is an error.
 pub fn sequence(
     model: &FaceModel3d,
     camera: &Camera,
@@ -843,20 +879,13 @@ pub fn sequence(
 ) -> Result<SequenceFit> {
     validate(model, camera, k, opts)?;
     let mut out = SequenceFit::default();
-    let mut last: Option<FrameFit> = None;
+    let mut chain = Chain::new(k);
     for (f, shape) in shapes.iter().enumerate() {
-        let Some(shape) = shape else {
-            last = None;
-            out.frames.push(None);
-            continue;
-        };
-        match pose_and_coeffs(model, camera, shape, k, opts, last.as_ref()) {
-            Ok(fit) => {
-                last = Some(fit.clone());
-                out.frames.push(Some(fit));
-            }
-            Err(e @ Error::Invalid(_)) => return Err(e),
-            Err(e) => {
+        match chain.step(model, camera, shape.as_ref(), false, opts) {
+            None => out.frames.push(None),
+            Some(Ok(fit)) => out.frames.push(Some(fit)),
+            Some(Err(e @ Error::Invalid(_))) => return Err(e),
+            Some(Err(e)) => {
                 out.failures.push((f, e.to_string()));
                 out.frames.push(None);
             }

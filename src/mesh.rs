@@ -431,7 +431,14 @@ pub fn basis_displacement(
 /// Writes `<dir>/<stem>.obj`, `<stem>.mtl` and `<stem>.png` (the texture): positions, texture
 /// coordinates (OBJ's v axis points up, so `v = 1 − uv.y`) and normals, one material. Creates
 /// `dir` if needed. Returns the OBJ's path.
-pub fn write_obj(dir: &Path, stem: &str, mesh: &Mesh, texture: &RgbImage) -> Result<PathBuf> {
+/// `note` (e.g. the 3D model the face was fitted with) goes into a comment line when not empty.
+pub fn write_obj(
+    dir: &Path,
+    stem: &str,
+    mesh: &Mesh,
+    texture: &RgbImage,
+    note: &str,
+) -> Result<PathBuf> {
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     let obj = dir.join(format!("{stem}.obj"));
     let mtl = dir.join(format!("{stem}.mtl"));
@@ -455,6 +462,9 @@ pub fn write_obj(dir: &Path, stem: &str, mesh: &Mesh, texture: &RgbImage) -> Res
         mesh.triangles.len()
     )
     .map_err(io)?;
+    if !note.is_empty() {
+        writeln!(out, "# {note}").map_err(io)?;
+    }
     writeln!(out, "mtllib {stem}.mtl\no face").map_err(io)?;
     for p in &mesh.positions {
         writeln!(out, "v {:.5} {:.5} {:.5}", p.x, p.y, p.z).map_err(io)?;
@@ -475,8 +485,8 @@ pub fn write_obj(dir: &Path, stem: &str, mesh: &Mesh, texture: &RgbImage) -> Res
 }
 
 /// Writes an ASCII PLY with positions, normals and one colour per vertex (`colors`, e.g.
-/// [`Mesh::sample_colors`]).
-pub fn write_ply(path: &Path, mesh: &Mesh, colors: &[[u8; 3]]) -> Result<()> {
+/// [`Mesh::sample_colors`]); `note` as in [`write_obj`].
+pub fn write_ply(path: &Path, mesh: &Mesh, colors: &[[u8; 3]], note: &str) -> Result<()> {
     if colors.len() != mesh.positions.len() {
         return Err(Error::Invalid(format!(
             "PLY export: {} colours for {} vertices",
@@ -487,9 +497,14 @@ pub fn write_ply(path: &Path, mesh: &Mesh, colors: &[[u8; 3]]) -> Result<()> {
     let file = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
     let mut out = std::io::BufWriter::new(file);
     let io = |e| Error::io(path, e);
+    let note = if note.is_empty() {
+        String::new()
+    } else {
+        format!("comment {note}\n")
+    };
     write!(
         out,
-        "ply\nformat ascii 1.0\ncomment facetrace face mesh (cm; x right, y down, z away from the camera)\n\
+        "ply\nformat ascii 1.0\n{note}comment facetrace face mesh (cm; x right, y down, z away from the camera)\n\
          element vertex {}\nproperty float x\nproperty float y\nproperty float z\n\
          property float nx\nproperty float ny\nproperty float nz\n\
          property uchar red\nproperty uchar green\nproperty uchar blue\n\

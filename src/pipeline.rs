@@ -3,22 +3,37 @@
 //! CSV, the evaluations and (later) the GUI's plots all read.
 
 use crate::camera::Camera;
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::face3d::FaceModel3d;
-use crate::fit::{pose_and_coeffs, FitOptions, FrameFit};
+use crate::fit::{Chain, FitOptions, FrameFit};
+use crate::shape::Shape;
 use crate::track::{TrackedFrame, Tracker};
 use crate::video::{Frame, FrameSource};
+use std::sync::Arc;
 use std::time::Instant;
 
-/// The per-frame 3D fit: a model, how many bases, and the warm start it carries between frames.
+/// The per-frame 3D fit: a model, how many bases, and the warm start it carries between frames;
+/// optionally more basis counts fitted beside it (the RMS curves of the app's plot and of
+/// `rms-vs-k`), each along its own [`Chain`].
 pub struct FitStage {
     pub model: FaceModel3d,
-    pub k: usize,
     pub options: FitOptions,
     /// Focal length in pixels; None: the default 60° horizontal field of view.
     pub focal_px: Option<f32>,
     camera: Option<Camera>,
-    last: Option<FrameFit>,
+    /// The fit's own chain first, then one per extra basis count.
+    chains: Vec<Chain>,
+}
+
+/// What the fit stage made of one frame.
+#[derive(Clone, Debug, Default)]
+pub struct FitOutcome {
+    pub fit: Option<FrameFit>,
+    /// Why the fit failed on this frame (the previous pose is kept as the next warm start).
+    pub error: Option<Arc<Error>>,
+    /// RMS (px) of the fit with each of [`FitStage::curve_ks`] bases; None where that fit failed
+    /// or there was no face.
+    pub curve_rms: Vec<Option<f32>>,
 }
 
 impl FitStage {
@@ -30,12 +45,34 @@ impl FitStage {
     ) -> FitStage {
         FitStage {
             model,
-            k,
             options,
             focal_px,
             camera: None,
-            last: None,
+            chains: vec![Chain::new(k)],
         }
+    }
+
+    /// Also fits each of `ks` (those other than the fit's own k) on every frame.
+    pub fn with_curves(mut self, ks: &[usize]) -> FitStage {
+        let k = self.k();
+        self.chains
+            .extend(ks.iter().filter(|&&c| c != k).map(|&c| Chain::new(c)));
+        self
+    }
+
+    /// The fit's basis count.
+    pub fn k(&self) -> usize {
+        self.chains[0].k
+    }
+
+    /// The basis counts of [`FitOutcome::curve_rms`], the fit's own first.
+    pub fn curve_ks(&self) -> Vec<usize> {
+        self.chains.iter().map(|c| c.k).collect()
+    }
+
+    /// Starts from this camera instead of one made from the first frame's size.
+    pub fn set_camera(&mut self, camera: Camera) {
+        self.camera = Some(camera);
     }
 
     /// The camera for frames of this size (fixed after the first frame, as the paper calibrates
@@ -45,6 +82,24 @@ impl FitStage {
             Some(f) => Camera::with_focal(f, width, height),
             None => Camera::from_frame_size(width, height),
         })
+    }
+
+    /// Fits one frame's shape (None: a lost face) with every chain; `cold` for a re-detection.
+    pub fn fit(&mut self, camera: &Camera, shape: Option<&Shape>, cold: bool) -> FitOutcome {
+        let mut out = FitOutcome::default();
+        for (j, chain) in self.chains.iter_mut().enumerate() {
+            let r = chain.step(&self.model, camera, shape, cold, &self.options);
+            out.curve_rms
+                .push(r.as_ref().and_then(|r| r.as_ref().ok()).map(|f| f.rms_px));
+            if j == 0 {
+                match r {
+                    Some(Ok(f)) => out.fit = Some(f),
+                    Some(Err(e)) => out.error = Some(Arc::new(e)),
+                    None => {}
+                }
+            }
+        }
+        out
     }
 }
 
@@ -64,7 +119,11 @@ pub struct FrameResult {
     pub track: TrackedFrame,
     pub fit: Option<FrameFit>,
     /// Why the fit failed on this frame (the previous pose is kept as the next warm start).
-    pub fit_error: Option<String>,
+    pub fit_error: Option<Arc<Error>>,
+    /// RMS of the fit stage's extra basis counts ([`FitStage::curve_ks`]), empty without one.
+    pub curve_rms: Vec<Option<f32>>,
+    /// The camera the fit used (None without a fit stage).
+    pub camera: Option<Camera>,
     pub times: Times,
 }
 
@@ -100,36 +159,22 @@ impl Pipeline {
             asm_ms: track.times.asm_ms,
             fit_ms: 0.0,
         };
-        let (mut fit, mut fit_error) = (None, None);
-        if let (Some(stage), Some(shape)) = (self.fit.as_mut(), track.shape.as_ref()) {
-            let camera = stage.camera(frame.rgb.width(), frame.rgb.height());
+        let (mut outcome, mut camera) = (FitOutcome::default(), None);
+        if let Some(stage) = self.fit.as_mut() {
+            let c = stage.camera(frame.rgb.width(), frame.rgb.height());
             let t = Instant::now();
-            // A frame after a loss or a re-detection starts cold: the old pose may be far off.
-            let warm = if track.detected {
-                None
-            } else {
-                stage.last.as_ref()
-            };
-            match pose_and_coeffs(&stage.model, &camera, shape, stage.k, &stage.options, warm) {
-                Ok(f) => {
-                    stage.last = Some(f.clone());
-                    fit = Some(f);
-                }
-                Err(e) => fit_error = Some(e.to_string()),
-            }
+            outcome = stage.fit(&c, track.shape.as_ref(), track.detected);
             times.fit_ms = t.elapsed().as_secs_f64() * 1e3;
-        }
-        if track.shape.is_none() {
-            if let Some(stage) = self.fit.as_mut() {
-                stage.last = None;
-            }
+            camera = Some(c);
         }
         FrameResult {
             index: frame.index,
             timestamp_s: frame.timestamp_s,
             track,
-            fit,
-            fit_error,
+            fit: outcome.fit,
+            fit_error: outcome.error,
+            curve_rms: outcome.curve_rms,
+            camera,
             times,
         }
     }
@@ -144,13 +189,13 @@ pub struct RunSummary {
 }
 
 /// Runs the pipeline over `source` from its current position, at most `max_frames` frames,
-/// handing each result to `on_frame` (which returns false to stop). A decode error ends the run
+/// handing each frame and its result to `on_frame` (which returns false to stop). A decode error ends the run
 /// and is reported in the summary, after every frame before it has been handed over.
 pub fn run(
     source: &mut dyn FrameSource,
     pipeline: &mut Pipeline,
     max_frames: Option<usize>,
-    on_frame: &mut dyn FnMut(&FrameResult) -> bool,
+    on_frame: &mut dyn FnMut(Frame, &FrameResult) -> bool,
 ) -> Result<RunSummary> {
     let mut summary = RunSummary::default();
     while max_frames.is_none_or(|m| summary.frames < m) {
@@ -166,7 +211,7 @@ pub fn run(
         let decode_ms = t.elapsed().as_secs_f64() * 1e3;
         let result = pipeline.process(&frame, decode_ms);
         summary.frames += 1;
-        if !on_frame(&result) {
+        if !on_frame(frame, &result) {
             break;
         }
     }

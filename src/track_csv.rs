@@ -56,7 +56,7 @@ pub fn parse_track(text: &str, path: &Path) -> Result<Track> {
     let (header_line, header) = loop {
         match lines.next() {
             None => return Err(err(1, "empty file: no header".into())),
-            Some((_, l)) if l.trim().is_empty() => continue,
+            Some((_, l)) if l.trim().is_empty() || l.starts_with('#') => continue,
             Some((n, l)) => break (n, l),
         }
     };
@@ -87,7 +87,8 @@ pub fn parse_track(text: &str, path: &Path) -> Result<Track> {
 
     let mut rows = Vec::new();
     for (n, line) in lines {
-        if line.trim().is_empty() {
+        // Comment lines (the app's exports say which 3D model they used).
+        if line.trim().is_empty() || line.starts_with('#') {
             continue;
         }
         let fields: Vec<&str> = line.split(',').map(str::trim).collect();

@@ -12,6 +12,7 @@ use eframe::egui;
 use egui::accesskit::Role;
 use egui_kittest::kittest::Queryable;
 use egui_kittest::{Harness, SnapshotOptions};
+use facetrace::app::clip::ModelSource;
 use facetrace::app::commands::Command;
 use facetrace::app::worker::Input;
 use facetrace::app::{App, AppOptions};
@@ -34,23 +35,37 @@ fn have_gpu() -> bool {
 }
 
 fn harness() -> Option<Harness<'static, App>> {
+    harness_with(AppOptions::default())
+}
+
+fn harness_with(opts: AppOptions) -> Option<Harness<'static, App>> {
     if !have_gpu() {
         return None;
     }
     let h = Harness::builder()
         .with_size(egui::vec2(1280.0, 800.0))
         .wgpu()
-        .build_eframe(|cc| {
+        .build_eframe(move |cc| {
             App::new(
                 cc,
                 AppOptions {
-                    video: None,
                     fresh_settings: true,
                     hide_timings: true,
+                    ..opts
                 },
             )
         });
     Some(h)
+}
+
+/// Steps until the clip is tracked to the end and its own bases are built and in use.
+fn wait_settled(h: &mut Harness<'_, App>) {
+    wait_tracked(h, usize::MAX);
+    h.step();
+    step_while(h, 300, "the clip's own bases never came into use", |a| {
+        a.model_work() || a.opening()
+    });
+    h.step();
 }
 
 /// Steps the UI while `busy` holds, failing with `what` after `limit_s` seconds.
@@ -101,9 +116,10 @@ fn seek(h: &mut Harness<'_, App>, frame: usize) {
 #[test]
 fn main_window_on_the_demo_clip_renders() {
     let Some(mut h) = harness() else { return };
-    wait_tracked(&mut h, usize::MAX);
+    wait_settled(&mut h);
     let frames = facetrace::synth::SynthOptions::demo().frames;
     assert_eq!(h.state().tracked_frames().0, frames);
+    assert_eq!(*h.state().model_source(), ModelSource::OwnRobust);
     seek(&mut h, 40);
     assert!(h.state().rms_readout().is_some(), "frame 40 has a fit");
     // The demo's truth: its landmarks toggle and the errors against it.
@@ -239,48 +255,259 @@ fn frame_time() {
 }
 
 #[test]
-fn the_frame_cache_keeps_to_its_budget_and_decodes_dropped_frames_again() {
-    use facetrace::app::worker::Worker;
-    use facetrace::synth::{Synth, SynthOptions};
-    let opts = SynthOptions::demo();
-    let frame_bytes = (opts.size.0 * opts.size.1 * 3) as usize;
-    let w = Worker::start(
-        Input::Demo,
-        facetrace::face3d::default_model(),
-        10,
-        20 * frame_bytes,
-        || {},
+fn the_image_cache_keeps_the_frames_nearest_the_playhead() {
+    use facetrace::app::frames::ImageCache;
+    use std::sync::Arc;
+    let img = Arc::new(image::RgbImage::new(4, 4));
+    let bytes = img.as_raw().len();
+    let mut c = ImageCache::new(10 * bytes);
+    c.set_playhead(50);
+    // Frames 0..100 arrive in order (as tracking delivers them): the ten nearest 50 stay.
+    for i in 0..100 {
+        c.offer(i, img.clone());
+    }
+    assert_eq!(c.len(), 10);
+    assert!(c.bytes() <= 10 * bytes);
+    let kept: Vec<usize> = (0..100).filter(|&i| c.get(i).is_some()).collect();
+    assert!(
+        kept.iter().all(|&i| i.abs_diff(50) <= 5),
+        "kept {kept:?} around the playhead 50"
     );
+    // The playhead moves: new frames near it push out the far ones.
+    c.set_playhead(90);
+    for i in 88..93 {
+        c.offer(i, img.clone());
+    }
+    assert_eq!(c.len(), 10);
+    assert!((88..93).all(|i| c.get(i).is_some()));
+    assert!(c.get(45).is_none());
+}
+
+#[test]
+fn a_task_wakes_the_ui_on_every_report_and_last_after_its_result() {
+    use facetrace::app::task::Task;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    use std::sync::Arc;
+    let wakes = Arc::new(AtomicUsize::new(0));
+    let w = wakes.clone();
+    let mut t: Task<usize, &str> = Task::spawn(
+        "test",
+        Arc::new(move || {
+            w.fetch_add(1, Ordering::SeqCst);
+        }),
+        |rep| {
+            for i in 0..3 {
+                rep.item(i);
+            }
+            rep.progress(0.5, "half");
+            "done"
+        },
+    );
+    // Three items, one progress report and the result: five wake-ups.
     let start = Instant::now();
-    while !w.cache.lock().done {
+    while wakes.load(Ordering::SeqCst) < 5 {
         assert!(
-            start.elapsed() < Duration::from_secs(300),
-            "tracking stalled"
+            start.elapsed() < Duration::from_secs(10),
+            "the task never woke the UI 5 times"
         );
-        std::thread::sleep(Duration::from_millis(20));
+        std::thread::sleep(Duration::from_millis(1));
     }
-    {
-        let c = w.cache.lock();
-        assert_eq!(c.frames.len(), opts.frames);
-        assert!(
-            c.image_bytes <= 20 * frame_bytes,
-            "{} bytes kept",
-            c.image_bytes
-        );
-        assert_eq!(c.frames.iter().filter(|e| e.image.is_some()).count(), 20);
-        assert!(c.frames[0].image.is_none());
+    // The last wake-up comes after the result was sent: one poll sees everything.
+    assert_eq!(t.poll(), vec![0, 1, 2]);
+    assert_eq!(t.progress(), Some((0.5, "half")));
+    assert_eq!(t.result(), Some(&Ok("done")));
+    assert!(t.finished());
+    // A task that panics ends with an error, not a hang.
+    let mut p: Task<(), ()> = Task::spawn("test-panic", Arc::new(|| {}), |_| panic!("on purpose"));
+    while !p.finished() {
+        assert!(start.elapsed() < Duration::from_secs(10));
+        p.poll();
+        std::thread::sleep(Duration::from_millis(1));
     }
-    w.request_image(0);
-    while w.cache.lock().frames[0].image.is_none() {
+    assert!(p.result().unwrap().is_err());
+}
+
+#[test]
+fn a_finished_background_task_repaints_the_window_without_input() {
+    let Some(mut h) = harness() else { return };
+    wait_settled(&mut h);
+    // Paused and idle: the window asks for no repaint.
+    for _ in 0..3 {
+        h.step();
+    }
+    assert!(
+        !h.ctx.has_requested_repaint(),
+        "an idle window keeps repainting"
+    );
+    // Build the paper's NRSfM on the clip; from now on the window is stepped only when it asked
+    // for a repaint, as a real event loop with no input would.
+    h.state_mut()
+        .queue(Command::UseModel(ModelSource::OwnPaper));
+    h.step();
+    assert!(h.state().model_work());
+    let start = Instant::now();
+    while h.state().model_work() {
         assert!(
-            start.elapsed() < Duration::from_secs(300),
-            "frame 0 never came back"
+            start.elapsed() < Duration::from_secs(120),
+            "the build finished but the window was never woken to show it"
         );
         std::thread::sleep(Duration::from_millis(5));
+        if h.ctx.has_requested_repaint() {
+            h.step();
+        }
     }
-    let again = w.cache.lock().frames[0].image.clone().unwrap();
-    let truth = Synth::new(opts).unwrap().frame(0).0.rgb;
-    assert_eq!(*again, truth);
+}
+
+#[test]
+fn after_tracking_the_clips_own_bases_are_in_use_and_switching_models_is_instant() {
+    let Some(mut h) = harness() else { return };
+    wait_settled(&mut h);
+    assert_eq!(*h.state().model_source(), ModelSource::OwnRobust);
+    assert_eq!(h.state().model().num_bases(), 20);
+    seek(&mut h, 40);
+    let own = h.state().rms_readout().expect("frame 40 has a fit");
+    assert!(
+        h.get_all_by_label_contains("3D model: this clip's bases")
+            .count()
+            >= 1
+    );
+    // The shipped model: refitted in the background, then in use.
+    h.state_mut().queue(Command::UseModel(ModelSource::Shipped));
+    h.step();
+    step_while(&mut h, 120, "the refit never ended", App::model_work);
+    h.step();
+    h.step();
+    assert_eq!(*h.state().model_source(), ModelSource::Shipped);
+    let shipped = h
+        .state()
+        .rms_readout()
+        .expect("a fit with the shipped model");
+    assert!(
+        (shipped - own).abs() > 1e-3,
+        "the same RMS {own} with both models"
+    );
+    // Back to the clip's own bases: no work, the read-out restored on the next frame.
+    h.state_mut()
+        .queue(Command::UseModel(ModelSource::OwnRobust));
+    h.step();
+    assert!(!h.state().model_work(), "switching back started work");
+    h.step();
+    assert_eq!(*h.state().model_source(), ModelSource::OwnRobust);
+    assert_eq!(h.state().rms_readout(), Some(own));
+    // The exported track says which model it used.
+    let dir = std::env::temp_dir().join(format!("facetrace-model-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let csv = dir.join("t.csv");
+    h.state_mut().queue(Command::ExportTo(
+        facetrace::app::export::Export::Track,
+        csv.clone(),
+    ));
+    h.step();
+    let text = std::fs::read_to_string(&csv).unwrap();
+    assert!(
+        text.lines().next().unwrap().contains("this clip's bases"),
+        "{}",
+        text.lines().next().unwrap()
+    );
+    let rows = facetrace::track_csv::read_track(&csv).unwrap().rows;
+    assert_eq!(
+        rows.iter().filter(|r| r.shape.is_some()).count(),
+        h.state().clip().tracked()
+    );
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A long H.264 clip made with the synth module: `frames` frames of 640 x 480 at 25 fps (a
+/// keyframe every 50), the 250 rendered frames looped (rendering is the slow part).
+fn long_clip(path: &std::path::Path, frames: usize) {
+    use facetrace::synth::{Synth, SynthOptions};
+    let synth = Synth::new(SynthOptions {
+        frames: 250,
+        size: (640, 480),
+        absent: None,
+        ..SynthOptions::demo()
+    })
+    .unwrap();
+    let rendered: Vec<image::RgbImage> = (0..250).map(|i| synth.frame(i).0.rgb).collect();
+    let mut w = facetrace::video::Mp4Writer::create(path, 640, 480, 25.0).unwrap();
+    for i in 0..frames {
+        w.write_frame(&rendered[i % 250]).unwrap();
+    }
+    w.finish().unwrap();
+}
+
+#[test]
+fn a_long_h264_clip_plays_in_real_time_with_its_images_and_3d_faces() {
+    if !have_gpu() {
+        return;
+    }
+    let dir = std::env::temp_dir().join(format!("facetrace-long-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let clip = dir.join("long.mp4");
+    long_clip(&clip, 3000);
+    // 64 frames of budget: the clip overflows it 47 times.
+    let budget = 64 * 640 * 480 * 3;
+    let Some(mut h) = harness_with(AppOptions {
+        video: Some(clip),
+        image_budget_bytes: Some(budget),
+        ..AppOptions::default()
+    }) else {
+        return;
+    };
+    step_while(&mut h, 60, "the clip never opened", App::opening);
+    // Play while it is being tracked, then after, with a jump in between.
+    let start = Instant::now();
+    let play_for = |h: &mut Harness<'_, App>, seconds: f64| {
+        h.state_mut().stats = Default::default();
+        let from = h.state().current_frame();
+        let t0 = Instant::now();
+        if !h.state().play.playing {
+            h.state_mut().queue(Command::TogglePlay);
+        }
+        while t0.elapsed().as_secs_f64() < seconds {
+            // The real clock drives egui's frame time, as in a window.
+            h.input_mut().time = Some(start.elapsed().as_secs_f64());
+            h.step();
+            std::thread::sleep(Duration::from_millis(8));
+        }
+        h.state_mut().queue(Command::Pause);
+        h.step();
+        let s = h.state().stats;
+        let played = h.state().current_frame() - from;
+        (s, played, t0.elapsed().as_secs_f64())
+    };
+    wait_tracked(&mut h, 200);
+    let during = play_for(&mut h, 4.0);
+    wait_settled(&mut h);
+    assert_eq!(h.state().tracked_frames().0, 3000);
+    h.state_mut().queue(Command::Seek(1500));
+    h.step();
+    let after = play_for(&mut h, 6.0);
+    let clip_images = h.state().clip().images.bytes();
+    for (when, (s, played, secs)) in [("during tracking", during), ("after tracking", after)] {
+        eprintln!("{when}: {s:?}, {played} frames in {secs:.1} s");
+        assert!(s.drawn > 50, "{when}: only {} frames drawn", s.drawn);
+        assert!(
+            s.with_image as f64 >= 0.99 * s.drawn as f64,
+            "{when}: {} of {} frames drawn showed their image",
+            s.with_image,
+            s.drawn
+        );
+        assert!(
+            s.with_face as f64 >= 0.99 * s.drawn as f64,
+            "{when}: {} of {} frames drawn showed their 3D face",
+            s.with_face,
+            s.drawn
+        );
+        // At the clip's 25 fps (the harness is slower than a window, so allow a margin).
+        let rate = played as f64 / secs;
+        assert!(
+            rate > 15.0 && rate < 30.0,
+            "{when}: played at {rate:.1} fps"
+        );
+    }
+    assert!(clip_images <= budget, "{clip_images} bytes of images kept");
+    std::fs::remove_dir_all(&dir).ok();
 }
 
 #[test]
@@ -384,17 +611,23 @@ fn teaching_views_step_the_search_morph_the_shape_and_show_the_rank_cut() {
     assert!(h.state().teach.skull_anchor);
     build_bases(&mut h);
     assert_eq!(h.get_all_by_label_contains("skull anchor:").count(), 1);
-    // Fit with the robust bases built from the clip: the clip is re-tracked with them.
+    // Fit with the robust bases built from the clip: every frame is refitted with them.
+    step_while(
+        &mut h,
+        120,
+        "the clip's own bases never came",
+        App::model_work,
+    );
     h.get_all_by_label("fit with these bases")
         .nth(1)
         .unwrap()
         .click();
     h.step();
     h.step();
+    step_while(&mut h, 60, "the refit never ended", App::model_work);
+    h.step();
     assert_eq!(h.state().model().num_bases(), 5);
-    assert!(h.state().settings.k <= 5);
-    step_while(&mut h, 60, "the re-track never started", App::opening);
-    wait_tracked(&mut h, 20);
+    assert!(matches!(h.state().model_source(), ModelSource::Teaching(_)));
     seek(&mut h, 10);
     assert!(
         h.state().rms_readout().is_some(),

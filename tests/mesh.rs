@@ -272,7 +272,7 @@ fn obj_and_ply_exports_reread_with_the_right_counts_and_colours() {
     )
     .unwrap();
     let dir = temp_dir("export");
-    let obj = mesh::write_obj(&dir, "face", &m, &texture).unwrap();
+    let obj = mesh::write_obj(&dir, "face", &m, &texture, "").unwrap();
     let text = std::fs::read_to_string(&obj).unwrap();
     let count = |prefix: &str| text.lines().filter(|l| l.starts_with(prefix)).count();
     assert_eq!(count("v "), m.positions.len());
@@ -304,7 +304,7 @@ fn obj_and_ply_exports_reread_with_the_right_counts_and_colours() {
 
     let colors = m.sample_colors(&texture);
     let ply = dir.join("face.ply");
-    mesh::write_ply(&ply, &m, &colors).unwrap();
+    mesh::write_ply(&ply, &m, &colors, "").unwrap();
     let text = std::fs::read_to_string(&ply).unwrap();
     let (header, body) = text.split_once("end_header\n").unwrap();
     let declared = |what: &str| -> usize {
@@ -331,7 +331,7 @@ fn obj_and_ply_exports_reread_with_the_right_counts_and_colours() {
         assert_eq!(f[0], 3);
         assert!(f[1..].iter().all(|&i| i < m.positions.len()));
     }
-    assert!(mesh::write_ply(&ply, &m, &colors[1..]).is_err());
+    assert!(mesh::write_ply(&ply, &m, &colors[1..], "").is_err());
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

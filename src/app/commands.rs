@@ -18,13 +18,23 @@ pub enum Command {
     Open(Input),
     /// Ask for a file in a dialog (on a thread).
     OpenDialog,
-    /// Re-track the current clip with a new pipeline k (the inspector refits the shown frame at
-    /// once either way).
-    Retrack,
+    /// Stop tracking the clip (what was tracked stays).
+    StopTracking,
     DismissErrors,
-    /// Fit with this 3D model from now on (bases built in the teaching views), re-tracking the
-    /// clip.
-    UseModel(Box<crate::face3d::FaceModel3d>),
+    /// Fit every frame with this model and the settings' k (at once when it was fitted so
+    /// before; else built and refitted in the background).
+    UseModel(crate::app::clip::ModelSource),
+    /// Refit every frame with the model in use and the settings' k.
+    Refit,
+    /// Ask for a 3D model file in a dialog.
+    ModelDialog,
+    /// Fit every frame with these bases (built in the teaching views).
+    UseBases(
+        crate::app::clip::ModelSource,
+        Box<crate::face3d::FaceModel3d>,
+    ),
+    /// Stop the build or refit running.
+    CancelModelWork,
     /// Ask where to write an export, in a dialog (on a thread).
     Export(Export),
     /// Write an export to this path.

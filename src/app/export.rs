@@ -2,10 +2,11 @@
 //! face (OBJ + MTL + PNG texture, or PLY with colours) and a PNG of the current 3D view. The
 //! writers are the core's; this only picks what to hand them.
 
-use super::state::ClipCache;
+use super::clip::Clip;
 use crate::error::{Error, Result};
 use crate::mesh::{self, Mesh};
 use crate::track_csv::{FitColumns, TrackWriter};
+use std::io::Write as _;
 use std::path::Path;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -26,19 +27,27 @@ impl Export {
     }
 }
 
-/// Writes every tracked frame of `clip` as the `track --k` CSV. Returns the rows written.
-pub fn write_track(clip: &ClipCache, path: &Path) -> Result<usize> {
+/// Writes every tracked frame of `clip` as the `track --k` CSV, with the fits in use and a
+/// first comment line naming their 3D model. Returns the rows written.
+pub fn write_track(clip: &Clip, path: &Path) -> Result<usize> {
     let file = std::fs::File::create(path).map_err(|e| Error::io(path, e))?;
-    let mut w = TrackWriter::new(std::io::BufWriter::new(file), Some(clip.k))
-        .map_err(|e| Error::io(path, e))?;
-    for e in &clip.frames {
-        let r = &e.result;
-        let fit = r.fit.as_ref().map(FitColumns::from);
+    let fits = clip.fit_set();
+    let mut out = std::io::BufWriter::new(file);
+    writeln!(
+        out,
+        "# 3D model: {} ({})",
+        fits.label(),
+        fits.model.provenance
+    )
+    .map_err(|e| Error::io(path, e))?;
+    let mut w = TrackWriter::new(out, Some(fits.k)).map_err(|e| Error::io(path, e))?;
+    for (f, o) in clip.frames.iter().zip(&fits.frames) {
+        let fit = o.fit.as_ref().map(FitColumns::from);
         w.write(
-            r.index,
-            r.timestamp_s,
-            r.track.shape.as_ref(),
-            r.track.confidence,
+            f.index,
+            f.timestamp_s,
+            f.track.shape.as_ref(),
+            f.track.confidence,
             fit.as_ref(),
         )
         .map_err(|e| Error::io(path, e))?;
@@ -48,13 +57,13 @@ pub fn write_track(clip: &ClipCache, path: &Path) -> Result<usize> {
 }
 
 /// Writes `mesh` as OBJ (with its MTL and the frame as texture beside it) or, for a `.ply`
-/// path, as PLY with per-vertex colours from the frame.
-pub fn write_mesh(mesh: &Mesh, frame: &image::RgbImage, path: &Path) -> Result<()> {
+/// path, as PLY with per-vertex colours from the frame; `note` says which 3D model it is.
+pub fn write_mesh(mesh: &Mesh, frame: &image::RgbImage, path: &Path, note: &str) -> Result<()> {
     let ply = path
         .extension()
         .is_some_and(|e| e.eq_ignore_ascii_case("ply"));
     if ply {
-        return mesh::write_ply(path, mesh, &mesh.sample_colors(frame));
+        return mesh::write_ply(path, mesh, &mesh.sample_colors(frame), note);
     }
     let dir = path
         .parent()
@@ -63,5 +72,5 @@ pub fn write_mesh(mesh: &Mesh, frame: &image::RgbImage, path: &Path) -> Result<(
     let stem = path
         .file_stem()
         .map_or("face".into(), |s| s.to_string_lossy().into_owned());
-    mesh::write_obj(dir, &stem, mesh, frame).map(|_| ())
+    mesh::write_obj(dir, &stem, mesh, frame, note).map(|_| ())
 }

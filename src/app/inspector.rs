@@ -1,16 +1,17 @@
 //! The current frame's fit: k (0..m) refits this frame at once; a basis picker with its
 //! coefficient (±3σ) to see what one basis does; pose, RMS and stage times.
 
+use super::clip::{FitSet, FrameRecord};
 use super::commands::{Command, Commands};
-use super::state::{Entry, Mode3d, Settings};
+use super::state::{Mode3d, Settings};
 use crate::camera::Camera;
 use crate::face3d::FaceModel3d;
 use crate::fit::{pose_and_coeffs, FitOptions, FrameFit};
 use crate::synth::score::pose_error;
 use eframe::egui;
 
-/// (clip, frame, k): which refit is cached.
-type RefitKey = (usize, usize, usize);
+/// (clip, fit set, frame, k): which refit is cached.
+type RefitKey = (usize, usize, usize, usize);
 
 #[derive(Default)]
 pub struct Inspector {
@@ -31,33 +32,38 @@ pub fn sigma(model: &FaceModel3d, i: usize) -> f32 {
 }
 
 impl Inspector {
-    /// The fit of `entry` with `k` bases: the tracked fit when k is the pipeline's, else a refit
-    /// warm-started from it (cached per clip, frame and k).
+    /// The fit of `frame` with `k` bases of the fit set in use (`set`: clip and set ids): the
+    /// set's own fit when k is its k, else a refit warm-started from it (cached per clip, set,
+    /// frame and k).
     pub fn fit_for(
         &mut self,
-        model: &FaceModel3d,
-        clip_id: usize,
-        pipeline_k: usize,
-        entry: &Entry,
+        fits: &FitSet,
+        set: (usize, usize),
+        camera: &Camera,
+        frame: &FrameRecord,
         k: usize,
     ) -> Option<Result<FrameFit, String>> {
-        let shape = entry.result.track.shape.as_ref()?;
-        if k == pipeline_k {
-            if let Some(f) = &entry.result.fit {
-                return Some(Ok(f.clone()));
+        let shape = frame.track.shape.as_ref()?;
+        let outcome = fits.frames.get(frame.index);
+        let fitted = outcome.and_then(|o| o.fit.as_ref());
+        if k == fits.k {
+            match (fitted, outcome.and_then(|o| o.error.as_ref())) {
+                (Some(f), _) => return Some(Ok(f.clone())),
+                (None, Some(e)) => return Some(Err(e.to_string())),
+                // Not refitted yet: fit it here.
+                (None, None) => {}
             }
         }
-        let key = (clip_id, entry.result.index, k);
+        let k = k.min(fits.model.num_bases());
+        let key = (set.0, set.1, frame.index, k);
         if self.refit.as_ref().is_none_or(|(kk, _)| *kk != key) {
-            let (w, h) = entry.size;
-            let camera = Camera::from_frame_size(w, h);
             let r = pose_and_coeffs(
-                model,
-                &camera,
+                &fits.model,
+                camera,
                 shape,
                 k,
                 &FitOptions::default(),
-                entry.result.fit.as_ref(),
+                fitted,
             )
             .map_err(|e| e.to_string());
             self.refit = Some((key, r));
@@ -69,24 +75,31 @@ impl Inspector {
     pub fn ui(
         &mut self,
         ui: &mut egui::Ui,
-        model: &FaceModel3d,
-        pipeline_k: usize,
-        entry: Option<&Entry>,
+        fits: &FitSet,
+        entry: Option<&FrameRecord>,
         fit: Option<&Result<FrameFit, String>>,
+        busy: bool,
         s: &mut Settings,
         out: &mut Commands,
     ) {
+        let model = &*fits.model;
         let m = model.num_bases();
         ui.heading("Fit");
+        ui.small(format!("3D model: {}", fits.source.label()))
+            .on_hover_text(&model.provenance);
         ui.add(egui::Slider::new(&mut s.k, 0..=m).text("k"))
             .on_hover_text("bases in the fit of this frame (refits at once)");
-        if s.k != pipeline_k
+        if s.k.min(m) != fits.k
             && ui
-                .button(format!("re-track the clip with k = {}", s.k))
-                .on_hover_text(format!("the plot's tracked curve uses k = {pipeline_k}"))
+                .add_enabled(
+                    !busy,
+                    egui::Button::new(format!("refit the clip with k = {}", s.k.min(m))),
+                )
+                .on_hover_text(format!("the plot's curves use k = {}", fits.k))
+                .on_disabled_hover_text("once tracking and the model work have ended")
                 .clicked()
         {
-            out.push(Command::Retrack);
+            out.push(Command::Refit);
         }
         match fit {
             Some(Ok(f)) => {
@@ -112,7 +125,7 @@ impl Inspector {
                         if f.warm_started { ", warm" } else { ", cold" }
                     ));
                     ui.end_row();
-                    if let Some((truth, err)) = entry.and_then(|e| e.truth.as_ref()) {
+                    if let Some(truth) = entry.and_then(|e| e.truth.as_ref()) {
                         let [a, b, g] = truth.pose.angles_deg;
                         let (rot, trans) = pose_error(f, truth);
                         ui.label("true rotation");
@@ -121,7 +134,11 @@ impl Inspector {
                         ui.label("pose error");
                         ui.monospace(format!("{rot:5.2}°  {trans:4.2} cm"));
                         ui.end_row();
-                        if let Some(nme) = err.nme {
+                        let nme = entry
+                            .and_then(|e| e.track.shape.as_ref())
+                            .zip(truth.landmarks.as_ref())
+                            .map(|(s, t)| crate::metrics::nme(s, t));
+                        if let Some(nme) = nme {
                             ui.label("landmark NME");
                             ui.monospace(format!("{:5.2} %", 100.0 * nme));
                             ui.end_row();
@@ -140,7 +157,7 @@ impl Inspector {
             }
         }
         if let Some(e) = entry.filter(|_| !self.hide_times) {
-            let t = &e.result.times;
+            let t = &e.times;
             ui.small(format!(
                 "decode {:.1} · detect {:.1} · ASM {:.1} · fit {:.2} ms",
                 t.decode_ms, t.detect_ms, t.asm_ms, t.fit_ms

@@ -1,28 +1,43 @@
 //! The desktop app (feature `gui`, eframe on wgpu): a video with its tracked landmarks, the
 //! recovered 3D face, the per-frame RMS plot, a timeline and an inspector of the current frame's
-//! fit. Tracking runs ahead of playback on a thread ([`worker`]) into one cache ([`state`]);
-//! panels read it and queue [`commands`], applied at the end of each frame.
+//! fit.
+//!
+//! Data flow: the UI thread owns the [`clip::Clip`]. Background [`task::Task`]s — tracking on the
+//! library's pipeline, the frame server, NRSfM builds, refits, file dialogs — send what they make
+//! over channels and wake the UI; each UI frame first takes their reports in, then draws from
+//! state it owns, so no lock is held while drawing. When tracking ends the app runs the paper's
+//! pipeline: it factorises the clip's own bases (§1.2) and refits every frame with them (§1.3).
+//! Panels queue [`commands`], applied at the end of the frame.
 
+pub mod clip;
 pub mod commands;
 pub mod export;
+pub mod frames;
 pub mod inspector;
 pub mod plot;
 pub mod state;
+pub mod task;
 pub mod teach;
 pub mod timeline;
 pub mod video_panel;
 pub mod view3d;
 pub mod worker;
 
+use crate::face3d::FaceModel3d;
+use crate::nrsfm::Reconstruction;
+use crate::pipeline::FitOutcome;
+use clip::{Clip, FitSet, ModelSource};
 use commands::{Command, Commands};
 use eframe::egui;
 use export::Export;
-use state::{Settings, IMAGE_BUDGET_BYTES, SETTINGS_KEY};
+use frames::FrameServer;
+use state::{Settings, SETTINGS_KEY};
 use std::collections::VecDeque;
 use std::path::PathBuf;
-use std::sync::mpsc;
+use std::sync::Arc;
 use std::time::Instant;
-use worker::{Input, Worker};
+use task::{Task, Wake};
+use worker::{Input, TrackEnd, Tracked};
 
 /// How the app starts.
 #[derive(Clone, Debug, Default)]
@@ -33,20 +48,61 @@ pub struct AppOptions {
     pub fresh_settings: bool,
     /// Hide the frame-time read-out (it changes every frame: snapshots leave it out).
     pub hide_timings: bool,
+    /// Bytes of decoded frames a clip keeps (None: [`frames::IMAGE_BUDGET_BYTES`]).
+    pub image_budget_bytes: Option<usize>,
+}
+
+/// Work on the clip's models: a factorisation, then a refit of every frame.
+enum ModelJob {
+    Build {
+        source: ModelSource,
+        task: Task<(), Result<Reconstruction, String>>,
+    },
+    /// Filling `clip.fits[set]`; the set comes into use when it is complete.
+    Refit {
+        set: usize,
+        task: Task<(usize, FitOutcome), ()>,
+    },
+}
+
+/// A clip with its background work.
+struct Loaded {
+    clip: Clip,
+    tracking: Task<Tracked, TrackEnd>,
+    frames: FrameServer,
+    job: Option<ModelJob>,
+    /// The clip's own bases are built and used when tracking ends (not after a cancel).
+    own_bases_after_tracking: bool,
+}
+
+/// What a file dialog is for.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Dialog {
+    OpenVideo,
+    Export(Export),
+    ModelFile,
+}
+
+/// What was on screen while playing: frames drawn, and how many showed their own image and
+/// their 3D face.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PlaybackStats {
+    pub drawn: usize,
+    pub with_image: usize,
+    pub with_face: usize,
 }
 
 pub struct App {
     pub settings: Settings,
-    model: crate::face3d::FaceModel3d,
-    clip: Worker,
+    shipped: Arc<FaceModel3d>,
+    now: Loaded,
     clip_id: usize,
-    /// A clip being opened: it replaces `clip` once it has a frame, or leaves an error.
-    pending: Option<Worker>,
+    /// A clip being opened: it replaces `now` once it has a frame, or leaves an error.
+    pending: Option<Loaded>,
     pub play: timeline::Playback,
     pub errors: Vec<String>,
     commands: Commands,
-    /// A file dialog open on its thread: what it is for, and where its answer comes.
-    dialog: Option<(Option<Export>, mpsc::Receiver<Option<PathBuf>>)>,
+    dialog: Option<(Dialog, Task<(), Option<PathBuf>>)>,
     /// The outcome of the last export, in words.
     pub notice: Option<String>,
     video: video_panel::VideoPanel,
@@ -58,6 +114,11 @@ pub struct App {
     /// CPU time of the last `ui` calls, ms.
     frame_ms: VecDeque<f32>,
     hide_timings: bool,
+    image_budget: usize,
+    wake: Wake,
+    pub stats: PlaybackStats,
+    /// When the frame shown last changed while playing (the displayed frame rate).
+    frame_changes: VecDeque<Instant>,
 }
 
 impl App {
@@ -66,20 +127,24 @@ impl App {
             (false, Some(st)) => eframe::get_value(st, SETTINGS_KEY).unwrap_or_default(),
             _ => Settings::default(),
         };
-        let input = opts.video.map_or(Input::Demo, Input::File);
         let ctx = cc.egui_ctx.clone();
-        let model = crate::face3d::default_model();
+        let wake: Wake = Arc::new(move || ctx.request_repaint());
+        let shipped = Arc::new(crate::face3d::default_model());
+        let image_budget = opts
+            .image_budget_bytes
+            .unwrap_or(frames::IMAGE_BUDGET_BYTES);
+        let now = load(
+            Input::Demo,
+            &shipped,
+            settings.k,
+            image_budget,
+            wake.clone(),
+        );
         let mut app = App {
-            clip: Worker::start(
-                Input::Demo,
-                model.clone(),
-                settings.k,
-                IMAGE_BUDGET_BYTES,
-                move || ctx.request_repaint(),
-            ),
+            now,
             clip_id: 0,
             settings,
-            model,
+            shipped,
             pending: None,
             play: Default::default(),
             errors: Vec::new(),
@@ -93,11 +158,15 @@ impl App {
             rms_readout: None,
             frame_ms: VecDeque::new(),
             hide_timings: opts.hide_timings,
+            image_budget,
+            wake,
+            stats: PlaybackStats::default(),
+            frame_changes: VecDeque::new(),
         };
         app.inspector.hide_times = opts.hide_timings;
-        if input != Input::Demo {
+        if let Some(p) = opts.video {
             // The demo stays up until the file has a frame (or fails to open).
-            app.open(&cc.egui_ctx, input);
+            app.open(Input::File(p));
         }
         app
     }
@@ -107,10 +176,14 @@ impl App {
         self.play.current
     }
 
-    /// Frames tracked so far of the clip shown, and whether its worker has stopped.
+    /// Frames tracked so far of the clip shown, and whether its tracking has stopped.
     pub fn tracked_frames(&self) -> (usize, bool) {
-        let c = self.clip.cache.lock();
-        (c.frames.len(), c.done)
+        (self.now.clip.frames.len(), self.now.clip.tracking_done)
+    }
+
+    /// The clip shown.
+    pub fn clip(&self) -> &Clip {
+        &self.now.clip
     }
 
     /// Whether a clip being opened has neither failed nor replaced the shown one yet.
@@ -118,14 +191,24 @@ impl App {
         self.pending.is_some()
     }
 
+    /// Whether a model build or refit is running on the clip shown.
+    pub fn model_work(&self) -> bool {
+        self.now.job.is_some()
+    }
+
     /// The picture of the 3D view as last rendered.
     pub fn view_image(&self) -> Option<&image::RgbaImage> {
         self.view3d.last_image.as_ref()
     }
 
-    /// The 3D model the fit uses.
-    pub fn model(&self) -> &crate::face3d::FaceModel3d {
-        &self.model
+    /// The 3D model the fits in use were made with.
+    pub fn model(&self) -> &FaceModel3d {
+        &self.now.clip.fit_set().model
+    }
+
+    /// Where the model in use came from.
+    pub fn model_source(&self) -> &ModelSource {
+        &self.now.clip.fit_set().source
     }
 
     /// The RMS read-out of the inspector (px) as last drawn.
@@ -138,35 +221,47 @@ impl App {
         self.frame_ms.iter().copied().collect()
     }
 
-    /// Queues opening `input` (as the menu, drag and drop and the command line do).
+    /// Frames shown per second while playing, over the last second.
+    pub fn display_fps(&self) -> Option<f64> {
+        let (first, last) = (self.frame_changes.front()?, self.frame_changes.back()?);
+        let span = last.duration_since(*first).as_secs_f64();
+        (self.frame_changes.len() > 2 && span > 0.0)
+            .then(|| (self.frame_changes.len() - 1) as f64 / span)
+    }
+
+    /// Queues a command (as the menus, drag and drop and the command line do).
     pub fn queue(&mut self, c: Command) {
         self.commands.push(c);
     }
 
-    fn open(&mut self, ctx: &egui::Context, input: Input) {
-        let ctx = ctx.clone();
-        self.pending = Some(Worker::start(
+    fn open(&mut self, input: Input) {
+        self.pending = Some(load(
             input,
-            self.model.clone(),
+            &self.shipped,
             self.settings.k,
-            IMAGE_BUDGET_BYTES,
-            move || ctx.request_repaint(),
+            self.image_budget,
+            self.wake.clone(),
         ));
     }
 
-    /// File dialog results, dropped files, and a pending clip that opened or failed.
+    /// Takes in every background report: dialogs, dropped files, the clip being opened, and the
+    /// clip shown.
     fn poll(&mut self, ctx: &egui::Context) {
-        if let Some((purpose, rx)) = &self.dialog {
-            match rx.try_recv() {
-                Ok(Some(p)) => {
-                    self.commands.push(match purpose {
-                        None => Command::Open(Input::File(p)),
-                        Some(e) => Command::ExportTo(*e, p),
-                    });
-                    self.dialog = None;
+        if let Some((purpose, task)) = &mut self.dialog {
+            task.poll();
+            if let Some(r) = task.take_result() {
+                match (r, *purpose) {
+                    (Ok(Some(p)), Dialog::OpenVideo) => {
+                        self.commands.push(Command::Open(Input::File(p)))
+                    }
+                    (Ok(Some(p)), Dialog::Export(e)) => self.commands.push(Command::ExportTo(e, p)),
+                    (Ok(Some(p)), Dialog::ModelFile) => {
+                        self.commands.push(Command::UseModel(ModelSource::File(p)))
+                    }
+                    (Ok(None), _) => {}
+                    (Err(e), _) => self.errors.push(format!("file dialog: {e}")),
                 }
-                Ok(None) | Err(mpsc::TryRecvError::Disconnected) => self.dialog = None,
-                Err(mpsc::TryRecvError::Empty) => {}
+                self.dialog = None;
             }
         }
         let dropped: Vec<PathBuf> = ctx.input(|i| {
@@ -180,75 +275,188 @@ impl App {
         if let Some(p) = dropped.into_iter().next() {
             self.commands.push(Command::Open(Input::File(p)));
         }
-        let Some(p) = &self.pending else { return };
-        let (has_frame, failed) = {
-            let c = p.cache.lock();
-            (!c.frames.is_empty(), c.done && c.frames.is_empty())
-        };
-        if has_frame {
-            let p = self.pending.take().expect("checked above");
-            if let Input::File(path) = &p.input {
-                self.settings.remember(path);
+        if let Some(p) = &mut self.pending {
+            take_in_tracking(p);
+            if !p.clip.frames.is_empty() {
+                let p = self.pending.take().expect("checked above");
+                if let Input::File(path) = &p.clip.input {
+                    self.settings.remember(path);
+                }
+                self.now = p;
+                self.clip_id += 1;
+                self.play = Default::default();
+                self.inspector.coeff_override = None;
+            } else if p.clip.tracking_done {
+                let msg = p
+                    .clip
+                    .error
+                    .clone()
+                    .unwrap_or_else(|| format!("{}: the video has no frames", p.clip.name));
+                self.errors.push(msg);
+                self.pending = None;
             }
-            self.clip = p;
-            self.clip_id += 1;
-            self.play = Default::default();
-            self.inspector.coeff_override = None;
-        } else if failed {
-            let p = self.pending.take().expect("checked above");
-            let c = p.cache.lock();
-            let msg = c
-                .error
-                .clone()
-                .unwrap_or_else(|| format!("{}: the video has no frames", c.name));
-            self.errors.push(msg);
+        }
+        take_in_tracking(&mut self.now);
+        self.take_in_model_work();
+    }
+
+    /// Takes in a running build or refit; starts the clip's own bases once tracking has ended.
+    fn take_in_model_work(&mut self) {
+        let n = &mut self.now;
+        if n.own_bases_after_tracking && n.clip.tracking_done && n.job.is_none() {
+            n.own_bases_after_tracking = false;
+            if n.clip.tracked() >= 4 && n.clip.error.is_none() {
+                self.commands
+                    .push(Command::UseModel(ModelSource::OwnRobust));
+            }
+        }
+        let n = &mut self.now;
+        match &mut n.job {
+            None => {}
+            Some(ModelJob::Build { source, task }) => {
+                task.poll();
+                if let Some(r) = task.take_result() {
+                    let source = source.clone();
+                    n.job = None;
+                    match r.and_then(|r| r) {
+                        Ok(rec) => self.refit(source, Arc::new(rec.model)),
+                        Err(e) => {
+                            self.errors
+                                .push(format!("{}: {}: {e}", n.clip.name, source.label()))
+                        }
+                    }
+                }
+            }
+            Some(ModelJob::Refit { set, task }) => {
+                let fits = &mut n.clip.fits[*set];
+                for (i, o) in task.poll() {
+                    if i == fits.frames.len() {
+                        fits.frames.push(o);
+                    }
+                }
+                if task.finished() {
+                    let set = *set;
+                    n.job = None;
+                    if n.clip.complete(set) {
+                        n.clip.active = set;
+                        self.inspector.coeff_override = None;
+                    } else {
+                        n.clip.drop_incomplete();
+                    }
+                }
+            }
         }
     }
 
-    /// Shows a file dialog on a thread: an open dialog (`purpose` None) or a save dialog for
-    /// an export.
-    fn file_dialog(&mut self, purpose: Option<Export>) {
+    /// Refits every frame with `model` from `source` and the settings' k; the new set comes into
+    /// use when it is complete.
+    fn refit(&mut self, source: ModelSource, model: Arc<FaceModel3d>) {
+        let c = &mut self.now.clip;
+        let fits = FitSet::new(source, model, self.settings.k);
+        let track = c
+            .frames
+            .iter()
+            .map(|f| (f.track.shape, f.track.detected))
+            .collect();
+        let task = worker::refit(&fits, c.camera(), track, self.wake.clone());
+        c.fits.push(fits);
+        self.now.job = Some(ModelJob::Refit {
+            set: c.fits.len() - 1,
+            task,
+        });
+    }
+
+    /// Uses `source`'s model with the settings' k: at once when the clip was fitted with it
+    /// already, else after building and refitting in the background.
+    fn use_model(&mut self, source: ModelSource) {
+        if !self.now.clip.tracking_done {
+            self.errors
+                .push("the 3D model can be changed once tracking has ended".into());
+            return;
+        }
+        let k = self.settings.k;
+        let c = &mut self.now.clip;
+        if let Some(i) = (0..c.fits.len()).find(|&i| {
+            let f = &c.fits[i];
+            f.source == source && f.k == k.min(f.model.num_bases()) && c.complete(i)
+        }) {
+            c.active = i;
+            self.inspector.coeff_override = None;
+            return;
+        }
+        // A new job replaces one running.
+        self.now.job = None;
+        c.drop_incomplete();
+        let known = c
+            .fits
+            .iter()
+            .find(|f| f.source == source)
+            .map(|f| f.model.clone());
+        let model = match (&source, known) {
+            (_, Some(m)) => m,
+            (ModelSource::Shipped, None) => self.shipped.clone(),
+            (ModelSource::File(p), None) => match FaceModel3d::load(p) {
+                Ok(m) => Arc::new(m),
+                Err(e) => {
+                    self.errors.push(format!("3D model: {e}"));
+                    return;
+                }
+            },
+            (ModelSource::OwnRobust | ModelSource::OwnPaper, None) => {
+                let task = worker::build_bases(&source, c.shapes(), c.camera(), self.wake.clone());
+                self.now.job = Some(ModelJob::Build { source, task });
+                return;
+            }
+            (ModelSource::Teaching(_), None) => return,
+        };
+        self.refit(source, model);
+    }
+
+    /// Shows a file dialog on a thread.
+    fn file_dialog(&mut self, purpose: Dialog) {
         if self.dialog.is_some() {
             return;
         }
-        let (tx, rx) = mpsc::channel();
-        let spawned = std::thread::Builder::new()
-            .name("facetrace-file-dialog".into())
-            .spawn(move || {
-                let d = rfd::AsyncFileDialog::new();
-                let f = match purpose {
-                    None => pollster::block_on(
-                        d.set_title("Open a video")
-                            .add_filter(
-                                "video",
-                                &["mp4", "m4v", "mov", "gif", "y4m", "avi", "webm", "mkv"],
-                            )
-                            .add_filter("any file", &["*"])
-                            .pick_file(),
-                    ),
-                    Some(e) => {
-                        let (name, exts) = e.suggestion();
-                        pollster::block_on(
-                            d.set_title("Export")
-                                .set_file_name(name)
-                                .add_filter(exts[0], exts)
-                                .save_file(),
+        let task = Task::spawn("file-dialog", self.wake.clone(), move |_| {
+            let d = rfd::AsyncFileDialog::new();
+            let f = match purpose {
+                Dialog::OpenVideo => pollster::block_on(
+                    d.set_title("Open a video")
+                        .add_filter(
+                            "video",
+                            &["mp4", "m4v", "mov", "gif", "y4m", "avi", "webm", "mkv"],
                         )
-                    }
-                };
-                let _ = tx.send(f.map(|h| h.path().to_path_buf()));
-            });
-        match spawned {
-            Ok(_) => self.dialog = Some((purpose, rx)),
-            Err(e) => self.errors.push(format!("cannot show a file dialog: {e}")),
-        }
+                        .add_filter("any file", &["*"])
+                        .pick_file(),
+                ),
+                Dialog::ModelFile => pollster::block_on(
+                    d.set_title("A 3D model (face3d file)")
+                        .add_filter("face3d", &["ftb", "json"])
+                        .add_filter("any file", &["*"])
+                        .pick_file(),
+                ),
+                Dialog::Export(e) => {
+                    let (name, exts) = e.suggestion();
+                    pollster::block_on(
+                        d.set_title("Export")
+                            .set_file_name(name)
+                            .add_filter(exts[0], exts)
+                            .save_file(),
+                    )
+                }
+            };
+            f.map(|h| h.path().to_path_buf())
+        });
+        self.dialog = Some((purpose, task));
     }
 
     /// Writes an export of the clip or of the frame shown.
     fn export(&mut self, what: Export, path: &std::path::Path) {
+        let c = &self.now.clip;
+        let note = format!("3D model: {}", c.fit_set().label());
         let done = match what {
-            Export::Track => export::write_track(&self.clip.cache.lock(), path)
-                .map(|n| format!("wrote {n} frames to {}", path.display())),
+            Export::Track => export::write_track(c, path)
+                .map(|n| format!("wrote {n} frames to {} ({note})", path.display())),
             Export::View => match &self.view3d.last_image {
                 Some(img) => img
                     .save(path)
@@ -261,20 +469,13 @@ impl App {
                     "no 3D view has been drawn yet".into(),
                 )),
             },
-            Export::Mesh => {
-                let c = self.clip.cache.lock();
-                let frame = c
-                    .frames
-                    .get(self.play.current)
-                    .and_then(|e| e.image.clone());
-                match (&self.view3d.last_mesh, frame) {
-                    (Some(m), Some(img)) => export::write_mesh(m, &img, path)
-                        .map(|_| format!("wrote {}", path.display())),
-                    _ => Err(crate::Error::Invalid(
-                        "no 3D face on the frame shown".into(),
-                    )),
-                }
-            }
+            Export::Mesh => match (&self.view3d.last_mesh, c.images.get(self.play.current)) {
+                (Some(m), Some(img)) => export::write_mesh(m, img, path, &note)
+                    .map(|_| format!("wrote {} ({note})", path.display())),
+                _ => Err(crate::Error::Invalid(
+                    "no 3D face on the frame shown".into(),
+                )),
+            },
         };
         match done {
             Ok(msg) => self.notice = Some(msg),
@@ -282,38 +483,38 @@ impl App {
         }
     }
 
-    fn apply(&mut self, ctx: &egui::Context, available: usize) {
+    fn apply(&mut self, available: usize) {
         for c in self.commands.take() {
             match c {
-                Command::Open(input) => self.open(ctx, input),
-                Command::OpenDialog => self.file_dialog(None),
-                Command::Export(e) => self.file_dialog(Some(e)),
+                Command::Open(input) => self.open(input),
+                Command::OpenDialog => self.file_dialog(Dialog::OpenVideo),
+                Command::ModelDialog => self.file_dialog(Dialog::ModelFile),
+                Command::Export(e) => self.file_dialog(Dialog::Export(e)),
                 Command::ExportTo(e, p) => self.export(e, &p),
-                Command::Retrack => {
-                    let input = self.clip.input.clone();
-                    self.open(ctx, input);
+                Command::StopTracking => {
+                    self.now.tracking.cancel();
+                    self.now.own_bases_after_tracking = false;
                 }
+                Command::CancelModelWork => {
+                    self.now.job = None;
+                    self.now.clip.drop_incomplete();
+                }
+                Command::Refit => self.use_model(self.model_source().clone()),
                 Command::DismissErrors => self.errors.clear(),
-                Command::UseModel(model) => {
-                    self.model = *model;
-                    self.settings.k = self.settings.k.min(self.model.num_bases());
-                    self.inspector.coeff_override = None;
-                    let input = self.clip.input.clone();
-                    self.open(ctx, input);
+                Command::UseModel(source) => self.use_model(source),
+                Command::UseBases(what, model) => {
+                    self.now.job = None;
+                    self.now.clip.drop_incomplete();
+                    self.refit(what, Arc::new(*model));
                 }
                 other => self.play.apply(&other, available),
             }
         }
     }
 
-    fn top_bar(
-        &mut self,
-        ui: &mut egui::Ui,
-        name: &str,
-        progress: Option<f32>,
-        done: bool,
-        n: usize,
-    ) {
+    fn top_bar(&mut self, ui: &mut egui::Ui) {
+        let n = &self.now;
+        let c = &n.clip;
         ui.horizontal(|ui| {
             if ui.button("Open video…").clicked() {
                 self.commands.push(Command::OpenDialog);
@@ -323,9 +524,9 @@ impl App {
             }
             if !self.settings.recent_files.is_empty() {
                 ui.menu_button("Recent", |ui| {
-                    for p in self.settings.recent_files.clone() {
+                    for p in &self.settings.recent_files {
                         if ui.button(p.display().to_string()).clicked() {
-                            self.commands.push(Command::Open(Input::File(p)));
+                            self.commands.push(Command::Open(Input::File(p.clone())));
                             ui.close();
                         }
                     }
@@ -345,10 +546,11 @@ impl App {
                     }
                 }
             });
+            model_menu(ui, c, &mut self.commands);
             ui.separator();
-            ui.strong(name);
-            if let Some(n) = &self.notice {
-                ui.colored_label(egui::Color32::from_rgb(120, 200, 120), n);
+            ui.strong(&c.name);
+            if let Some(msg) = &self.notice {
+                ui.colored_label(egui::Color32::from_rgb(120, 200, 120), msg);
             }
             if self.dialog.is_some() {
                 ui.spinner();
@@ -358,9 +560,10 @@ impl App {
                 ui.spinner();
                 ui.label("opening…");
             }
-            if !done {
-                let text = format!("tracking: {n} frames");
-                match progress {
+            let frames = c.frames.len();
+            if !c.tracking_done {
+                let text = format!("tracking: {frames} frames");
+                match c.progress() {
                     Some(p) => {
                         ui.add(egui::ProgressBar::new(p).desired_width(140.0).text(text));
                     }
@@ -370,10 +573,34 @@ impl App {
                     }
                 }
                 if ui.button("Stop tracking").clicked() {
-                    self.clip.cancel();
+                    self.commands.push(Command::StopTracking);
                 }
             } else {
-                ui.label(format!("{n} frames tracked"));
+                ui.label(format!("{frames} frames tracked"));
+            }
+            if let Some(job) = &n.job {
+                let (text, progress) = match job {
+                    ModelJob::Build { source, task } => (
+                        format!(
+                            "building {}: {}",
+                            source.label(),
+                            task.progress().map_or("starting", |p| p.1)
+                        ),
+                        task.progress().map_or(0.0, |p| p.0),
+                    ),
+                    ModelJob::Refit { set, .. } => (
+                        format!("fitting every frame with {}", c.fits[*set].label()),
+                        c.fits[*set].frames.len() as f32 / frames.max(1) as f32,
+                    ),
+                };
+                ui.add(
+                    egui::ProgressBar::new(progress)
+                        .desired_width(220.0)
+                        .text(text),
+                );
+                if ui.button("cancel").clicked() {
+                    self.commands.push(Command::CancelModelWork);
+                }
             }
             let mut sorted: Vec<f32> = self.frame_ms.iter().copied().collect();
             sorted.sort_by(f32::total_cmp);
@@ -387,6 +614,101 @@ impl App {
             }
         });
     }
+
+    /// Counts what was on screen while playing, and when the frame changed.
+    fn count_shown(&mut self, moved: bool, with_image: bool, with_face: bool) {
+        if !self.play.playing {
+            self.frame_changes.clear();
+            return;
+        }
+        self.stats.drawn += 1;
+        self.stats.with_image += with_image as usize;
+        self.stats.with_face += with_face as usize;
+        if moved {
+            let t = Instant::now();
+            self.frame_changes.push_back(t);
+            while self
+                .frame_changes
+                .front()
+                .is_some_and(|f| t.duration_since(*f).as_secs_f64() > 1.0)
+            {
+                self.frame_changes.pop_front();
+            }
+        }
+    }
+}
+
+/// Opens `input` for tracking with the shipped model (the clip's own bases follow).
+fn load(input: Input, shipped: &Arc<FaceModel3d>, k: usize, budget: usize, wake: Wake) -> Loaded {
+    let fits = FitSet::new(ModelSource::Shipped, shipped.clone(), k);
+    Loaded {
+        tracking: worker::track(input.clone(), &fits, wake.clone()),
+        frames: FrameServer::start(input.clone(), wake),
+        clip: Clip::new(input, fits, budget),
+        job: None,
+        own_bases_after_tracking: true,
+    }
+}
+
+/// Takes tracked frames into the clip.
+fn take_in_tracking(n: &mut Loaded) {
+    for item in n.tracking.poll() {
+        match item {
+            Tracked::Opened { fps, size, total } => {
+                (n.clip.fps, n.clip.size, n.clip.total) = (fps, size, total);
+            }
+            Tracked::Frame(f) => {
+                let (result, image, truth) = *f;
+                n.clip.push(result, image, truth);
+            }
+        }
+    }
+    if let Some(r) = n.tracking.result().filter(|_| !n.clip.tracking_done) {
+        n.clip.tracking_done = true;
+        n.clip.error = match r {
+            Ok(Ok(None)) => None,
+            Ok(Ok(Some(e))) => Some(format!("decoding stopped: {e}")),
+            Ok(Err(e)) | Err(e) => Some(e.clone()),
+        };
+    }
+}
+
+/// The model selector: the clip's own bases, the paper's NRSfM on the clip, the shipped model,
+/// a file, and any bases the teaching views made.
+fn model_menu(ui: &mut egui::Ui, c: &Clip, out: &mut Commands) {
+    let current = c.fit_set();
+    ui.add_enabled_ui(c.tracking_done, |ui| {
+        ui.menu_button(format!("3D model: {}", current.label()), |ui| {
+            let mut choices = vec![
+                ModelSource::OwnRobust,
+                ModelSource::OwnPaper,
+                ModelSource::Shipped,
+            ];
+            for f in &c.fits {
+                if !choices.contains(&f.source) {
+                    choices.push(f.source.clone());
+                }
+            }
+            for s in choices {
+                let fitted = c.fits.iter().any(|f| f.source == s);
+                let label = format!(
+                    "{}{}",
+                    s.label(),
+                    if fitted { "" } else { " (builds and fits)" }
+                );
+                if ui.selectable_label(current.source == s, label).clicked() {
+                    out.push(Command::UseModel(s));
+                    ui.close();
+                }
+            }
+            if ui.button("a file…").clicked() {
+                out.push(Command::ModelDialog);
+                ui.close();
+            }
+        })
+        .response
+        .on_disabled_hover_text("available once tracking has ended");
+    });
 }
 
 impl eframe::App for App {
@@ -395,26 +717,25 @@ impl eframe::App for App {
         let ctx = ui.ctx().clone();
         self.poll(&ctx);
         timeline::keys(&ctx, &mut self.commands);
-        let cache = self.clip.cache.clone();
-        let mut c = cache.lock();
-        let available = c.frames.len();
+        let available = self.now.clip.frames.len();
         let dt = ctx.input(|i| i.stable_dt).min(0.1) as f64;
-        self.play.tick(
+        let c = &self.now.clip;
+        let moved = self.play.tick(
             dt,
             if c.fps > 0.0 { c.fps } else { 25.0 },
             available,
-            c.done,
+            c.tracking_done,
         );
         self.play.current = self.play.current.min(available.saturating_sub(1));
-        c.playhead = self.play.current;
-        let entry = c.frames.get(self.play.current);
-        if entry.is_some_and(|e| e.image.is_none()) {
-            self.clip.request_image(self.play.current);
+        let current = self.play.current;
+        {
+            let n = &mut self.now;
+            n.clip.images.set_playhead(current);
+            let bytes = n.clip.frame_bytes();
+            n.frames.update(&mut n.clip.images, available, bytes);
         }
-        let (name, progress, done) = (c.name.clone(), c.progress(), c.done);
-        egui::Panel::top("top bar").show(ui, |ui| {
-            self.top_bar(ui, &name, progress, done, available);
-        });
+        egui::Panel::top("top bar").show(ui, |ui| self.top_bar(ui));
+        let c = &self.now.clip;
         let mut banner: Vec<String> = self.errors.clone();
         if let Some(e) = &c.error {
             banner.push(format!(
@@ -422,7 +743,7 @@ impl eframe::App for App {
                 c.name
             ));
         }
-        if c.done && available > 0 && c.tracked() == 0 {
+        if c.tracking_done && available > 0 && c.tracked() == 0 {
             banner.push(format!("{}: no face found in any frame", c.name));
         }
         if !banner.is_empty() {
@@ -435,6 +756,7 @@ impl eframe::App for App {
                 }
             });
         }
+        let fps_shown = self.display_fps().filter(|_| self.play.playing);
         egui::Panel::bottom("timeline").show(ui, |ui| {
             timeline::ui(
                 ui,
@@ -442,6 +764,7 @@ impl eframe::App for App {
                 available,
                 c.total,
                 c.fps,
+                fps_shown,
                 &mut self.commands,
             );
         });
@@ -449,66 +772,77 @@ impl eframe::App for App {
             .resizable(true)
             .default_size(170.0)
             .show(ui, |ui| {
-                plot::ui(ui, &c, self.play.current, &mut self.commands);
+                plot::ui(ui, c, current, &mut self.commands);
             });
-        let fit = entry.and_then(|e| {
-            self.inspector
-                .fit_for(&self.model, self.clip_id, c.k, e, self.settings.k)
+        let record = c.frames.get(current);
+        let camera = c.camera();
+        let fit = record.and_then(|r| {
+            self.inspector.fit_for(
+                c.fit_set(),
+                (self.clip_id, c.active),
+                &camera,
+                r,
+                self.settings.k,
+            )
         });
         self.rms_readout = match &fit {
             Some(Ok(f)) => Some(f.rms_px),
             _ => None,
         };
+        let refitting = self.now.job.is_some();
         egui::Panel::right("inspector")
             .resizable(true)
             .default_size(260.0)
             .show(ui, |ui| {
                 self.inspector.ui(
                     ui,
-                    &self.model,
-                    c.k,
-                    entry,
+                    c.fit_set(),
+                    record,
                     fit.as_ref(),
+                    refitting || !c.tracking_done,
                     &mut self.settings,
                     &mut self.commands,
                 );
             });
+        let image = c.images.get(current);
+        let mut face_shown = false;
         egui::CentralPanel::default().show(ui, |ui| {
             let clip_id = self.clip_id;
-            let (video, view3d, settings, model) = (
-                &mut self.video,
-                &mut self.view3d,
-                &mut self.settings,
-                &self.model,
-            );
+            let (video, view3d, settings) = (&mut self.video, &mut self.view3d, &mut self.settings);
             let over = self.inspector.coeff_override;
+            let model = &c.fit_set().model;
             ui.columns(2, |cols| {
-                video.ui(&mut cols[0], entry, clip_id, settings);
-                let input = match (entry, &fit) {
-                    (Some(e), Some(Ok(f))) => {
-                        let shape = e.result.track.shape.as_ref();
-                        shape
-                            .zip(e.image.as_ref())
-                            .map(|(s, image)| view3d::Face3dInput {
-                                image,
-                                shape2d: s,
-                                fit: f,
-                                coeff_override: over,
-                                key: (clip_id, e.result.index),
-                            })
+                video.ui(
+                    &mut cols[0],
+                    record,
+                    image,
+                    c.images.failure(current),
+                    clip_id,
+                    settings,
+                );
+                let input = match (record, &fit, image) {
+                    (Some(r), Some(Ok(f)), Some(image)) => {
+                        r.track.shape.as_ref().map(|s| view3d::Face3dInput {
+                            image,
+                            shape2d: s,
+                            fit: f,
+                            camera,
+                            coeff_override: over,
+                            key: [clip_id, c.active, r.index],
+                        })
                     }
                     _ => None,
                 };
-                view3d.ui(&mut cols[1], model, input, settings);
+                face_shown = view3d.ui(&mut cols[1], model, input, settings);
             });
         });
         if self.teach.open {
-            if let Some(model) = self.teach.ui(&ctx, &c, self.clip_id, self.play.current) {
-                self.commands.push(Command::UseModel(Box::new(model)));
+            if let Some((what, model)) = self.teach.ui(&ctx, c, self.clip_id, current, &self.wake) {
+                self.commands.push(Command::UseBases(what, Box::new(model)));
             }
         }
-        drop(c);
-        self.apply(&ctx, available);
+        self.count_shown(moved, image.is_some(), face_shown);
+        self.apply(available);
         if self.play.playing {
             ctx.request_repaint();
         }

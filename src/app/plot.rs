@@ -1,10 +1,10 @@
-//! RMS reprojection error per frame, one curve per basis count the worker fits, with a cursor
+//! RMS reprojection error per frame with the 3D model in use, one curve per basis count fitted, with a cursor
 //! at the current frame; clicking the plot seeks there. On a synthetic clip, beside it, the
 //! errors against the truth: landmark NME and head-pose error.
 
+use super::clip::Clip;
 use super::commands::{Command, Commands};
-use super::state::ClipCache;
-use crate::synth::score::FrameError;
+use crate::synth::score::pose_error;
 use eframe::egui;
 use egui_plot::{Legend, Line, Plot, PlotPoints, VLine};
 
@@ -65,40 +65,44 @@ fn series_plot(
     }
 }
 
-pub fn ui(ui: &mut egui::Ui, clip: &ClipCache, current: usize, out: &mut Commands) {
-    let rms: Vec<(String, Vec<Vec<[f64; 2]>>)> = clip
-        .curve_ks
-        .iter()
-        .enumerate()
-        .map(|(j, &k)| {
-            let name = if k == clip.k {
-                format!("k = {k} (tracked)")
+pub fn ui(ui: &mut egui::Ui, clip: &Clip, current: usize, out: &mut Commands) {
+    let fits = clip.fit_set();
+    let mut order: Vec<usize> = (0..fits.curve_ks.len()).collect();
+    order.sort_by_key(|&j| fits.curve_ks[j]);
+    let rms: Vec<(String, Vec<Vec<[f64; 2]>>)> = order
+        .into_iter()
+        .map(|j| {
+            let k = fits.curve_ks[j];
+            let name = if k == fits.k {
+                format!("k = {k} (in use)")
             } else {
                 format!("k = {k}")
             };
-            let values = clip
+            let values = fits
                 .frames
                 .iter()
-                .map(|e| e.curve_rms.get(j).copied().flatten().map(f64::from));
+                .map(|o| o.curve_rms.get(j).copied().flatten().map(f64::from));
             (name, runs(values))
         })
         .collect();
     let n = clip.total.unwrap_or(clip.frames.len()).max(1);
-    if clip.frames.first().is_none_or(|e| e.truth.is_none()) {
+    if clip.frames.first().is_none_or(|f| f.truth.is_none()) {
         series_plot(ui, "rms per frame", "RMS px", rms, n, current, out);
         return;
     }
-    let series = |f: fn(&FrameError) -> Option<f32>, scale: f64| {
-        runs(clip.frames.iter().map(|e| {
-            e.truth
-                .as_ref()
-                .and_then(|(_, err)| f(err))
-                .map(|v| scale * v as f64)
-        }))
-    };
+    let nme = runs(clip.frames.iter().map(|f| {
+        let truth = f.truth.as_ref()?.landmarks.as_ref()?;
+        Some(100.0 * crate::metrics::nme(f.track.shape.as_ref()?, truth) as f64)
+    }));
+    let pose = runs(
+        clip.frames
+            .iter()
+            .zip(&fits.frames)
+            .map(|(f, o)| Some(pose_error(o.fit.as_ref()?, f.truth.as_ref()?).0 as f64)),
+    );
     let truth = vec![
-        ("landmark NME %".to_string(), series(|e| e.nme, 100.0)),
-        ("pose error °".to_string(), series(|e| e.rotation_deg, 1.0)),
+        ("landmark NME %".to_string(), nme),
+        ("pose error °".to_string(), pose),
     ];
     ui.columns(2, |cols| {
         series_plot(

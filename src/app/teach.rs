@@ -7,17 +7,17 @@
 //!   W with the rank cut 3(m + 1), the G-fit residual, the per-frame rotations and coefficients,
 //!   and the 3D mean shape from three sides; paper and robust methods side by side.
 
-use super::state::{ClipCache, Entry};
+use super::clip::{Clip, FrameRecord, ModelSource};
+use super::task::{Task, Wake};
 use crate::asm::trace::{shape_of, SearchTrace, TraceStep};
 use crate::asm::{search_traced, AsmModel, SearchOptions};
-use crate::camera::Camera;
 use crate::fit::angles_of;
 use crate::nrsfm::{self, Method, Reconstruction};
 use crate::shape::{Shape, CONTOURS};
 use eframe::egui;
 use egui::{Color32, Pos2, Rect, Stroke};
 use egui_plot::{Legend, Line, Plot, PlotPoints, VLine};
-use std::sync::{Arc, Mutex};
+use std::sync::Arc;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Tab {
@@ -27,12 +27,7 @@ pub enum Tab {
 }
 
 /// An NRSfM run on a thread: its progress and, once done, its result.
-#[derive(Default)]
-struct Build {
-    progress: f64,
-    stage: String,
-    result: Option<Result<Reconstruction, String>>,
-}
+type Build = Task<(), Result<Reconstruction, String>>;
 
 pub struct Teach {
     pub open: bool,
@@ -51,9 +46,9 @@ pub struct Teach {
     pub perspective: bool,
     /// Anchor the bases on the skull points (off: the bases as factorised, as in the paper).
     pub skull_anchor: bool,
-    builds: [Option<Arc<Mutex<Build>>>; 2],
-    /// Stops the running builds (both share it).
-    build_cancel: nrsfm::CancelFlag,
+    builds: [Option<Build>; 2],
+    /// Builds started so far (tells their bases apart in the model selector).
+    build_count: usize,
 }
 
 impl Default for Teach {
@@ -73,7 +68,7 @@ impl Default for Teach {
             perspective: true,
             skull_anchor: false,
             builds: [None, None],
-            build_cancel: nrsfm::CancelFlag::default(),
+            build_count: 0,
         }
     }
 }
@@ -92,18 +87,22 @@ impl Teach {
 
     /// Whether both NRSfM builds have finished (with a result or an error).
     pub fn builds_done(&self) -> bool {
-        self.builds.iter().all(|b| {
-            b.as_ref()
-                .is_some_and(|b| b.lock().is_ok_and(|b| b.result.is_some()))
-        })
+        self.builds
+            .iter()
+            .all(|b| b.as_ref().is_some_and(Task::finished))
     }
 
     /// The traces of frame `key`, searched from a detector-like start (the mean shape filling
     /// the box of the tracked landmarks, or the detector's box where it ran).
-    fn traces_for(&mut self, key: (usize, usize), e: &Entry) -> Option<&[SearchTrace; 2]> {
+    fn traces_for(
+        &mut self,
+        key: (usize, usize),
+        e: &FrameRecord,
+        image: Option<&Arc<image::RgbImage>>,
+    ) -> Option<&[SearchTrace; 2]> {
         if self.traces.as_ref().is_none_or(|(k, _)| *k != key) {
-            let image = e.image.as_ref()?;
-            let init = match (&e.result.track.face_box, &e.result.track.shape) {
+            let image = image?;
+            let init = match (&e.track.face_box, &e.track.shape) {
                 (Some(b), _) => self.model.shape_in_box(b),
                 (None, Some(s)) => {
                     let (lo, hi) = bounds(&s.0);
@@ -121,14 +120,18 @@ impl Teach {
         self.traces.as_ref().map(|(_, t)| t)
     }
 
-    /// Draws the window; returns a 3D model the user chose to fit with.
+    /// Draws the window; returns bases the user chose to fit with, and what they are.
     pub fn ui(
         &mut self,
         ctx: &egui::Context,
-        clip: &ClipCache,
+        clip: &Clip,
         clip_id: usize,
         current: usize,
-    ) -> Option<crate::face3d::FaceModel3d> {
+        wake: &Wake,
+    ) -> Option<(ModelSource, crate::face3d::FaceModel3d)> {
+        for b in self.builds.iter_mut().flatten() {
+            b.poll();
+        }
         let mut open = self.open;
         let mut chosen = None;
         egui::Window::new("Teaching views")
@@ -144,23 +147,24 @@ impl Teach {
                 match self.tab {
                     Tab::Asm => self.asm_ui(ui, clip, clip_id, current),
                     Tab::Modes => self.modes_ui(ui),
-                    Tab::Nrsfm => chosen = self.nrsfm_ui(ui, clip),
+                    Tab::Nrsfm => chosen = self.nrsfm_ui(ui, clip, wake),
                 }
             });
         self.open = open;
         chosen
     }
 
-    fn asm_ui(&mut self, ui: &mut egui::Ui, clip: &ClipCache, clip_id: usize, current: usize) {
+    fn asm_ui(&mut self, ui: &mut egui::Ui, clip: &Clip, clip_id: usize, current: usize) {
         let Some(e) = clip.frames.get(current) else {
             ui.label("no frame yet");
             return;
         };
-        let Some(traces) = self.traces_for((clip_id, current), e).cloned() else {
+        let image = clip.images.get(current);
+        let Some(traces) = self.traces_for((clip_id, current), e, image).cloned() else {
             ui.label("no face on this frame (or its image is being decoded)");
             return;
         };
-        if let (None, Some(img)) = (&self.frame_tex, &e.image) {
+        if let (None, Some(img)) = (&self.frame_tex, image) {
             let ci = super::video_panel::color_image(img);
             self.frame_tex = Some(ui.ctx().load_texture(
                 "teaching frame",
@@ -168,10 +172,7 @@ impl Teach {
                 egui::TextureOptions::LINEAR,
             ));
         }
-        let frame = self
-            .frame_tex
-            .clone()
-            .zip(e.image.as_ref().map(|i| i.dimensions()));
+        let frame = self.frame_tex.clone().zip(image.map(|i| i.dimensions()));
         ui.add(egui::Slider::new(&mut self.landmark, 0..=67).text("landmark"));
         let (step, landmark) = (&mut self.step, self.landmark);
         ui.columns(2, |cols| {
@@ -281,10 +282,11 @@ impl Teach {
     fn nrsfm_ui(
         &mut self,
         ui: &mut egui::Ui,
-        clip: &ClipCache,
-    ) -> Option<crate::face3d::FaceModel3d> {
+        clip: &Clip,
+        wake: &Wake,
+    ) -> Option<(ModelSource, crate::face3d::FaceModel3d)> {
         let mut chosen = None;
-        let shapes: Vec<Option<Shape>> = clip.frames.iter().map(|e| e.result.track.shape).collect();
+        let shapes: Vec<Option<Shape>> = clip.shapes();
         let tracked = shapes.iter().flatten().count();
         ui.horizontal(|ui| {
             ui.label(format!(
@@ -306,64 +308,65 @@ impl Teach {
                      landmarks fixed on the face; a tracked contour lies on the silhouette and \
                      its errors then go into the pose. Off: the bases as factorised (the paper)",
                 );
-            let running = self
-                .builds
-                .iter()
-                .flatten()
-                .any(|b| b.lock().is_ok_and(|b| b.result.is_none()));
+            let running = self.builds.iter().flatten().any(|b| !b.finished());
             if running {
                 if ui.button("cancel").clicked() {
-                    self.build_cancel.cancel();
+                    // Dropping a task cancels it.
                     self.builds = [None, None];
                 }
             } else if ui
                 .button("build the bases from this track (paper and robust)")
                 .clicked()
             {
-                self.build_cancel = nrsfm::CancelFlag::default();
-                let options = nrsfm::Options {
-                    camera: self
-                        .perspective
-                        .then(|| Camera::from_frame_size(clip.size.0, clip.size.1)),
-                    skull_anchor: self.skull_anchor,
-                    cancel: self.build_cancel.clone(),
-                    ..nrsfm::Options::default()
-                };
+                self.build_count += 1;
                 for (k, method) in [Method::Paper, Method::Robust].into_iter().enumerate() {
-                    self.builds[k] = Some(spawn_build(
-                        shapes.clone(),
-                        self.bases,
-                        method,
-                        options.clone(),
-                    ));
+                    let (shapes, bases) = (shapes.clone(), self.bases);
+                    let (perspective, skull_anchor) = (self.perspective, self.skull_anchor);
+                    let camera = clip.camera();
+                    self.builds[k] = Some(Task::spawn("nrsfm", wake.clone(), move |rep| {
+                        let options = nrsfm::Options {
+                            camera: perspective.then_some(camera),
+                            skull_anchor,
+                            cancel: rep.cancel_flag().into(),
+                            ..nrsfm::Options::default()
+                        };
+                        super::worker::factorize(&shapes, bases, method, &options, rep)
+                    }));
                 }
             }
         });
-        let builds: Vec<Option<Arc<Mutex<Build>>>> = self.builds.to_vec();
+        let build = self.build_count;
         ui.columns(2, |cols| {
-            for (k, (col, b)) in cols.iter_mut().zip(builds).enumerate() {
-                col.strong(if k == 0 { "paper" } else { "robust" });
+            for (k, (col, b)) in cols.iter_mut().zip(&self.builds).enumerate() {
+                let method = if k == 0 { "paper" } else { "robust" };
+                col.strong(method);
                 let Some(b) = b else {
                     col.label("not built yet");
                     continue;
                 };
-                let b = b.lock().unwrap_or_else(|e| e.into_inner());
-                match &b.result {
+                match b.result() {
                     None => {
-                        col.add(egui::ProgressBar::new(b.progress as f32).text(b.stage.clone()));
+                        let (f, stage) = b.progress().unwrap_or((0.0, "starting"));
+                        col.add(egui::ProgressBar::new(f).text(stage));
                     }
-                    Some(Err(e)) => {
+                    Some(Err(e)) | Some(Ok(Err(e))) => {
                         col.colored_label(Color32::from_rgb(230, 90, 80), e);
                     }
-                    Some(Ok(rec)) => {
+                    Some(Ok(Ok(rec))) => {
                         if col
-                            .button("fit with these bases")
-                            .on_hover_text(
-                                "re-tracks the clip with this model instead of the shipped one",
+                            .add_enabled(
+                                clip.tracking_done,
+                                egui::Button::new("fit with these bases"),
                             )
+                            .on_hover_text("refits every frame with these bases")
+                            .on_disabled_hover_text("once tracking has ended")
                             .clicked()
                         {
-                            chosen = Some(rec.model.clone());
+                            let what = format!(
+                                "{method} NRSfM, m = {} (build {build})",
+                                rec.model.num_bases()
+                            );
+                            chosen = Some((ModelSource::Teaching(what), rec.model.clone()));
                         }
                         reconstruction_ui(col, rec, k);
                     }
@@ -372,36 +375,6 @@ impl Teach {
         });
         chosen
     }
-}
-
-fn spawn_build(
-    shapes: Vec<Option<Shape>>,
-    bases: usize,
-    method: Method,
-    options: nrsfm::Options,
-) -> Arc<Mutex<Build>> {
-    let build = Arc::new(Mutex::new(Build::default()));
-    let b2 = build.clone();
-    let spawned = std::thread::Builder::new()
-        .name("facetrace-nrsfm".into())
-        .spawn(move || {
-            let r = nrsfm::Measurements::from_shapes(&shapes)
-                .and_then(|w| {
-                    nrsfm::factorize_with(&w, bases, method, &options, &mut |p| {
-                        if let Ok(mut b) = b2.lock() {
-                            (b.progress, b.stage) = (p.fraction, p.stage);
-                        }
-                    })
-                })
-                .map_err(|e| e.to_string());
-            if let Ok(mut b) = b2.lock() {
-                b.result = Some(r);
-            }
-        });
-    if let Err(e) = spawned {
-        build.lock().expect("not shared yet").result = Some(Err(e.to_string()));
-    }
-    build
 }
 
 fn reconstruction_ui(ui: &mut egui::Ui, rec: &Reconstruction, k: usize) {

@@ -93,6 +93,7 @@ pub fn ui(
     available: usize,
     total: Option<usize>,
     fps: f64,
+    shown_fps: Option<f64>,
     out: &mut Commands,
 ) {
     ui.horizontal(|ui| {
@@ -125,12 +126,16 @@ pub fn ui(
         let slider = egui::Slider::new(&mut f, 0..=max.max(1))
             .text("frame")
             .clamping(egui::SliderClamping::Always);
-        ui.spacing_mut().slider_width = (ui.available_width() - 260.0).max(80.0);
+        ui.spacing_mut().slider_width = (ui.available_width() - 420.0).max(80.0);
         if ui.add_enabled(available > 0, slider).changed() {
             out.push(Command::Seek(f.min(max)));
         }
         let t = play.current as f64 / fps.max(1.0);
         let of = total.map_or_else(|| format!("{available}+"), |t| t.to_string());
         ui.monospace(format!("{t:6.2} s  {}/{of}", play.current));
+        if let Some(f) = shown_fps {
+            ui.small(format!("playing at {f:.1} fps (clip {fps:.1})"))
+                .on_hover_text("frames shown per second over the last second");
+        }
     });
 }

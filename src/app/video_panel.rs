@@ -2,7 +2,8 @@
 //! (unsmoothed) shape, the truth of a synthetic clip, and whether the face was tracked, lost or
 //! re-detected.
 
-use super::state::{Entry, Settings};
+use super::clip::FrameRecord;
+use super::state::Settings;
 use crate::shape::{Shape, CONTOURS};
 use eframe::egui;
 use egui::{Color32, Pos2, Rect, Stroke, TextureHandle, TextureOptions};
@@ -11,6 +12,8 @@ use egui::{Color32, Pos2, Rect, Stroke, TextureHandle, TextureOptions};
 #[derive(Default)]
 pub struct VideoPanel {
     texture: Option<(usize, usize, TextureHandle)>,
+    /// The last frame size seen (a frame not decoded yet keeps the layout).
+    size: (u32, u32),
 }
 
 /// An RGB image as egui's colour image.
@@ -23,7 +26,9 @@ impl VideoPanel {
     pub fn ui(
         &mut self,
         ui: &mut egui::Ui,
-        entry: Option<&Entry>,
+        entry: Option<&FrameRecord>,
+        image: Option<&std::sync::Arc<image::RgbImage>>,
+        failure: Option<&str>,
         clip_id: usize,
         s: &mut Settings,
     ) {
@@ -37,7 +42,7 @@ impl VideoPanel {
                     .on_hover_text("the exact landmarks the synthetic clip was drawn with");
             }
             if let Some(e) = entry {
-                let t = &e.result.track;
+                let t = &e.track;
                 let (text, colour) = match (&t.shape, t.detected) {
                     (None, _) => ("LOST: no face".to_string(), Color32::from_rgb(230, 70, 60)),
                     (Some(_), true) => (
@@ -56,12 +61,12 @@ impl VideoPanel {
             ui.centered_and_justified(|ui| ui.label("waiting for the first frame…"));
             return;
         };
-        let index = e.result.index;
+        let index = e.index;
         let stale = self
             .texture
             .as_ref()
             .is_none_or(|(c, i, _)| *c != clip_id || *i != index);
-        if let (true, Some(image)) = (stale, &e.image) {
+        if let (true, Some(image)) = (stale, image) {
             let img = color_image(image);
             match &mut self.texture {
                 Some((c, i, tex)) => {
@@ -76,14 +81,20 @@ impl VideoPanel {
                 }
             }
         }
-        let (w, h) = (e.size.0 as f32, e.size.1 as f32);
+        let size = image.map_or((self.size.0 as f32, self.size.1 as f32), |i| {
+            (i.width() as f32, i.height() as f32)
+        });
+        if let Some(i) = image {
+            self.size = i.dimensions();
+        }
+        let (w, h) = (size.0.max(1.0), size.1.max(1.0));
         let avail = ui.available_size();
         let scale = (avail.x / w).min(avail.y / h).max(0.05);
         let size = egui::vec2(w * scale, h * scale);
         let (rect, _) = ui.allocate_exact_size(avail, egui::Sense::hover());
         let rect = Rect::from_center_size(rect.center(), size);
         let painter = ui.painter_at(rect);
-        match (&self.texture, e.image.is_some() || !stale) {
+        match (&self.texture, image.is_some() || !stale) {
             (Some((_, _, tex)), true) => {
                 painter.image(
                     tex.id(),
@@ -92,22 +103,29 @@ impl VideoPanel {
                     Color32::WHITE,
                 );
             }
-            // Out of the image budget: the loader is decoding it again.
+            // Not decoded yet (the frame server is on it), or it cannot be: say why.
             _ => {
                 painter.rect_filled(rect, 0.0, Color32::from_gray(20));
+                let (text, colour) = match failure {
+                    Some(why) => (
+                        format!("frame {index} cannot be decoded: {why}"),
+                        Color32::from_rgb(230, 90, 80),
+                    ),
+                    None => ("decoding the frame…".to_string(), Color32::GRAY),
+                };
                 painter.text(
                     rect.center(),
                     egui::Align2::CENTER_CENTER,
-                    "decoding the frame…",
+                    text,
                     egui::FontId::proportional(14.0),
-                    Color32::GRAY,
+                    colour,
                 );
             }
         }
         // Pixel centres (0-based) to screen.
         let to_screen =
             |p: glam::Vec2| rect.min + egui::vec2((p.x + 0.5) * scale, (p.y + 0.5) * scale);
-        let t = &e.result.track;
+        let t = &e.track;
         if s.show_box {
             if let Some(b) = &t.face_box {
                 let r = Rect::from_min_size(
@@ -134,7 +152,7 @@ impl VideoPanel {
                 );
             }
         }
-        if let Some(truth) = e.truth.as_ref().and_then(|(t, _)| t.landmarks.as_ref()) {
+        if let Some(truth) = e.truth.as_ref().and_then(|t| t.landmarks.as_ref()) {
             if s.show_truth {
                 draw_shape(
                     &painter,

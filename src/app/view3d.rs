@@ -18,10 +18,12 @@ pub struct Face3dInput<'a> {
     pub image: &'a image::RgbImage,
     pub shape2d: &'a Shape,
     pub fit: &'a FrameFit,
+    /// The clip's camera (the camera view draws through it).
+    pub camera: Camera,
     /// Basis `i` with coefficient value `v` replacing the fitted one (inspector).
     pub coeff_override: Option<(usize, f32)>,
-    /// Tells clips and frames apart for the render cache.
-    pub key: (usize, usize),
+    /// Tells clips, fit sets and frames apart for the render cache.
+    pub key: [usize; 3],
 }
 
 struct Target {
@@ -83,13 +85,14 @@ impl View3d {
         }
     }
 
+    /// Draws the view; returns whether it shows the frame's 3D face.
     pub fn ui(
         &mut self,
         ui: &mut egui::Ui,
         model: &FaceModel3d,
         input: Option<Face3dInput<'_>>,
         s: &mut Settings,
-    ) {
+    ) -> bool {
         ui.horizontal_wrapped(|ui| {
             ui.selectable_value(&mut s.mode, Mode3d::Textured, "textured");
             ui.selectable_value(&mut s.mode, Mode3d::Shaded, "shaded");
@@ -132,7 +135,7 @@ impl View3d {
                 egui::FontId::proportional(14.0),
                 Color32::GRAY,
             );
-            return;
+            return false;
         };
         let ppp = ui.ctx().pixels_per_point();
         // Whole multiples of 8 px, so resizing the panel does not re-create the target often.
@@ -143,6 +146,7 @@ impl View3d {
         } else {
             self.error = None;
         }
+        let shown = self.error.is_none() && self.texture.is_some();
         match (&self.texture, &self.error) {
             (_, Some(e)) => {
                 painter.text(
@@ -181,6 +185,7 @@ impl View3d {
                 Color32::from_gray(160),
             );
         }
+        shown
     }
 
     fn render(
@@ -193,8 +198,9 @@ impl View3d {
         ctx: &egui::Context,
     ) -> Result<(), String> {
         let key: Vec<u64> = vec![
-            input.key.0 as u64,
-            input.key.1 as u64,
+            input.key[0] as u64,
+            input.key[1] as u64,
+            input.key[2] as u64,
             s.mode as u64,
             s.basis as u64,
             s.wireframe as u64,
@@ -237,7 +243,7 @@ impl View3d {
         let m = mesh::build(&shape, input.shape2d, frame_size, &opts).map_err(|e| e.to_string())?;
         let view = if s.camera_view {
             View::Camera {
-                camera: Camera::from_frame_size(frame_size.0, frame_size.1),
+                camera: input.camera,
                 frame_size,
             }
         } else {

@@ -1,20 +1,21 @@
-//! Tracking ahead of playback on a thread: decode, track, fit (the pipeline's k and the extra
-//! k curves of the RMS plot), pushing each frame into the shared [`ClipCache`]. Cancelled through
-//! a flag checked between frames; dropping the [`Worker`] cancels it.
+//! The app's background work, each a [`Task`]: tracking a clip on the library's pipeline,
+//! factorising a clip's own bases (NRSfM), and refitting every frame with another model or k.
+//! Each sends what it makes; the UI takes it into the [`super::clip::Clip`] it owns.
 
-use super::state::{Entry, Shared};
+use super::clip::{FitSet, ModelSource};
+use super::task::{Reporter, Task, Wake};
+use crate::asm::AsmModel;
 use crate::camera::Camera;
-use crate::face3d::FaceModel3d;
-use crate::fit::{pose_and_coeffs, FitOptions, FrameFit};
-use crate::pipeline::Pipeline;
-use crate::synth::score::compare;
-use crate::synth::{Synth, SynthOptions, SynthSource};
+use crate::fit::FitOptions;
+use crate::nrsfm::{self, Method, Reconstruction};
+use crate::pipeline::{self, FitOutcome, FitStage, FrameResult, Pipeline};
+use crate::shape::Shape;
+use crate::synth::{FrameTruth, Synth, SynthOptions, SynthSource};
+use crate::track::{Tracker, TrackerOptions};
 use crate::video::{self, FrameSource};
+use image::RgbImage;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{channel, Receiver, Sender};
 use std::sync::Arc;
-use std::time::Instant;
 
 /// What to track.
 #[derive(Clone, Debug, PartialEq)]
@@ -28,7 +29,7 @@ pub enum Input {
 type Opened = (Box<dyn FrameSource>, Option<Arc<Synth>>);
 
 /// Opens what `input` names.
-fn open_input(input: &Input) -> Result<Opened, String> {
+pub fn open_input(input: &Input) -> Result<Opened, String> {
     match input {
         Input::Demo => {
             let s = Synth::new(SynthOptions::demo())
@@ -42,215 +43,133 @@ fn open_input(input: &Input) -> Result<Opened, String> {
     }
 }
 
-/// The basis counts drawn in the RMS plot for a model of `m` bases and a pipeline k.
-pub fn curve_ks(m: usize, k: usize) -> Vec<usize> {
-    let mut ks = vec![0, m / 2, m, k.min(m)];
-    ks.sort_unstable();
-    ks.dedup();
-    ks
+/// What tracking sends.
+pub enum Tracked {
+    /// The clip opened: frames per second, size, and the frame count when known.
+    Opened {
+        fps: f64,
+        size: (u32, u32),
+        total: Option<usize>,
+    },
+    Frame(Box<(FrameResult, Arc<RgbImage>, Option<FrameTruth>)>),
 }
 
-/// A tracking thread and the cache it fills.
-pub struct Worker {
-    pub input: Input,
-    pub cache: Shared,
-    cancel: Arc<AtomicBool>,
-    /// Frames whose image fell out of the budget, to decode again.
-    reload: Sender<usize>,
-}
+/// How tracking ended: `Ok` with the decode error that ended it early, if one did; `Err` when
+/// the clip could not be opened.
+pub type TrackEnd = Result<Option<String>, String>;
 
-impl Worker {
-    /// Starts tracking `input` with a fit of `k` bases of `model`, keeping at most
-    /// `image_budget_bytes` of decoded frames; `wake` is called after every frame (the UI's
-    /// repaint request).
-    pub fn start(
-        input: Input,
-        model: FaceModel3d,
-        k: usize,
-        image_budget_bytes: usize,
-        wake: impl Fn() + Send + Sync + 'static,
-    ) -> Worker {
-        let cache = Shared::default();
-        cache.lock().image_budget_bytes = image_budget_bytes;
-        let wake = Arc::new(wake);
-        let cancel = Arc::new(AtomicBool::new(false));
-        {
-            let mut c = cache.lock();
-            c.name = match &input {
-                Input::Demo => "demo clip (synthetic, truth known)".into(),
-                Input::File(p) => p
-                    .file_name()
-                    .map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into()),
-            };
-        }
-        let (c2, cancel2, input2, wake2) =
-            (cache.clone(), cancel.clone(), input.clone(), wake.clone());
-        std::thread::Builder::new()
-            .name("facetrace-track".into())
-            .spawn(move || {
-                track(input2, model, k, &c2, &cancel2, &*wake2);
-                c2.lock().done = true;
-                wake2();
-            })
-            .expect("spawning the tracking thread");
-        let (reload, requests) = channel();
-        let (c3, input3) = (cache.clone(), input.clone());
-        std::thread::Builder::new()
-            .name("facetrace-reload".into())
-            .spawn(move || reload_frames(input3, &c3, requests, &*wake))
-            .expect("spawning the frame loader");
-        Worker {
-            input,
-            cache,
-            cancel,
-            reload,
-        }
-    }
-
-    /// Asks for frame `index`'s image to be decoded again (it comes into the cache, and `wake`
-    /// is called). Requests queue up; only the newest is served.
-    pub fn request_image(&self, index: usize) {
-        let _ = self.reload.send(index);
-    }
-
-    pub fn cancel(&self) {
-        self.cancel.store(true, Ordering::Relaxed);
-    }
-}
-
-impl Drop for Worker {
-    fn drop(&mut self) {
-        self.cancel();
-    }
-}
-
-fn track(
-    input: Input,
-    model: FaceModel3d,
-    k: usize,
-    cache: &Shared,
-    cancel: &AtomicBool,
-    wake: &dyn Fn(),
-) {
-    let (mut source, synth) = match open_input(&input) {
-        Ok(s) => s,
-        Err(e) => {
-            cache.lock().error = Some(e);
-            return;
-        }
-    };
-    {
-        let mut c = cache.lock();
-        c.fps = source.fps();
-        c.size = source.size();
-        c.total = source.frame_count();
-    }
-    let m = model.num_bases();
-    let k = k.min(m);
-    let ks = curve_ks(m, k);
-    {
-        let mut c = cache.lock();
-        c.k = k;
-        c.curve_ks = ks.clone();
-    }
-    let mut pipeline = Pipeline::with_fit(model.clone(), k);
-    let opts = FitOptions::default();
-    let mut warm: Vec<Option<FrameFit>> = vec![None; ks.len()];
-    while !cancel.load(Ordering::Relaxed) {
-        let t0 = Instant::now();
-        let frame = match source.next_frame() {
-            Ok(Some(f)) => f,
-            Ok(None) => break,
-            Err(e) => {
-                cache.lock().error = Some(format!("decoding stopped: {e}"));
-                break;
-            }
+/// Tracks `input` with the pipeline, fitting every frame with `fits`'s model, k and RMS curves.
+pub fn track(input: Input, fits: &FitSet, wake: Wake) -> Task<Tracked, TrackEnd> {
+    let stage = fit_stage(fits, None);
+    Task::spawn("track", wake, move |rep| {
+        let (mut source, synth) = open_input(&input)?;
+        rep.item(Tracked::Opened {
+            fps: source.fps(),
+            size: source.size(),
+            total: source.frame_count(),
+        });
+        let mut pipeline = Pipeline {
+            tracker: Tracker::new(AsmModel::default_model(), TrackerOptions::default()),
+            fit: Some(stage),
         };
-        let decode_ms = t0.elapsed().as_secs_f64() * 1e3;
-        let result = pipeline.process(&frame, decode_ms);
-        let (w, h) = frame.rgb.dimensions();
-        let camera = Camera::from_frame_size(w, h);
-        let mut curve_rms = Vec::with_capacity(ks.len());
-        for (j, &kk) in ks.iter().enumerate() {
-            let rms = if kk == k {
-                warm[j] = result.fit.clone();
-                result.fit.as_ref().map(|f| f.rms_px)
-            } else if let Some(shape) = &result.track.shape {
-                let start = if result.track.detected {
-                    None
-                } else {
-                    warm[j].as_ref()
-                };
-                match pose_and_coeffs(&model, &camera, shape, kk, &opts, start) {
-                    Ok(f) => {
-                        let r = f.rms_px;
-                        warm[j] = Some(f);
-                        Some(r)
-                    }
-                    Err(_) => None,
-                }
-            } else {
-                warm[j] = None;
-                None
-            };
-            curve_rms.push(rms);
-        }
-        let ms = t0.elapsed().as_secs_f32() * 1e3;
-        {
-            let mut c = cache.lock();
-            let truth = synth.as_ref().map(|s| {
-                let t = s.truth(frame.index);
-                let e = compare(&result, &t);
-                (t, e)
-            });
-            let index = c.frames.len();
-            c.frames.push(Entry {
-                result,
-                image: None,
-                size: frame.rgb.dimensions(),
-                curve_rms,
+        let summary = pipeline::run(source.as_mut(), &mut pipeline, None, &mut |frame, r| {
+            let truth = synth.as_ref().map(|s| s.truth(frame.index));
+            rep.item(Tracked::Frame(Box::new((
+                r.clone(),
+                Arc::new(frame.rgb),
                 truth,
-            });
-            c.store_image(index, Arc::new(frame.rgb));
-            c.worker_ms.push(ms);
-        }
-        wake();
-    }
+            )))) && !rep.cancelled()
+        })
+        .map_err(|e| e.to_string())?;
+        Ok(summary.error)
+    })
 }
 
-/// Serves [`Worker::request_image`] from a source of its own (opened at the first request) until
-/// the worker is dropped.
-fn reload_frames(input: Input, cache: &Shared, requests: Receiver<usize>, wake: &dyn Fn()) {
-    let mut source: Option<Box<dyn FrameSource>> = None;
-    while let Ok(mut index) = requests.recv() {
-        while let Ok(newer) = requests.try_recv() {
-            index = newer;
-        }
-        if cache
-            .lock()
-            .frames
-            .get(index)
-            .is_none_or(|e| e.image.is_some())
-        {
-            continue;
-        }
-        if source.is_none() {
-            match open_input(&input) {
-                Ok((s, _)) => source = Some(s),
-                Err(e) => {
-                    cache.lock().error = Some(format!("reloading frames: {e}"));
-                    return;
-                }
-            }
-        }
-        let src = source.as_mut().expect("opened above");
-        match src.frame_at(index) {
-            Ok(f) => cache.lock().store_image(index, Arc::new(f.rgb)),
-            Err(e) => {
-                cache.lock().error = Some(format!("reloading frame {index}: {e}"));
+/// The fit stage of a fit set: its model, k and RMS curves, on `camera` when given.
+fn fit_stage(fits: &FitSet, camera: Option<Camera>) -> FitStage {
+    let mut stage = FitStage::new((*fits.model).clone(), fits.k, FitOptions::default(), None)
+        .with_curves(&fits.curve_ks);
+    if let Some(c) = camera {
+        stage.set_camera(c);
+    }
+    stage
+}
+
+/// Fits every frame of a track (`(shape, re-detected)` per frame) with `fits`'s model and k,
+/// along the pipeline's warm-start rule; sends `(frame, outcome)` in order.
+pub fn refit(
+    fits: &FitSet,
+    camera: Camera,
+    track: Vec<(Option<Shape>, bool)>,
+    wake: Wake,
+) -> Task<(usize, FitOutcome), ()> {
+    let mut stage = fit_stage(fits, Some(camera));
+    Task::spawn("refit", wake, move |rep| {
+        let n = track.len().max(1);
+        for (i, (shape, detected)) in track.iter().enumerate() {
+            if rep.cancelled() {
                 return;
             }
+            let o = stage.fit(&camera, shape.as_ref(), *detected);
+            if !rep.item((i, o)) {
+                return;
+            }
+            if i % 64 == 0 {
+                rep.progress(i as f32 / n as f32, format!("frame {i} of {n}"));
+            }
         }
-        wake();
-    }
+    })
+}
+
+/// Bases factorised from a clip's own track.
+pub const OWN_BASES: usize = 20;
+
+/// Factorises the clip's own track (`source` says which method) into [`OWN_BASES`] bases (fewer
+/// on a short track), corrected for perspective with `camera` (the command line's `build-bases
+/// --track ... --perspective`).
+pub fn build_bases(
+    source: &ModelSource,
+    shapes: Vec<Option<Shape>>,
+    camera: Camera,
+    wake: Wake,
+) -> Task<(), Result<Reconstruction, String>> {
+    let method = match source {
+        ModelSource::OwnPaper => Method::Paper,
+        _ => Method::Robust,
+    };
+    let what = source.label();
+    Task::spawn("nrsfm", wake, move |rep| {
+        let frames = shapes.iter().flatten().count();
+        // Each method's least frames for m bases (nrsfm::factorize_with).
+        let bases = match method {
+            Method::Paper => OWN_BASES
+                .min(nrsfm::PAPER_MAX_BASES)
+                .min((frames / 3).saturating_sub(1)),
+            Method::Robust => OWN_BASES.min(frames.saturating_sub(2)),
+        };
+        let options = nrsfm::Options {
+            camera: Some(camera),
+            cancel: rep.cancel_flag().into(),
+            provenance: format!("{what}: NRSfM of the clip's own track, {bases} bases"),
+            ..nrsfm::Options::default()
+        };
+        factorize(&shapes, bases, method, &options, rep)
+    })
+}
+
+/// One NRSfM run on a track, reporting its progress (the teaching views' builds too).
+pub fn factorize(
+    shapes: &[Option<Shape>],
+    bases: usize,
+    method: Method,
+    options: &nrsfm::Options,
+    rep: &Reporter<(), Result<Reconstruction, String>>,
+) -> Result<Reconstruction, String> {
+    nrsfm::Measurements::from_shapes(shapes)
+        .and_then(|w| {
+            nrsfm::factorize_with(&w, bases, method, options, &mut |p| {
+                rep.progress(p.fraction as f32, p.stage)
+            })
+        })
+        .map_err(|e| e.to_string())
 }

@@ -53,15 +53,16 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut smoothed: Vec<Option<Shape>> = Vec::new();
     let mut tally = Tally::default();
     let mut bar = super::progress::Progress::new("tracking");
-    let summary = facetrace::pipeline::run(source.as_mut(), &mut pipeline, a.frames, &mut |r| {
-        tally.add(r);
-        if !a.json {
-            bar.update(tally.frames, total);
-        }
-        raw.push(r.track.raw);
-        smoothed.push(r.track.shape);
-        true
-    })?;
+    let summary =
+        facetrace::pipeline::run(source.as_mut(), &mut pipeline, a.frames, &mut |_, r| {
+            tally.add(r);
+            if !a.json {
+                bar.update(tally.frames, total);
+            }
+            raw.push(r.track.raw);
+            smoothed.push(r.track.shape);
+            true
+        })?;
     if let Some(e) = &summary.error {
         eprintln!("warning: the video ended early: {e}");
     }

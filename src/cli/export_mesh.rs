@@ -43,9 +43,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
         None => face.rgb.clone(),
     };
-    let obj = mesh::write_obj(&a.out, &a.stem, &m, &texture)?;
+    let note = format!(
+        "3D model: {}, k = {}",
+        face.model.provenance,
+        face.fit.coeffs.len()
+    );
+    let obj = mesh::write_obj(&a.out, &a.stem, &m, &texture, &note)?;
     let ply = a.out.join(format!("{}.ply", a.stem));
-    mesh::write_ply(&ply, &m, &m.sample_colors(&texture))?;
+    mesh::write_ply(&ply, &m, &m.sample_colors(&texture), &note)?;
     let pts = a.out.join(format!("{}.pts", a.stem));
     facetrace::shape::write_pts(&pts, &face.shape)?;
     // What reproduces the mesh: the fit, the camera it was fitted under and the model.

@@ -94,7 +94,7 @@ impl FaceInput {
                 rgb,
             };
             let r = pipeline.process(&frame, 0.0);
-            on_frame(&frame, &r, &camera_of(&mut pipeline, &frame));
+            on_frame(&frame, &r, &r.camera.expect("the fit stage is set"));
             (path.display().to_string(), frame, r)
         } else {
             let path = self.video.as_ref().expect("clap requires VIDEO or --image");
@@ -122,7 +122,7 @@ impl FaceInput {
                     );
                 };
                 let r = pipeline.process(&frame, 0.0);
-                on_frame(&frame, &r, &camera_of(&mut pipeline, &frame));
+                on_frame(&frame, &r, &r.camera.expect("the fit stage is set"));
                 bar.update(done, total);
                 last = Some((frame, r));
             }
@@ -139,10 +139,10 @@ impl FaceInput {
         let Some(fit) = result.fit else {
             bail!(
                 "{name}: the 3D fit failed: {}",
-                result.fit_error.unwrap_or_default()
+                result.fit_error.map_or_else(String::new, |e| e.to_string())
             );
         };
-        let camera = camera_of(&mut pipeline, &frame);
+        let camera = result.camera.expect("the fit stage is set");
         println!(
             "{name}: face tracked (confidence {:.2}); fit k = {k}: RMS {:.2} px, pose ({:.1}°, {:.1}°, {:.1}°), T ({:.1}, {:.1}, {:.1}) cm",
             result.track.confidence,
@@ -196,14 +196,6 @@ impl FaceInput {
         }
         Ok((face, frontal))
     }
-}
-
-fn camera_of(pipeline: &mut Pipeline, frame: &Frame) -> Camera {
-    pipeline
-        .fit
-        .as_mut()
-        .expect("the fit stage is set")
-        .camera(frame.rgb.width(), frame.rgb.height())
 }
 
 /// Mesh-building options on the command line.

@@ -35,7 +35,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     facetrace::app::run(facetrace::app::AppOptions {
         video: a.video,
-        fresh_settings: false,
-        hide_timings: false,
+        ..Default::default()
     })
 }

@@ -404,7 +404,7 @@ fn track_video(
         times: Vec::new(),
     };
     let mut bar = super::progress::Progress::new("tracking");
-    let summary = facetrace::pipeline::run(source.as_mut(), &mut pipeline, frames, &mut |r| {
+    let summary = facetrace::pipeline::run(source.as_mut(), &mut pipeline, frames, &mut |_, r| {
         track.shapes.push(r.track.shape);
         track.times.push(r.timestamp_s);
         bar.update(track.shapes.len(), total);

@@ -179,34 +179,35 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut tally = Tally::default();
     let mut bar = super::progress::Progress::new("tracking");
     let mut failure: Option<anyhow::Error> = None;
-    let summary = facetrace::pipeline::run(source.as_mut(), &mut pipeline, a.frames, &mut |r| {
-        tally.add(r);
-        bar.update(tally.frames, total);
-        let fit = r.fit.as_ref().map(FitColumns::from);
-        let written = writer
-            .write(
-                r.index,
-                r.timestamp_s,
-                r.track.shape.as_ref(),
-                r.track.confidence,
-                fit.as_ref(),
-            )
-            .map_err(|e| anyhow::anyhow!("{}: {e}", a.out.display()))
-            .and_then(|_| match (&a.pts_dir, &r.track.shape) {
-                (Some(d), Some(s)) => {
-                    facetrace::shape::write_pts(&d.join(format!("{:06}.pts", r.index)), s)?;
-                    Ok(())
+    let summary =
+        facetrace::pipeline::run(source.as_mut(), &mut pipeline, a.frames, &mut |_, r| {
+            tally.add(r);
+            bar.update(tally.frames, total);
+            let fit = r.fit.as_ref().map(FitColumns::from);
+            let written = writer
+                .write(
+                    r.index,
+                    r.timestamp_s,
+                    r.track.shape.as_ref(),
+                    r.track.confidence,
+                    fit.as_ref(),
+                )
+                .map_err(|e| anyhow::anyhow!("{}: {e}", a.out.display()))
+                .and_then(|_| match (&a.pts_dir, &r.track.shape) {
+                    (Some(d), Some(s)) => {
+                        facetrace::shape::write_pts(&d.join(format!("{:06}.pts", r.index)), s)?;
+                        Ok(())
+                    }
+                    _ => Ok(()),
+                });
+            match written {
+                Ok(()) => true,
+                Err(e) => {
+                    failure = Some(e);
+                    false
                 }
-                _ => Ok(()),
-            });
-        match written {
-            Ok(()) => true,
-            Err(e) => {
-                failure = Some(e);
-                false
             }
-        }
-    })?;
+        })?;
     writer.finish()?;
     if let Some(e) = failure {
         return Err(e);

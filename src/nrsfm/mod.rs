@@ -121,6 +121,13 @@ impl CancelFlag {
     }
 }
 
+/// A flag raised elsewhere (the app's background tasks have one each).
+impl From<Arc<AtomicBool>> for CancelFlag {
+    fn from(flag: Arc<AtomicBool>) -> CancelFlag {
+        CancelFlag(flag)
+    }
+}
+
 impl PartialEq for CancelFlag {
     fn eq(&self, other: &CancelFlag) -> bool {
         Arc::ptr_eq(&self.0, &other.0)

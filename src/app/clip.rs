@@ -1,0 +1,227 @@
+//! What the app knows of a clip, owned by the UI thread (no lock): every tracked frame, the fits
+//! of each 3D model the clip was fitted with (each [`FitSet`] holds its model and k; the clip
+//! holds its camera), and a window of decoded images around the playhead. Background tasks
+//! send what they make; [`Clip`] takes it in at the start of a UI frame.
+
+use super::frames::ImageCache;
+use super::worker::Input;
+use crate::camera::Camera;
+use crate::face3d::FaceModel3d;
+use crate::pipeline::{FitOutcome, FrameResult, Times};
+use crate::shape::Shape;
+use crate::synth::FrameTruth;
+use crate::track::TrackedFrame;
+use image::RgbImage;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+/// One tracked frame (its fits are in each [`FitSet`]).
+#[derive(Clone, Debug)]
+pub struct FrameRecord {
+    pub index: usize,
+    pub timestamp_s: f64,
+    pub track: TrackedFrame,
+    pub times: Times,
+    /// The exact answer, for a synthetic clip.
+    pub truth: Option<FrameTruth>,
+}
+
+/// Where a 3D model came from: what the model selector offers.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum ModelSource {
+    /// This clip's own bases: robust NRSfM of its track, corrected for perspective with its
+    /// camera (the paper's pipeline, §1.2, in the form that holds on real tracks).
+    OwnRobust,
+    /// The paper's own NRSfM (§1.2: rank-3(m+1) SVD, corrective G) of this clip's track.
+    OwnPaper,
+    /// The model shipped in `assets/` (NRSfM of 300-W faces).
+    Shipped,
+    /// A face3d model file.
+    File(PathBuf),
+    /// Bases built in the teaching views (their description).
+    Teaching(String),
+}
+
+impl ModelSource {
+    pub fn label(&self) -> String {
+        match self {
+            ModelSource::OwnRobust => "this clip's bases (robust NRSfM)".into(),
+            ModelSource::OwnPaper => "the paper's NRSfM on this clip".into(),
+            ModelSource::Shipped => "the shipped 300-W model".into(),
+            ModelSource::File(p) => p
+                .file_name()
+                .map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into()),
+            ModelSource::Teaching(what) => format!("teaching view: {what}"),
+        }
+    }
+}
+
+/// The basis counts drawn in the RMS plot for a model of `m` bases fitted with k.
+pub fn curve_ks(m: usize, k: usize) -> Vec<usize> {
+    let mut ks = vec![0, m / 2, m, k.min(m)];
+    ks.sort_unstable();
+    ks.dedup();
+    ks
+}
+
+/// Every frame of the clip fitted with one model and k.
+#[derive(Clone, Debug)]
+pub struct FitSet {
+    pub source: ModelSource,
+    pub model: Arc<FaceModel3d>,
+    pub k: usize,
+    /// The basis counts of each frame's [`FitOutcome::curve_rms`], k first.
+    pub curve_ks: Vec<usize>,
+    /// By frame index; shorter than the clip while it is being filled.
+    pub frames: Vec<FitOutcome>,
+}
+
+impl FitSet {
+    pub fn new(source: ModelSource, model: Arc<FaceModel3d>, k: usize) -> FitSet {
+        let k = k.min(model.num_bases());
+        let mut curve_ks = curve_ks(model.num_bases(), k);
+        // The fit's own k first, as the fit stage orders them.
+        curve_ks.retain(|&c| c != k);
+        curve_ks.insert(0, k);
+        FitSet {
+            source,
+            model,
+            k,
+            curve_ks,
+            frames: Vec::new(),
+        }
+    }
+
+    /// "the shipped 300-W model, k = 10".
+    pub fn label(&self) -> String {
+        format!("{}, k = {}", self.source.label(), self.k)
+    }
+}
+
+/// A clip and everything it was fitted with.
+#[derive(Debug)]
+pub struct Clip {
+    pub input: Input,
+    /// A name to show: the file name, or "demo clip".
+    pub name: String,
+    pub fps: f64,
+    pub size: (u32, u32),
+    /// Frame count when the container says so.
+    pub total: Option<usize>,
+    /// The camera every fit of this clip uses (known from its first tracked frame).
+    pub camera: Option<Camera>,
+    /// Frames in order, 0.. (tracking is sequential).
+    pub frames: Vec<FrameRecord>,
+    /// The fits; the first is the tracking's own.
+    pub fits: Vec<FitSet>,
+    /// The fit set in use (by the 3D view, the plot, the inspector and the exports).
+    pub active: usize,
+    pub images: ImageCache,
+    /// Tracking has stopped (end of clip, error or cancel).
+    pub tracking_done: bool,
+    /// Why tracking stopped early (open or decode error), if it did.
+    pub error: Option<String>,
+}
+
+impl Clip {
+    pub fn new(input: Input, tracking: FitSet, image_budget_bytes: usize) -> Clip {
+        let name = match &input {
+            Input::Demo => "demo clip (synthetic, truth known)".into(),
+            Input::File(p) => p
+                .file_name()
+                .map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into()),
+        };
+        Clip {
+            input,
+            name,
+            fps: 0.0,
+            size: (0, 0),
+            total: None,
+            camera: None,
+            frames: Vec::new(),
+            fits: vec![tracking],
+            active: 0,
+            images: ImageCache::new(image_budget_bytes),
+            tracking_done: false,
+            error: None,
+        }
+    }
+
+    /// Takes in one tracked frame with its image and, for a synthetic clip, its truth.
+    pub fn push(&mut self, r: FrameResult, image: Arc<RgbImage>, truth: Option<FrameTruth>) {
+        if self.camera.is_none() {
+            self.camera = r.camera;
+        }
+        let index = self.frames.len();
+        self.fits[0].frames.push(FitOutcome {
+            fit: r.fit,
+            error: r.fit_error,
+            curve_rms: r.curve_rms,
+        });
+        self.frames.push(FrameRecord {
+            index: r.index,
+            timestamp_s: r.timestamp_s,
+            track: r.track,
+            times: r.times,
+            truth,
+        });
+        self.images.offer(index, image);
+    }
+
+    /// The camera of the fits: the tracking's, or one from the frame size before it is known.
+    pub fn camera(&self) -> Camera {
+        self.camera
+            .unwrap_or_else(|| Camera::from_frame_size(self.size.0.max(1), self.size.1.max(1)))
+    }
+
+    pub fn fit_set(&self) -> &FitSet {
+        &self.fits[self.active]
+    }
+
+    /// Frame `index`'s fit with the model in use.
+    pub fn outcome(&self, index: usize) -> Option<&FitOutcome> {
+        self.fit_set().frames.get(index)
+    }
+
+    /// Whether fit set `i` has every frame tracked so far.
+    pub fn complete(&self, i: usize) -> bool {
+        self.fits[i].frames.len() == self.frames.len()
+    }
+
+    /// Drops the fit sets a cancelled refit left part-filled (never used: the one in use is
+    /// complete, and a refit's set is always the last).
+    pub fn drop_incomplete(&mut self) {
+        let n = self.frames.len();
+        let active = self.active;
+        let mut i = 0;
+        self.fits.retain(|f| {
+            i += 1;
+            i - 1 == active || f.frames.len() == n
+        });
+    }
+
+    /// The tracked shapes, None where the face was lost.
+    pub fn shapes(&self) -> Vec<Option<Shape>> {
+        self.frames.iter().map(|f| f.track.shape).collect()
+    }
+
+    /// Frames with a face found.
+    pub fn tracked(&self) -> usize {
+        self.frames
+            .iter()
+            .filter(|f| f.track.shape.is_some())
+            .count()
+    }
+
+    /// Tracking progress in 0..=1 when the frame count is known.
+    pub fn progress(&self) -> Option<f32> {
+        self.total
+            .filter(|&t| t > 0)
+            .map(|t| (self.frames.len() as f32 / t as f32).min(1.0))
+    }
+
+    /// Bytes of one decoded frame.
+    pub fn frame_bytes(&self) -> usize {
+        (self.size.0 as usize * self.size.1 as usize * 3).max(1)
+    }
+}

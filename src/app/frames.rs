@@ -1,0 +1,254 @@
+//! Decoded frames for playback: a window of images around the playhead within a memory budget
+//! ([`ImageCache`]), filled by the tracker as it goes and by a frame server ([`FrameServer`])
+//! that decodes ahead of the playhead on its own source. The server keeps its decoder between
+//! consecutive frames and seeks only on a jump, so playback never asks for one frame at a time
+//! from a keyframe.
+
+use super::task::{Reporter, Task, Wake};
+use super::worker::{open_input, Input};
+use crate::video::FrameSource;
+use image::RgbImage;
+use std::collections::BTreeMap;
+use std::sync::mpsc::{channel, Receiver, Sender};
+use std::sync::Arc;
+
+/// The default image budget of a clip: 512 MiB, about 580 frames of 640 x 480.
+pub const IMAGE_BUDGET_BYTES: usize = 512 << 20;
+
+/// The most frames the server decodes ahead of the playhead.
+const MAX_AHEAD: usize = 200;
+
+/// A gap the server closes by decoding forward rather than seeking (a seek decodes from the
+/// keyframe before the target, up to a GOP of frames).
+const FORWARD_DECODE: usize = 64;
+
+/// Frames the server may have sent that the UI has not taken in yet (a few UI frames' worth).
+const IN_FLIGHT: usize = 32;
+
+/// The images kept, nearest the playhead first to stay.
+#[derive(Debug)]
+pub struct ImageCache {
+    pub budget_bytes: usize,
+    bytes: usize,
+    images: BTreeMap<usize, Arc<RgbImage>>,
+    /// Frames that could not be decoded again, and why.
+    failed: BTreeMap<usize, String>,
+    playhead: usize,
+}
+
+impl ImageCache {
+    pub fn new(budget_bytes: usize) -> ImageCache {
+        ImageCache {
+            budget_bytes,
+            bytes: 0,
+            images: BTreeMap::new(),
+            failed: BTreeMap::new(),
+            playhead: 0,
+        }
+    }
+
+    pub fn get(&self, index: usize) -> Option<&Arc<RgbImage>> {
+        self.images.get(&index)
+    }
+
+    /// Why frame `index` could not be decoded, if it could not.
+    pub fn failure(&self, index: usize) -> Option<&str> {
+        self.failed.get(&index).map(String::as_str)
+    }
+
+    /// Bytes of images kept now.
+    pub fn bytes(&self) -> usize {
+        self.bytes
+    }
+
+    /// Frames with an image kept.
+    pub fn len(&self) -> usize {
+        self.images.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.images.is_empty()
+    }
+
+    /// The frame shown: the images farthest from it are dropped first.
+    pub fn set_playhead(&mut self, index: usize) {
+        self.playhead = index;
+    }
+
+    /// Keeps `image` as frame `index`'s, then drops the images farthest from the playhead until
+    /// the rest fit the budget (`image` itself, when it is the farthest).
+    pub fn offer(&mut self, index: usize, image: Arc<RgbImage>) {
+        self.failed.remove(&index);
+        self.bytes += image.as_raw().len();
+        if let Some(old) = self.images.insert(index, image) {
+            self.bytes -= old.as_raw().len();
+        }
+        while self.bytes > self.budget_bytes {
+            let ends = [self.images.first_key_value(), self.images.last_key_value()];
+            let Some(far) = ends
+                .into_iter()
+                .flatten()
+                .map(|(&i, _)| i)
+                .max_by_key(|&i| self.playhead.abs_diff(i))
+            else {
+                break;
+            };
+            if let Some(img) = self.images.remove(&far) {
+                self.bytes -= img.as_raw().len();
+            }
+        }
+    }
+
+    pub fn mark_failed(&mut self, index: usize, why: String) {
+        self.failed.insert(index, why);
+    }
+
+    /// How many frames ahead of the playhead to keep decoded, for frames of `frame_bytes`: half
+    /// the budget (the other half keeps the frames just played).
+    pub fn ahead(&self, frame_bytes: usize) -> usize {
+        (self.budget_bytes / frame_bytes.max(1) / 2).clamp(1, MAX_AHEAD)
+    }
+
+    /// The first frame from the playhead on, before `end`, with neither an image nor a failure.
+    fn first_missing(&self, end: usize) -> Option<usize> {
+        (self.playhead..end).find(|i| !self.images.contains_key(i) && !self.failed.contains_key(i))
+    }
+}
+
+/// Frames `from..to` wanted, the first the most urgent.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct Want {
+    from: usize,
+    to: usize,
+}
+
+/// One frame the server decoded, or why it could not.
+struct Served {
+    index: usize,
+    image: Result<Arc<RgbImage>, String>,
+}
+
+/// Decodes frames ahead of the playhead on a thread of its own.
+pub struct FrameServer {
+    task: Task<Served, ()>,
+    wants: Sender<Want>,
+    last: Option<Want>,
+}
+
+impl FrameServer {
+    pub fn start(input: Input, wake: Wake) -> FrameServer {
+        let (wants, rx) = channel();
+        FrameServer {
+            task: Task::spawn("frames", wake, move |rep| serve(&input, &rx, rep)),
+            wants,
+            last: None,
+        }
+    }
+
+    /// Takes in the frames decoded since the last call, then asks for what is missing in the
+    /// window ahead of the playhead (among the first `available` frames).
+    pub fn update(&mut self, cache: &mut ImageCache, available: usize, frame_bytes: usize) {
+        for s in self.task.poll() {
+            match s.image {
+                Ok(img) => cache.offer(s.index, img),
+                Err(why) => cache.mark_failed(s.index, why),
+            }
+        }
+        let to = (cache.playhead + cache.ahead(frame_bytes)).min(available);
+        let want = cache.first_missing(to).map(|from| Want { from, to });
+        if let Some(w) = want.filter(|w| Some(*w) != self.last) {
+            let _ = self.wants.send(w);
+            self.last = Some(w);
+        }
+        if let Some(Err(e)) = self.task.result() {
+            // The server is gone (its source could not be opened): say so on the frame shown.
+            if let Some(w) = want {
+                cache.mark_failed(w.from, e.clone());
+            }
+        }
+    }
+}
+
+/// The server's loop: decode sequentially from the most urgent frame wanted, re-planning when a
+/// newer want is not the continuation of the frames already sent.
+fn serve(input: &Input, wants: &Receiver<Want>, rep: &Reporter<Served, ()>) {
+    let Ok(mut want) = wants.recv() else { return };
+    let mut source: Option<Box<dyn FrameSource>> = None;
+    // The next frame to send.
+    let mut next = want.from;
+    // After a decode error the stream is over until a seek.
+    let mut broken = false;
+    loop {
+        while let Ok(w) = wants.try_recv() {
+            want = take(w, &mut next);
+        }
+        if rep.cancelled() {
+            return;
+        }
+        if next >= want.to {
+            match wants.recv() {
+                Ok(w) => want = take(w, &mut next),
+                Err(_) => return,
+            }
+            continue;
+        }
+        if source.is_none() {
+            match open_input(input) {
+                Ok((s, _)) => source = Some(s),
+                Err(e) => {
+                    rep.item(Served {
+                        index: next,
+                        image: Err(e),
+                    });
+                    return;
+                }
+            }
+        }
+        let src = source.as_mut().expect("opened above");
+        let pos = src.position();
+        let forward = !broken && pos <= next && next - pos <= FORWARD_DECODE;
+        if !forward {
+            broken = false;
+            if let Err(e) = src.seek(next) {
+                broken = true;
+                rep.item(Served {
+                    index: next,
+                    image: Err(e.to_string()),
+                });
+                next += 1;
+                continue;
+            }
+        }
+        let served = match src.next_frame() {
+            Ok(Some(f)) if f.index < next => continue,
+            Ok(Some(f)) => Served {
+                index: f.index,
+                image: Ok(Arc::new(f.rgb)),
+            },
+            Ok(None) => Served {
+                index: next,
+                image: Err(format!("frame {next} is past the end of the stream")),
+            },
+            Err(e) => {
+                broken = true;
+                Served {
+                    index: next,
+                    image: Err(e.to_string()),
+                }
+            }
+        };
+        next = served.index + 1;
+        if !rep.item(served) {
+            return;
+        }
+    }
+}
+
+/// Takes a newer want. One that asks for a frame sent moments ago (up to [`IN_FLIGHT`] before
+/// the next) is the continuation of what the UI has not taken in yet; anything else is a jump.
+fn take(w: Want, next: &mut usize) -> Want {
+    if !(next.saturating_sub(IN_FLIGHT)..=*next).contains(&w.from) {
+        *next = w.from;
+    }
+    w
+}
