@@ -31,7 +31,7 @@ fn clip_is_decoded_tracked_fitted_and_written() {
     let mut pipeline = Pipeline::with_fit(facetrace::face3d::default_model(), k);
     let mut writer = TrackWriter::new(Vec::new(), Some(k)).unwrap();
     let mut results = Vec::new();
-    let summary = run(source.as_mut(), &mut pipeline, None, &mut |r| {
+    let summary = run(source.as_mut(), &mut pipeline, None, &mut |_, r| {
         let fit = r.fit.as_ref().map(FitColumns::from);
         writer
             .write(
