@@ -3,9 +3,9 @@
 //! a Vulkan adapter the tests print a skip notice and pass, unless `FACETRACE_REQUIRE_GPU=1` (CI
 //! sets it), when they fail. `UPDATE_SNAPSHOTS=1` rewrites tests/snapshots/app_main.png.
 //!
-//! Ignored (run by hand): `screenshot` writes the README's PNGs in screenshots/, and
-//! `frame_time` prints the UI frame time while playing:
-//! `cargo test --release --test app -- --ignored --nocapture`.
+//! Ignored (run by hand): `screenshot` writes the README's PNGs in screenshots/:
+//! `cargo test --release --test app -- --ignored --nocapture`. The UI's frame times are measured
+//! by `cargo bench --bench app`.
 #![cfg(feature = "gui")]
 
 use eframe::egui;
@@ -224,36 +224,6 @@ fn screenshot() {
     save(&mut h, "teaching-nrsfm.png");
 }
 
-/// UI frame time while playing the demo: the app's own `ui` time and the harness step +
-/// render (tessellation and the wgpu draw of the whole window).
-#[test]
-#[ignore]
-fn frame_time() {
-    let Some(mut h) = harness() else { return };
-    wait_tracked(&mut h, usize::MAX);
-    h.get_by_label("Play").click();
-    let mut wall = Vec::new();
-    for _ in 0..150 {
-        let t = Instant::now();
-        h.step();
-        h.render().expect("render");
-        wall.push(t.elapsed().as_secs_f32() * 1e3);
-    }
-    let stats = |mut v: Vec<f32>| {
-        v.sort_by(f32::total_cmp);
-        (v[v.len() / 2], v[(v.len() * 95) / 100])
-    };
-    let mut ui = h.state().frame_times_ms();
-    ui.drain(..ui.len().saturating_sub(150));
-    let (um, up) = stats(ui);
-    let (wm, wp) = stats(wall);
-    println!(
-        "playing the demo, 1280 x 800: App::ui median {um:.2} ms, p95 {up:.2} ms; \
-         step + render median {wm:.2} ms, p95 {wp:.2} ms (frame {})",
-        h.state().current_frame()
-    );
-}
-
 #[test]
 fn the_image_cache_keeps_the_frames_nearest_the_playhead() {
     use facetrace::app::frames::ImageCache;
@@ -418,7 +388,7 @@ fn after_tracking_the_clips_own_bases_are_in_use_and_switching_models_is_instant
 }
 
 /// A long H.264 clip made with the synth module: `frames` frames of 640 x 480 at 25 fps (a
-/// keyframe every 50), the 250 rendered frames looped (rendering is the slow part).
+/// keyframe every 50), the first 250 rendered frames looped.
 fn long_clip(path: &std::path::Path, frames: usize) {
     use facetrace::synth::{Synth, SynthOptions};
     let synth = Synth::new(SynthOptions {
@@ -428,12 +398,7 @@ fn long_clip(path: &std::path::Path, frames: usize) {
         ..SynthOptions::demo()
     })
     .unwrap();
-    let rendered: Vec<image::RgbImage> = (0..250).map(|i| synth.frame(i).0.rgb).collect();
-    let mut w = facetrace::video::Mp4Writer::create(path, 640, 480, 25.0).unwrap();
-    for i in 0..frames {
-        w.write_frame(&rendered[i % 250]).unwrap();
-    }
-    w.finish().unwrap();
+    synth.write_looped_mp4(path, frames, 250).unwrap();
 }
 
 #[test]

@@ -8,9 +8,10 @@ use super::task::{Reporter, Task, Wake};
 use super::worker::{open_input, Input};
 use crate::video::FrameSource;
 use image::RgbImage;
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::sync::mpsc::{channel, Receiver, Sender};
 use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 /// The default image budget of a clip: 512 MiB, about 580 frames of 640 x 480.
 pub const IMAGE_BUDGET_BYTES: usize = 512 << 20;
@@ -22,8 +23,9 @@ const MAX_AHEAD: usize = 200;
 /// keyframe before the target, up to a GOP of frames).
 const FORWARD_DECODE: usize = 64;
 
-/// Frames the server may have sent that the UI has not taken in yet (a few UI frames' worth).
-const IN_FLIGHT: usize = 32;
+/// How long a frame sent may take to reach the UI's cache (a few UI frames): a want for it
+/// within that time is the continuation of the run, not a jump back.
+const IN_FLIGHT: Duration = Duration::from_millis(150);
 
 /// The images kept, nearest the playhead first to stay.
 #[derive(Debug)]
@@ -115,12 +117,17 @@ impl ImageCache {
     }
 }
 
-/// Frames `from..to` wanted, the first the most urgent.
+/// Frames `from..to` wanted, the first the most urgent; `force`: decode from `from` even if it
+/// was sent moments ago (it never arrived, or was dropped).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 struct Want {
     from: usize,
     to: usize,
+    force: bool,
 }
+
+/// How long the UI waits for a frame it asked for before asking again with `force`.
+const RESEND: Duration = Duration::from_millis(400);
 
 /// One frame the server decoded, or why it could not.
 struct Served {
@@ -132,7 +139,8 @@ struct Served {
 pub struct FrameServer {
     task: Task<Served, ()>,
     wants: Sender<Want>,
-    last: Option<Want>,
+    /// The last want sent, and when.
+    last: Option<(Want, Instant)>,
 }
 
 impl FrameServer {
@@ -155,10 +163,22 @@ impl FrameServer {
             }
         }
         let to = (cache.playhead + cache.ahead(frame_bytes)).min(available);
-        let want = cache.first_missing(to).map(|from| Want { from, to });
-        if let Some(w) = want.filter(|w| Some(*w) != self.last) {
-            let _ = self.wants.send(w);
-            self.last = Some(w);
+        let want = cache.first_missing(to).map(|from| Want {
+            from,
+            to,
+            force: false,
+        });
+        if let Some(mut w) = want {
+            let send = match self.last {
+                Some((l, _)) if (l.from, l.to) != (w.from, w.to) => true,
+                Some((_, at)) => at.elapsed() >= RESEND,
+                None => true,
+            };
+            if send {
+                w.force = self.last.is_some_and(|(l, _)| l.from == w.from);
+                let _ = self.wants.send(w);
+                self.last = Some((w, Instant::now()));
+            }
         }
         if let Some(Err(e)) = self.task.result() {
             // The server is gone (its source could not be opened): say so on the frame shown.
@@ -174,20 +194,21 @@ impl FrameServer {
 fn serve(input: &Input, wants: &Receiver<Want>, rep: &Reporter<Served, ()>) {
     let Ok(mut want) = wants.recv() else { return };
     let mut source: Option<Box<dyn FrameSource>> = None;
-    // The next frame to send.
+    // The next frame to send, and the frames sent lately with when.
     let mut next = want.from;
+    let mut sent: VecDeque<(usize, Instant)> = VecDeque::new();
     // After a decode error the stream is over until a seek.
     let mut broken = false;
     loop {
         while let Ok(w) = wants.try_recv() {
-            want = take(w, &mut next);
+            want = take(w, &mut next, &sent);
         }
         if rep.cancelled() {
             return;
         }
         if next >= want.to {
             match wants.recv() {
-                Ok(w) => want = take(w, &mut next),
+                Ok(w) => want = take(w, &mut next, &sent),
                 Err(_) => return,
             }
             continue;
@@ -238,16 +259,23 @@ fn serve(input: &Input, wants: &Receiver<Want>, rep: &Reporter<Served, ()>) {
             }
         };
         next = served.index + 1;
+        sent.push_back((served.index, Instant::now()));
+        while sent.front().is_some_and(|(_, t)| t.elapsed() > IN_FLIGHT) {
+            sent.pop_front();
+        }
         if !rep.item(served) {
             return;
         }
     }
 }
 
-/// Takes a newer want. One that asks for a frame sent moments ago (up to [`IN_FLIGHT`] before
-/// the next) is the continuation of what the UI has not taken in yet; anything else is a jump.
-fn take(w: Want, next: &mut usize) -> Want {
-    if !(next.saturating_sub(IN_FLIGHT)..=*next).contains(&w.from) {
+/// Takes a newer want. One that asks for a frame sent moments ago ([`IN_FLIGHT`]) is the
+/// continuation of what the UI has not taken in yet, unless forced; anything else is a jump.
+fn take(w: Want, next: &mut usize, sent: &VecDeque<(usize, Instant)>) -> Want {
+    let in_flight = sent
+        .iter()
+        .any(|&(i, t)| i == w.from && t.elapsed() <= IN_FLIGHT);
+    if w.force || !in_flight {
         *next = w.from;
     }
     w

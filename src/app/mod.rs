@@ -56,7 +56,7 @@ pub struct AppOptions {
 enum ModelJob {
     Build {
         source: ModelSource,
-        task: Task<(), Result<Reconstruction, String>>,
+        task: Box<Task<(), Result<Reconstruction, String>>>,
     },
     /// Filling `clip.fits[set]`; the set comes into use when it is complete.
     Refit {
@@ -106,6 +106,7 @@ pub struct App {
     /// The outcome of the last export, in words.
     pub notice: Option<String>,
     video: video_panel::VideoPanel,
+    plot: plot::RmsPlot,
     view3d: view3d::View3d,
     inspector: inspector::Inspector,
     pub teach: teach::Teach,
@@ -152,6 +153,7 @@ impl App {
             dialog: None,
             notice: None,
             video: Default::default(),
+            plot: Default::default(),
             view3d: view3d::View3d::new(cc.wgpu_render_state.as_ref()),
             inspector: Default::default(),
             teach: Default::default(),
@@ -404,7 +406,10 @@ impl App {
             },
             (ModelSource::OwnRobust | ModelSource::OwnPaper, None) => {
                 let task = worker::build_bases(&source, c.shapes(), c.camera(), self.wake.clone());
-                self.now.job = Some(ModelJob::Build { source, task });
+                self.now.job = Some(ModelJob::Build {
+                    source,
+                    task: Box::new(task),
+                });
                 return;
             }
             (ModelSource::Teaching(_), None) => return,
@@ -772,7 +777,8 @@ impl eframe::App for App {
             .resizable(true)
             .default_size(170.0)
             .show(ui, |ui| {
-                plot::ui(ui, c, current, &mut self.commands);
+                self.plot
+                    .ui(ui, c, self.clip_id, current, &mut self.commands);
             });
         let record = c.frames.get(current);
         let camera = c.camera();

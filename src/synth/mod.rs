@@ -269,6 +269,24 @@ impl Synth {
         }
     }
 
+    /// Writes an H.264 MP4 of `frames` frames at 25 fps that loops the first `distinct` frames
+    /// (rendering is the slow part): long clips for playback tests and benches.
+    pub fn write_looped_mp4(
+        &self,
+        path: &std::path::Path,
+        frames: usize,
+        distinct: usize,
+    ) -> crate::error::Result<()> {
+        let (w, h) = self.options.size;
+        let rendered: Vec<image::RgbImage> =
+            (0..distinct.max(1)).map(|t| self.frame(t).0.rgb).collect();
+        let mut out = crate::video::Mp4Writer::create(path, w, h, 25.0)?;
+        for t in 0..frames {
+            out.write_frame(&rendered[t % rendered.len()])?;
+        }
+        out.finish().map(|_| ())
+    }
+
     /// Frame `t` and its truth.
     pub fn frame(&self, t: usize) -> (Frame, FrameTruth) {
         let truth = self.truth(t);
