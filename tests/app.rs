@@ -199,7 +199,7 @@ fn a_bad_file_shows_an_error_and_the_app_keeps_working() {
 fn screenshot() {
     use facetrace::app::teach::Tab;
     let Some(mut h) = harness() else { return };
-    wait_tracked(&mut h, usize::MAX);
+    wait_settled(&mut h);
     seek(&mut h, 40);
     let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("screenshots");
     std::fs::create_dir_all(&dir).unwrap();
