@@ -8,6 +8,7 @@ pub mod app;
 pub mod asm;
 pub mod binio;
 pub mod camera;
+pub mod chart;
 pub mod detect;
 pub mod error;
 pub mod face3d;
@@ -21,7 +22,6 @@ pub mod nrsfm;
 pub mod orbit;
 pub mod overlay;
 pub mod pipeline;
-pub mod plot;
 // The wgpu renderer of the 3D face (feature `gui`).
 #[cfg(feature = "gui")]
 pub mod render;

@@ -3,8 +3,8 @@
 
 use anyhow::Context;
 use facetrace::camera::Camera;
+use facetrace::chart::{LinePlot, Series};
 use facetrace::nrsfm::{self, Measurements, Method, Options};
-use facetrace::plot::{LinePlot, Series};
 use facetrace::shape::read_pts;
 use facetrace::track_csv::read_track;
 use std::path::{Path, PathBuf};

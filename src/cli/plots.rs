@@ -1,6 +1,6 @@
 //! The PNG figures the evaluation commands write.
 
-use facetrace::plot::{LinePlot, Series};
+use facetrace::chart::{LinePlot, Series};
 use std::path::Path;
 
 /// Cumulative error curves (NME in % on x, fraction of faces on y) up to 8 %.

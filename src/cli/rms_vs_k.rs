@@ -6,9 +6,9 @@
 use super::fit_common::{model_from_ict, nrsfm_model, parse_list, NrsfmChoices};
 use anyhow::{bail, Context};
 use facetrace::camera::Camera;
+use facetrace::chart::{LinePlot, Series};
 use facetrace::face3d::FaceModel3d;
 use facetrace::fit::{self, FitOptions, SequenceFit};
-use facetrace::plot::{LinePlot, Series};
 use facetrace::shape::Shape;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -375,8 +375,7 @@ fn figure(track: &Track, runs: &[Run], lambda: f32) -> LinePlot {
         })
         .collect();
     LinePlot {
-        // The plot font is ASCII: no λ.
-        title: format!("RMS reprojection error per frame (lambda = {lambda})"),
+        title: format!("RMS reprojection error per frame (λ = {lambda})"),
         x_label: "time (s)".into(),
         y_label: "RMS (px)".into(),
         series,
