@@ -22,6 +22,7 @@ pub mod nrsfm;
 pub mod orbit;
 pub mod overlay;
 pub mod pipeline;
+pub mod pose;
 // The wgpu renderer of the 3D face (feature `gui`).
 #[cfg(feature = "gui")]
 pub mod render;

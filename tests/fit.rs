@@ -3,7 +3,8 @@
 
 use facetrace::camera::Camera;
 use facetrace::face3d::{FaceModel3d, Shape3};
-use facetrace::fit::{self, FitOptions, FrameFit, Pose};
+use facetrace::fit::{self, FitOptions, FrameFit};
+use facetrace::pose::Pose;
 use facetrace::shape::{Shape, N_POINTS};
 use facetrace::Error;
 use glam::{DMat3, Vec2, Vec3};
@@ -141,7 +142,7 @@ fn analytic_jacobian_matches_finite_differences() {
         .into_iter()
         .chain((0..k).map(|j| 0.3 * (j as f64 - 3.0)))
         .collect();
-    for mask in [None, Some(fit::heldout_fit_mask())] {
+    for mask in [None, Some(facetrace::metrics::heldout_fit_mask())] {
         let j = fit::jacobian(&model, &camera(), &shape, mask, &theta).unwrap();
         let rows = if mask.is_some() { 2 * 58 } else { 2 * N_POINTS };
         assert_eq!(j.len(), rows);
@@ -451,7 +452,7 @@ fn heldout_points_are_predicted_by_a_fit_on_the_rest() {
     let truth = pose(-6.0, 18.0, 4.0, Vec3::new(-1.0, 2.0, 50.0));
     let coeffs = draw_coeffs(&model, k, &mut rng);
     let shape = render(&model, &truth, &coeffs);
-    let fit_mask = fit::heldout_fit_mask();
+    let fit_mask = facetrace::metrics::heldout_fit_mask();
     assert_eq!(fit_mask.iter().filter(|b| **b).count(), 58);
     let opts = FitOptions {
         mask: Some(fit_mask),
@@ -461,7 +462,7 @@ fn heldout_points_are_predicted_by_a_fit_on_the_rest() {
     let heldout = fit::rms_px(
         &f.project(&camera()),
         &shape,
-        Some(&fit::heldout_eval_mask()),
+        Some(&facetrace::metrics::heldout_eval_mask()),
     );
     assert!(
         heldout < 1e-3,
@@ -469,7 +470,7 @@ fn heldout_points_are_predicted_by_a_fit_on_the_rest() {
     );
     // The points left out really were left out: moving them does not change the fit.
     let mut moved = shape;
-    for i in fit::HELDOUT_POINTS {
+    for i in facetrace::metrics::HELDOUT_POINTS {
         moved[i] += Vec2::new(15.0, -9.0);
     }
     let g = fit::pose_and_coeffs(&model, &camera(), &moved, k, &opts, None).unwrap();
@@ -477,7 +478,7 @@ fn heldout_points_are_predicted_by_a_fit_on_the_rest() {
     let heldout_moved = fit::rms_px(
         &g.project(&camera()),
         &moved,
-        Some(&fit::heldout_eval_mask()),
+        Some(&facetrace::metrics::heldout_eval_mask()),
     );
     assert!((heldout_moved - (15.0f32.hypot(9.0))).abs() < 1e-2);
 }

@@ -2,8 +2,9 @@
 
 use facetrace::camera::Camera;
 use facetrace::face3d::{self, Shape3};
-use facetrace::fit::{project_shape, Pose};
+use facetrace::fit::project_shape;
 use facetrace::mesh::{self, Mesh, MeshOptions, N_COARSE, N_FOREHEAD, OPENINGS};
+use facetrace::pose::Pose;
 use facetrace::shape::{read_pts, Shape, N_POINTS};
 use glam::{Vec2, Vec3};
 use std::collections::HashSet;

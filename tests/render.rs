@@ -6,8 +6,9 @@
 
 use facetrace::camera::Camera;
 use facetrace::face3d;
-use facetrace::fit::{project_shape, Pose};
+use facetrace::fit::project_shape;
 use facetrace::mesh::{self, Mesh, MeshOptions};
+use facetrace::pose::Pose;
 use facetrace::render::{
     Backend, FaceRenderer, Gpu, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT,
 };

@@ -6,7 +6,8 @@
 use super::fit_common::parse_list;
 use facetrace::camera::Camera;
 use facetrace::face3d::FaceModel3d;
-use facetrace::fit::{self, FitOptions, FrameFit, Pose};
+use facetrace::fit::{self, FitOptions, FrameFit};
+use facetrace::pose::Pose;
 use facetrace::shape::Shape;
 use glam::{Vec2, Vec3};
 use std::path::PathBuf;

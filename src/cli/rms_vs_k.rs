@@ -1,7 +1,7 @@
 //! `facetrace rms-vs-k`: the paper's figure 7. Each frame of a 2D track is fitted with the first
 //! k bases for several k; per-frame RMS reprojection error as CSV and PNG (time on x, one curve
 //! per k), the mean per k, and a held-out error: the fit on 58 points, the error on the 10 left
-//! out ([`fit::HELDOUT_POINTS`]), which tells a better face from mere overfitting.
+//! out ([`facetrace::metrics::HELDOUT_POINTS`]), which tells a better face from mere overfitting.
 
 use super::fit_common::{model_from_ict, nrsfm_model, parse_list, NrsfmChoices};
 use anyhow::{bail, Context};
@@ -161,7 +161,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "failed": runs.iter().map(|r| r.all.failures.len()).collect::<Vec<_>>(),
             "frames": track.shapes.len(),
             "frames_with_shape": present,
-            "heldout_points": fit::HELDOUT_POINTS,
+            "heldout_points": facetrace::metrics::HELDOUT_POINTS,
             "model": model.provenance,
             "camera": camera,
         });
@@ -183,7 +183,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     println!(
         "held-out points (fit on the other 58): {:?}",
-        fit::HELDOUT_POINTS
+        facetrace::metrics::HELDOUT_POINTS
     );
     println!(
         "{:>4} {:>7} | {:>8} {:>12} {:>9} {:>6} {:>6}",
@@ -280,7 +280,7 @@ fn collect_pts(dir: &Path, out: &mut Vec<PathBuf>) -> anyhow::Result<()> {
 }
 
 /// The per-frame fitting loop over a track for every (λ, k): once on all 68 points, once on the
-/// 58 of [`fit::heldout_fit_mask`] with the error measured on the other 10. A `None` frame is a
+/// 58 of [`facetrace::metrics::heldout_fit_mask`] with the error measured on the other 10. A `None` frame is a
 /// lost face (the next fit starts cold).
 fn fit_all(
     model: &FaceModel3d,
@@ -289,7 +289,7 @@ fn fit_all(
     ks: &[usize],
     lambdas: &[f32],
 ) -> anyhow::Result<Vec<Run>> {
-    let eval_mask = fit::heldout_eval_mask();
+    let eval_mask = facetrace::metrics::heldout_eval_mask();
     let mut runs = Vec::new();
     for &lambda in lambdas {
         for &k in ks {
@@ -299,7 +299,7 @@ fn fit_all(
             };
             let all = fit::sequence(model, camera, shapes, k, &opts)?;
             let held_opts = FitOptions {
-                mask: Some(fit::heldout_fit_mask()),
+                mask: Some(facetrace::metrics::heldout_fit_mask()),
                 ..opts
             };
             let heldout = fit::sequence(model, camera, shapes, k, &held_opts)?;

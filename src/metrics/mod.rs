@@ -4,7 +4,7 @@
 mod shape3d;
 pub use shape3d::*;
 
-use crate::shape::Shape;
+use crate::shape::{Shape, N_POINTS};
 
 /// 300-W normalised mean error: mean point-to-point error over the outer-eye-corner distance of
 /// the truth. A truth whose eye corners coincide is divided by 1e-6 instead (a huge error, a
@@ -101,6 +101,30 @@ pub fn jitter(track: &[Option<Shape>]) -> Option<f32> {
         }
     }
     (n > 0).then(|| (sum / n as f64).sqrt() as f32)
+}
+
+/// The 10 points left out of the fit to measure a held-out error, spread over the face: jaw
+/// right (2), chin (8), jaw left (14), right brow middle (19), left brow middle (24), nose tip
+/// (30), right upper eyelid (37), left lower eyelid (46), upper lip top (51), lower lip bottom
+/// (57).
+pub const HELDOUT_POINTS: [usize; 10] = [2, 8, 14, 19, 24, 30, 37, 46, 51, 57];
+
+/// The mask that fits on every point except [`HELDOUT_POINTS`] (58 points).
+pub fn heldout_fit_mask() -> [bool; N_POINTS] {
+    let mut m = [true; N_POINTS];
+    for i in HELDOUT_POINTS {
+        m[i] = false;
+    }
+    m
+}
+
+/// The mask of [`HELDOUT_POINTS`] alone.
+pub fn heldout_eval_mask() -> [bool; N_POINTS] {
+    let mut m = [false; N_POINTS];
+    for i in HELDOUT_POINTS {
+        m[i] = true;
+    }
+    m
 }
 
 #[cfg(test)]
