@@ -2,6 +2,7 @@
 //! run on a downscaled copy of the frame, since it is slow on large images.
 
 use crate::gray::GrayImage;
+use crate::shape::Shape;
 use glam::Vec2;
 
 static SEETA_MODEL: &[u8] = include_bytes!("../assets/seeta_fd_frontal_v1.0.bin");
@@ -10,6 +11,8 @@ static SEETA_MODEL: &[u8] = include_bytes!("../assets/seeta_fd_frontal_v1.0.bin"
 const DETECT_MAX_SIDE: usize = 400;
 /// Smallest face searched for, in pixels of the downscaled copy (rustface's minimum is 20).
 const MIN_FACE: u32 = 24;
+/// Size of the tracked face's landmark box in the verification crop, pixels.
+const VERIFY_FACE_PX: u32 = 40;
 
 /// A detected face: an axis-aligned box in frame pixels and the detector's score.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -104,5 +107,33 @@ impl Detector {
             .collect();
         faces.sort_by(|a, b| b.score.total_cmp(&a.score));
         faces
+    }
+
+    /// A detector for [`Detector::verify`]: faces near the crop's scale only.
+    pub fn verifier() -> Detector {
+        Detector::with_face_sizes(VERIFY_FACE_PX / 2, Some(VERIFY_FACE_PX * 2))
+    }
+
+    /// Looks for a face in a small crop around `s` (a tracked shape: is it still a face?); returns the box (frame pixels) if one
+    /// holding the shape's centroid is found.
+    pub fn verify(&mut self, img: &GrayImage, s: &Shape) -> Option<FaceBox> {
+        let (min, max) = s.bbox();
+        let size = (max - min).max_element();
+        // The crop shows the face at about VERIFY_FACE_PX, inside a border of half its size.
+        let scale = VERIFY_FACE_PX as f32 / size.max(1.0);
+        let origin = min - Vec2::splat(0.5 * size);
+        let side = ((2.0 * size * scale).ceil() as usize).max(24);
+        let crop = img.resampled(origin, scale, side, side);
+        let c = s.centroid();
+        self.detect(&crop)
+            .into_iter()
+            .map(|b| FaceBox {
+                x: b.x / scale + origin.x,
+                y: b.y / scale + origin.y,
+                width: b.width / scale,
+                height: b.height / scale,
+                score: b.score,
+            })
+            .find(|b| b.contains(c))
     }
 }

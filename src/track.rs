@@ -96,7 +96,7 @@ impl Tracker {
         Tracker {
             model,
             detector: Detector::new(),
-            verifier: Detector::with_face_sizes(VERIFY_FACE_PX / 2, Some(VERIFY_FACE_PX * 2)),
+            verifier: Detector::verifier(),
             smoother: None,
             previous: None,
             since_verify: 0,
@@ -239,34 +239,6 @@ pub fn confidence(profile_cost: f32, shape_cost: f32) -> f32 {
     }
     let excess = (profile_cost - 1.4).max(0.0) / 1.0 + (shape_cost - 0.5).max(0.0) / 1.0;
     (-excess).exp().clamp(0.0, 1.0)
-}
-
-/// Size of the tracked face's landmark box in the verification crop, pixels.
-const VERIFY_FACE_PX: u32 = 40;
-
-impl Detector {
-    /// Looks for a face in a small crop around `s`; returns the box (frame pixels) if one
-    /// holding the shape's centroid is found.
-    pub fn verify(&mut self, img: &GrayImage, s: &Shape) -> Option<FaceBox> {
-        let (min, max) = s.bbox();
-        let size = (max - min).max_element();
-        // The crop shows the face at about VERIFY_FACE_PX, inside a border of half its size.
-        let scale = VERIFY_FACE_PX as f32 / size.max(1.0);
-        let origin = min - Vec2::splat(0.5 * size);
-        let side = ((2.0 * size * scale).ceil() as usize).max(24);
-        let crop = img.resampled(origin, scale, side, side);
-        let c = s.centroid();
-        self.detect(&crop)
-            .into_iter()
-            .map(|b| FaceBox {
-                x: b.x / scale + origin.x,
-                y: b.y / scale + origin.y,
-                width: b.width / scale,
-                height: b.height / scale,
-                score: b.score,
-            })
-            .find(|b| b.contains(c))
-    }
 }
 
 /// One-Euro filter parameters (Casiez, Roussel & Vogel 2012): a low-pass whose cutoff rises
