@@ -16,11 +16,11 @@ use facetrace::app::clip::ModelSource;
 use facetrace::app::commands::Command;
 use facetrace::app::worker::Input;
 use facetrace::app::{App, AppOptions};
-use facetrace::render::{Backend, Gpu};
+use facetrace::render::{Gpu, GraphicsApi};
 use std::time::{Duration, Instant};
 
 fn have_gpu() -> bool {
-    match Gpu::new(Backend::Vulkan) {
+    match Gpu::new(GraphicsApi::Vulkan) {
         Ok(_) => true,
         Err(e) => {
             if std::env::var("FACETRACE_REQUIRE_GPU").as_deref() == Ok("1") {

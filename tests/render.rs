@@ -10,7 +10,7 @@ use facetrace::fit::project_shape;
 use facetrace::mesh::{self, Mesh, MeshOptions};
 use facetrace::pose::Pose;
 use facetrace::render::{
-    Backend, FaceRenderer, Gpu, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT,
+    FaceRenderer, Gpu, GraphicsApi, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT,
 };
 use facetrace::shape::read_pts;
 use glam::{Vec2, Vec3};
@@ -18,7 +18,7 @@ use image::{Rgb, RgbImage, RgbaImage};
 use std::path::PathBuf;
 
 fn gpu() -> Option<Gpu> {
-    match Gpu::new(Backend::Vulkan) {
+    match Gpu::new(GraphicsApi::Vulkan) {
         Ok(g) => {
             eprintln!("render tests on {}", g.describe());
             Some(g)

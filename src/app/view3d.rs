@@ -8,7 +8,9 @@ use crate::camera::Camera;
 use crate::face3d::{FaceModel3d, Shape3};
 use crate::fit::FrameFit;
 use crate::mesh::{self, MeshOptions};
-use crate::render::{Backend, FaceRenderer, Gpu, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT};
+use crate::render::{
+    FaceRenderer, Gpu, GraphicsApi, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT,
+};
 use crate::shape::Shape;
 use eframe::{egui, egui_wgpu};
 use egui::{Color32, TextureHandle, TextureOptions};
@@ -73,7 +75,7 @@ impl View3d {
                 info: rs.adapter.get_info(),
                 adapter: rs.adapter.clone(),
             }),
-            None => Gpu::new(Backend::Auto).map_err(|e| e.to_string()),
+            None => Gpu::new(GraphicsApi::Auto).map_err(|e| e.to_string()),
         };
         View3d {
             target: Some(gpu.map(|gpu| Target {

@@ -291,7 +291,7 @@ impl ShapeModel {
         target: &Shape,
         weights: Option<&[f32; N_POINTS]>,
         limit: f32,
-    ) -> Projection {
+    ) -> ModelFit {
         let mut b = vec![0.0f32; self.modes.len()];
         let mut clamped = 0;
         for _ in 0..3 {
@@ -299,7 +299,7 @@ impl ShapeModel {
             let pose = align(&x, target, weights);
             let inv = pose.inverse();
             if !(target.is_finite() && inv.a.is_finite() && inv.t.is_finite()) {
-                return Projection {
+                return ModelFit {
                     shape: *target,
                     pose,
                     b: vec![0.0; self.modes.len()],
@@ -336,7 +336,7 @@ impl ShapeModel {
         }
         let x = self.instance(&b);
         let pose = align(&x, target, weights);
-        Projection {
+        ModelFit {
             shape: pose.apply_shape(&x),
             pose,
             b,
@@ -345,8 +345,9 @@ impl ShapeModel {
     }
 }
 
+/// The shape model's best match to a target shape ([`ShapeModel::project`]).
 #[derive(Clone, Debug)]
-pub struct Projection {
+pub struct ModelFit {
     pub shape: Shape,
     pub pose: Similarity,
     pub b: Vec<f32>,

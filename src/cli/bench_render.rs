@@ -3,7 +3,7 @@
 use facetrace::face3d;
 use facetrace::mesh::{self, MeshOptions};
 use facetrace::render::{
-    Backend, FaceRenderer, Gpu, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT,
+    FaceRenderer, Gpu, GraphicsApi, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT,
 };
 use std::time::Instant;
 
@@ -23,7 +23,7 @@ pub struct Args {
     overlays: bool,
     /// auto (Vulkan, then GL), vulkan or gl.
     #[arg(long, default_value = "auto")]
-    backend: Backend,
+    backend: GraphicsApi,
     /// Levels of mesh subdivision.
     #[arg(long, default_value_t = 2)]
     subdivisions: u32,

@@ -3,8 +3,7 @@
 //! each is fitted frame by frame, warm-started, and scored by pose error and e3D per k and λ.
 
 use super::fit_common::{
-    ict_nrsfm_model, ict_pca_model, nrsfm_model, on_off, parse_list, pca_model, summarise,
-    NrsfmChoices,
+    ict_nrsfm_model, ict_pca_model, nrsfm_model, on_off, parse_list, pca_model, NrsfmChoices,
 };
 use anyhow::{bail, Context};
 use facetrace::face3d::FaceModel3d;
@@ -210,7 +209,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                         (0.0, 0.0, 0.0, 0, 0);
                     for (seq, (model, align)) in seqs.iter().zip(&per_seq) {
                         let out = fit::sequence(model, &seq.camera, &seq.shapes2d(), k, &opts)?;
-                        let s = summarise(&out);
+                        let s = out.summary();
                         rms += s.mean_rms * s.fitted as f64;
                         us += s.mean_micros * s.fitted as f64;
                         iters += s.mean_iterations * s.fitted as f64;

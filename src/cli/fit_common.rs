@@ -3,7 +3,6 @@
 use anyhow::{bail, Context};
 use facetrace::camera::Camera;
 use facetrace::face3d::{FaceModel3d, Shape3};
-use facetrace::fit::{FrameFit, SequenceFit};
 use facetrace::ict::{self, IctModel, Projection, SequenceConfig};
 use facetrace::shape::N_POINTS;
 use glam::Vec3;
@@ -125,27 +124,6 @@ pub fn model_from_ict(ict_path: &Path, seed: u64) -> anyhow::Result<(IctModel, F
     let ict = IctModel::load(ict_path)?;
     let model = ict_pca_model(&ict, 20, 100, 24, seed)?;
     Ok((ict, model))
-}
-
-/// Per-run averages over the fitted frames of a [`SequenceFit`].
-pub struct RunSummary {
-    pub fitted: usize,
-    pub failed: usize,
-    pub mean_rms: f64,
-    pub mean_micros: f64,
-    pub mean_iterations: f64,
-}
-
-pub fn summarise(seq: &SequenceFit) -> RunSummary {
-    let fits: Vec<&FrameFit> = seq.frames.iter().flatten().collect();
-    let n = fits.len().max(1) as f64;
-    RunSummary {
-        fitted: fits.len(),
-        failed: seq.failures.len(),
-        mean_rms: fits.iter().map(|f| f.rms_px as f64).sum::<f64>() / n,
-        mean_micros: fits.iter().map(|f| f.micros as f64).sum::<f64>() / n,
-        mean_iterations: fits.iter().map(|f| f.iterations as f64).sum::<f64>() / n,
-    }
 }
 
 /// How [`nrsfm_model`] factorises, beyond its data and m (default: neither, as the paper).

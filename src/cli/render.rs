@@ -4,7 +4,7 @@ use super::face_input::{FaceInput, MeshArgs};
 use anyhow::Context;
 use facetrace::mesh;
 use facetrace::render::{
-    Backend, FaceRenderer, Gpu, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT,
+    FaceRenderer, Gpu, GraphicsApi, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT,
 };
 use std::path::PathBuf;
 
@@ -49,7 +49,7 @@ pub struct Args {
     no_background: bool,
     /// auto (Vulkan, then GL), vulkan or gl.
     #[arg(long, default_value = "auto")]
-    backend: Backend,
+    backend: GraphicsApi,
     /// Texture the face with a SIZE x SIZE frontal texture accumulated over the tracked frames
     /// instead of the current frame (for orbit views of a turned head).
     #[arg(long, value_name = "SIZE")]

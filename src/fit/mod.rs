@@ -269,6 +269,31 @@ pub struct SequenceFit {
     pub failures: Vec<(usize, String)>,
 }
 
+/// Averages over the fitted frames of a [`SequenceFit`].
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct SequenceSummary {
+    pub fitted: usize,
+    pub failed: usize,
+    pub mean_rms: f64,
+    pub mean_micros: f64,
+    pub mean_iterations: f64,
+}
+
+impl SequenceFit {
+    pub fn summary(&self) -> SequenceSummary {
+        let fits: Vec<&FrameFit> = self.frames.iter().flatten().collect();
+        let n = fits.len().max(1) as f64;
+        let mean = |f: fn(&FrameFit) -> f64| fits.iter().map(|x| f(x)).sum::<f64>() / n;
+        SequenceSummary {
+            fitted: fits.len(),
+            failed: self.failures.len(),
+            mean_rms: mean(|f| f.rms_px as f64),
+            mean_micros: mean(|f| f.micros as f64),
+            mean_iterations: mean(|f| f.iterations as f64),
+        }
+    }
+}
+
 /// One basis count's fit along a sequence of frames, the one warm-start rule of the pipeline,
 /// the app's refits and [`sequence`]: each frame starts from the last good fit; a lost face ends
 /// the warm start, and a frame the caller marks cold (a re-detection: the old pose may be far

@@ -29,7 +29,7 @@ pub const DEPTH_FORMAT: wgpu::TextureFormat = wgpu::TextureFormat::Depth32Float;
 
 /// Which graphics API to look for an adapter on.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
-pub enum Backend {
+pub enum GraphicsApi {
     /// Vulkan, then GL.
     #[default]
     Auto,
@@ -37,13 +37,13 @@ pub enum Backend {
     Gl,
 }
 
-impl std::str::FromStr for Backend {
+impl std::str::FromStr for GraphicsApi {
     type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Backend, String> {
+    fn from_str(s: &str) -> std::result::Result<GraphicsApi, String> {
         match s.to_ascii_lowercase().as_str() {
-            "auto" => Ok(Backend::Auto),
-            "vulkan" | "vk" => Ok(Backend::Vulkan),
-            "gl" | "gles" | "opengl" => Ok(Backend::Gl),
+            "auto" => Ok(GraphicsApi::Auto),
+            "vulkan" | "vk" => Ok(GraphicsApi::Vulkan),
+            "gl" | "gles" | "opengl" => Ok(GraphicsApi::Gl),
             _ => Err(format!("unknown backend {s:?} (auto, vulkan, gl)")),
         }
     }
@@ -59,16 +59,16 @@ pub struct Gpu {
 }
 
 impl Gpu {
-    /// Opens an adapter on `backend` (for [`Backend::Auto`]: Vulkan, else GL). Software
+    /// Opens an adapter on `backend` (for [`GraphicsApi::Auto`]: Vulkan, else GL). Software
     /// adapters (lavapipe, llvmpipe) are accepted.
     ///
     /// Errors: [`Error::Invalid`] naming the backends tried when none has an adapter, or when
     /// the device cannot be created.
-    pub fn new(backend: Backend) -> Result<Gpu> {
+    pub fn new(backend: GraphicsApi) -> Result<Gpu> {
         let order: &[wgpu::Backends] = match backend {
-            Backend::Auto => &[wgpu::Backends::VULKAN, wgpu::Backends::GL],
-            Backend::Vulkan => &[wgpu::Backends::VULKAN],
-            Backend::Gl => &[wgpu::Backends::GL],
+            GraphicsApi::Auto => &[wgpu::Backends::VULKAN, wgpu::Backends::GL],
+            GraphicsApi::Vulkan => &[wgpu::Backends::VULKAN],
+            GraphicsApi::Gl => &[wgpu::Backends::GL],
         };
         let mut tried = Vec::new();
         for &backends in order {
