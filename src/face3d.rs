@@ -9,6 +9,7 @@ use crate::binio::{Reader, Writer};
 use crate::error::{Error, Result};
 use crate::shape::N_POINTS;
 use glam::Vec3;
+use nalgebra::DMatrix;
 use std::path::Path;
 
 /// 68 points in 3D.
@@ -28,6 +29,55 @@ pub struct FaceModel3d {
 }
 
 impl FaceModel3d {
+    /// A 3D face model by PCA of `shapes`, each centred on its centroid: S₀ their mean, S₁..S_m
+    /// the top principal directions (unit norm over the 204 coordinates), variances the PCA
+    /// eigenvalues (cm²).
+    pub fn pca(shapes: &[Shape3], m: usize, provenance: String) -> FaceModel3d {
+        let rows: Vec<[f64; 3 * N_POINTS]> = shapes
+            .iter()
+            .map(|s| {
+                let c = s.iter().copied().sum::<Vec3>() / N_POINTS as f32;
+                let mut row = [0.0; 3 * N_POINTS];
+                for (i, p) in s.iter().enumerate() {
+                    let q = *p - c;
+                    row[3 * i..3 * i + 3].copy_from_slice(&[q.x as f64, q.y as f64, q.z as f64]);
+                }
+                row
+            })
+            .collect();
+        let n = rows.len();
+        let dim = 3 * N_POINTS;
+        let mut mean = vec![0.0f64; dim];
+        for r in &rows {
+            for (m, v) in mean.iter_mut().zip(r) {
+                *m += v / n.max(1) as f64;
+            }
+        }
+        let x = DMatrix::from_fn(n, dim, |i, j| rows[i][j] - mean[j]);
+        let cov = (x.transpose() * &x) / (n.max(2) - 1) as f64;
+        let eig = cov.symmetric_eigen();
+        let mut order: Vec<usize> = (0..dim).collect();
+        order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
+        let to_shape = |v: &dyn Fn(usize) -> f64| -> Shape3 {
+            std::array::from_fn(|i| {
+                Vec3::new(v(3 * i) as f32, v(3 * i + 1) as f32, v(3 * i + 2) as f32)
+            })
+        };
+        let m = m.min(dim);
+        FaceModel3d {
+            mean: to_shape(&|j| mean[j]),
+            bases: order[..m]
+                .iter()
+                .map(|&c| to_shape(&|j| eig.eigenvectors[(j, c)]))
+                .collect(),
+            variances: order[..m]
+                .iter()
+                .map(|&c| eig.eigenvalues[c] as f32)
+                .collect(),
+            provenance,
+        }
+    }
+
     pub fn num_bases(&self) -> usize {
         self.bases.len()
     }
@@ -221,5 +271,34 @@ impl FaceModel3d {
             )));
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pca_recovers_the_direction_the_shapes_vary_along() {
+        let base: Shape3 = std::array::from_fn(|i| Vec3::new(i as f32, (i % 7) as f32, 0.5));
+        // Zero mean: the model centres each shape.
+        let dir: Shape3 =
+            std::array::from_fn(|i| Vec3::new(0.0, 0.0, if i % 2 == 0 { 1.0 } else { -1.0 }));
+        let shapes: Vec<Shape3> = (0..20)
+            .map(|t| {
+                let a = (t as f32 - 9.5) * 0.1;
+                std::array::from_fn(|i| base[i] + a * dir[i])
+            })
+            .collect();
+        let m = FaceModel3d::pca(&shapes, 2, "test".into());
+        assert_eq!(m.num_bases(), 2);
+        // The first basis is ±dir, normalised; the second carries no variance.
+        let norm = dir.iter().map(|v| v.length_squared()).sum::<f32>().sqrt();
+        let dot: f32 = m.bases[0].iter().zip(&dir).map(|(b, d)| b.dot(*d)).sum();
+        assert!(
+            (dot.abs() / norm - 1.0).abs() < 1e-4,
+            "{dot} against {norm}"
+        );
+        assert!(m.variances[0] > 0.0 && m.variances[1] < 1e-6 * m.variances[0]);
     }
 }

@@ -3,7 +3,7 @@
 //! each is fitted frame by frame, warm-started, and scored by pose error and e3D per k and λ.
 
 use super::fit_common::{
-    ict_nrsfm_model, ict_pca_model, nrsfm_model, on_off, parse_list, pca_model, NrsfmChoices,
+    ict_nrsfm_model, ict_pca_model, nrsfm_model, on_off, parse_list, NrsfmChoices,
 };
 use anyhow::{bail, Context};
 use facetrace::face3d::FaceModel3d;
@@ -185,7 +185,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     .map(|(i, seq)| {
                         let truth: Vec<_> = seq.frames.iter().map(|f| f.truth).collect();
                         let what = format!("PCA of test sequence {}'s 3D truth", i + 1);
-                        (pca_model(&truth, OWN_BASES, what), Mat3::IDENTITY)
+                        (FaceModel3d::pca(&truth, OWN_BASES, what), Mat3::IDENTITY)
                     })
                     .collect(),
             };

@@ -1,12 +1,9 @@
-//! What the fit commands share: the 3D model they fit with, k and λ lists, per-run summaries.
+//! What the fit commands share: the 3D model they fit with, k and λ lists.
 
 use anyhow::{bail, Context};
 use facetrace::camera::Camera;
-use facetrace::face3d::{FaceModel3d, Shape3};
+use facetrace::face3d::FaceModel3d;
 use facetrace::ict::{self, IctModel, Projection, SequenceConfig};
-use facetrace::shape::N_POINTS;
-use glam::Vec3;
-use nalgebra::DMatrix;
 use std::path::Path;
 
 /// Parses a comma-separated list (`0,5,10`).
@@ -59,7 +56,7 @@ pub fn ict_pca_model(
         let seq = ict::sample_sequence(ict, &cfg)?;
         shapes.extend(seq.frames.iter().map(|f| f.truth));
     }
-    Ok(pca_model(
+    Ok(FaceModel3d::pca(
         &shapes,
         m,
         format!(
@@ -68,55 +65,6 @@ pub fn ict_pca_model(
             seed + people as u64 - 1
         ),
     ))
-}
-
-/// A 3D face model by PCA of `shapes`, each centred on its centroid: S₀ their mean, S₁..S_m
-/// the top principal directions (unit norm over the 204 coordinates), variances the PCA
-/// eigenvalues (cm²).
-pub fn pca_model(shapes: &[Shape3], m: usize, provenance: String) -> FaceModel3d {
-    let rows: Vec<[f64; 3 * N_POINTS]> = shapes
-        .iter()
-        .map(|s| {
-            let c = s.iter().copied().sum::<Vec3>() / N_POINTS as f32;
-            let mut row = [0.0; 3 * N_POINTS];
-            for (i, p) in s.iter().enumerate() {
-                let q = *p - c;
-                row[3 * i..3 * i + 3].copy_from_slice(&[q.x as f64, q.y as f64, q.z as f64]);
-            }
-            row
-        })
-        .collect();
-    let n = rows.len();
-    let dim = 3 * N_POINTS;
-    let mut mean = vec![0.0f64; dim];
-    for r in &rows {
-        for (m, v) in mean.iter_mut().zip(r) {
-            *m += v / n.max(1) as f64;
-        }
-    }
-    let x = DMatrix::from_fn(n, dim, |i, j| rows[i][j] - mean[j]);
-    let cov = (x.transpose() * &x) / (n.max(2) - 1) as f64;
-    let eig = cov.symmetric_eigen();
-    let mut order: Vec<usize> = (0..dim).collect();
-    order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
-    let to_shape = |v: &dyn Fn(usize) -> f64| -> Shape3 {
-        std::array::from_fn(|i| {
-            Vec3::new(v(3 * i) as f32, v(3 * i + 1) as f32, v(3 * i + 2) as f32)
-        })
-    };
-    let m = m.min(dim);
-    FaceModel3d {
-        mean: to_shape(&|j| mean[j]),
-        bases: order[..m]
-            .iter()
-            .map(|&c| to_shape(&|j| eig.eigenvectors[(j, c)]))
-            .collect(),
-        variances: order[..m]
-            .iter()
-            .map(|&c| eig.eigenvalues[c] as f32)
-            .collect(),
-        provenance,
-    }
 }
 
 /// The model the fit commands use: an ICT PCA model built from `ict_path` with 24 bases.
