@@ -678,3 +678,179 @@ fn every_kind_of_bad_file_shows_an_error_and_the_clip_stays() {
     }
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A synthetic clip of `frames` frames at `size` as H.264 in `dir`, named `name`.
+fn small_clip(
+    dir: &std::path::Path,
+    name: &str,
+    frames: usize,
+    size: (u32, u32),
+) -> std::path::PathBuf {
+    use facetrace::synth::{Synth, SynthOptions};
+    let path = dir.join(name);
+    let synth = Synth::new(SynthOptions {
+        frames,
+        size,
+        absent: None,
+        ..SynthOptions::demo()
+    })
+    .unwrap();
+    synth.write_looped_mp4(&path, frames, frames).unwrap();
+    path
+}
+
+#[test]
+fn twenty_files_opened_faster_than_they_load_leave_the_last_one_shown() {
+    let Some(mut h) = harness() else { return };
+    wait_tracked(&mut h, 10);
+    let dir = std::env::temp_dir().join(format!("facetrace-twenty-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let clip = small_clip(&dir, "clip.mp4", 40, (320, 240));
+    let mut last = None;
+    for i in 0..20 {
+        let p = dir.join(format!("clip{i:02}.mp4"));
+        std::fs::copy(&clip, &p).unwrap();
+        h.state_mut().queue(Command::Open(Input::File(p.clone())));
+        h.step();
+        last = Some(p);
+    }
+    step_while(&mut h, 60, "still opening", App::opening);
+    wait_settled(&mut h);
+    let name = last
+        .unwrap()
+        .file_name()
+        .unwrap()
+        .to_string_lossy()
+        .into_owned();
+    assert_eq!(h.state().clip().name, name);
+    assert_eq!(h.state().tracked_frames(), (40, true));
+    assert!(h.state().errors.is_empty(), "{:?}", h.state().errors);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn stopping_tracking_half_way_keeps_what_was_tracked_and_builds_no_bases() {
+    let dir = std::env::temp_dir().join(format!("facetrace-stop-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let clip = small_clip(&dir, "stop.mp4", 400, (320, 240));
+    let Some(mut h) = harness_with(AppOptions {
+        video: Some(clip),
+        ..AppOptions::default()
+    }) else {
+        return;
+    };
+    step_while(&mut h, 60, "the clip never opened", App::opening);
+    wait_tracked(&mut h, 30);
+    h.get_by_label("Stop tracking").click();
+    h.step();
+    step_while(&mut h, 30, "tracking never stopped", |a| {
+        !a.tracked_frames().1
+    });
+    for _ in 0..5 {
+        h.step();
+    }
+    let (n, done) = h.state().tracked_frames();
+    assert!(done && (30..400).contains(&n), "{n} frames tracked");
+    assert!(!h.state().model_work(), "bases were built after a cancel");
+    assert_eq!(*h.state().model_source(), ModelSource::Shipped);
+    // Still a clip: seek and step.
+    seek(&mut h, n - 1);
+    h.get_by_label("<").click();
+    h.step();
+    h.step();
+    assert_eq!(h.state().current_frame(), n - 2);
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn a_3840_x_2160_clip_opens_tracks_and_keeps_to_the_image_budget() {
+    let dir = std::env::temp_dir().join(format!("facetrace-4k-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let clip = small_clip(&dir, "uhd.mp4", 12, (3840, 2160));
+    let budget = 4 * 3840 * 2160 * 3;
+    let Some(mut h) = harness_with(AppOptions {
+        video: Some(clip),
+        image_budget_bytes: Some(budget),
+        ..AppOptions::default()
+    }) else {
+        return;
+    };
+    step_while(&mut h, 120, "the clip never opened", App::opening);
+    wait_tracked(&mut h, usize::MAX);
+    assert_eq!(h.state().tracked_frames(), (12, true));
+    assert!(
+        h.state().clip().tracked() >= 10,
+        "{} faces",
+        h.state().clip().tracked()
+    );
+    assert!(h.state().clip().images.bytes() <= budget);
+    seek(&mut h, 11);
+    step_while(&mut h, 30, "frame 11 never decoded", |a| {
+        a.clip().images.get(11).is_none()
+    });
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+/// A path dropped on the window, as the windowing layer hands it over.
+#[derive(Debug)]
+struct Dropped(std::path::PathBuf);
+
+impl egui::DroppedFile for Dropped {
+    fn path(&self) -> &std::path::Path {
+        &self.0
+    }
+
+    fn bytes(&self) -> Result<Vec<u8>, String> {
+        std::fs::read(&self.0).map_err(|e| e.to_string())
+    }
+}
+
+#[test]
+fn a_dropped_folder_of_10000_images_is_tracked_while_the_ui_answers() {
+    let Some(mut h) = harness() else { return };
+    wait_tracked(&mut h, 10);
+    let dir = std::env::temp_dir().join(format!("facetrace-10k-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut png = Vec::new();
+    image::RgbImage::from_pixel(32, 24, image::Rgb([90, 90, 90]))
+        .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
+        .unwrap();
+    for i in 0..10_000 {
+        std::fs::write(dir.join(format!("f{i:05}.png")), &png).unwrap();
+    }
+    h.input_mut()
+        .dropped_files
+        .push(std::sync::Arc::new(Dropped(dir.clone())));
+    h.step();
+    step_while(&mut h, 60, "the folder never opened", App::opening);
+    // While it is tracked, the transport answers at once.
+    h.get_by_label(">").click();
+    h.step();
+    h.step();
+    assert_eq!(h.state().current_frame(), 1);
+    wait_tracked(&mut h, usize::MAX);
+    assert_eq!(h.state().tracked_frames(), (10_000, true));
+    // Grey frames have no face: said in the window, nothing built.
+    h.step();
+    h.get_by_label_contains("no face found in any frame");
+    assert!(!h.state().model_work());
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn closing_the_window_during_an_nrsfm_build_returns_at_once() {
+    let Some(mut h) = harness() else { return };
+    wait_tracked(&mut h, usize::MAX);
+    h.step();
+    assert!(
+        h.state().model_work(),
+        "the clip's own bases are not being built"
+    );
+    let t = Instant::now();
+    drop(h);
+    assert!(
+        t.elapsed() < Duration::from_secs(2),
+        "closing took {:?}",
+        t.elapsed()
+    );
+}
