@@ -75,11 +75,11 @@ fn main() {
         Some(p) => std::path::PathBuf::from(p),
         None => {
             let p = dir.join("long.mp4");
-            let synth = facetrace::synth::Synth::new(facetrace::synth::SynthOptions {
+            let synth = facetrace::eval::synth::Synth::new(facetrace::eval::synth::SynthOptions {
                 frames: 250,
                 size: (640, 480),
                 absent: None,
-                ..facetrace::synth::SynthOptions::demo()
+                ..facetrace::eval::synth::SynthOptions::demo()
             })
             .unwrap();
             synth.write_looped_mp4(&p, 3000, 250).unwrap();

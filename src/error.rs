@@ -38,7 +38,7 @@ pub enum Error {
     /// A request that cannot be met with the given arguments (too few frames, k above m, ...).
     #[error("{0}")]
     Invalid(String),
-    /// The caller asked a long computation to stop (see `nrsfm::CancelFlag`).
+    /// The caller asked a long computation to stop (see `bases::CancelFlag`).
     #[error("{0}: cancelled")]
     Cancelled(&'static str),
 }

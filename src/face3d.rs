@@ -5,8 +5,8 @@
 //! from the camera, so that under the identity rotation the face looks straight at the camera and
 //! the nose tip has the smallest z. Units are centimetres.
 
-use crate::binio::{Reader, Writer};
 use crate::error::{Error, Result};
+use crate::io::binio::{Reader, Writer};
 use crate::shape::N_POINTS;
 use glam::Vec3;
 use nalgebra::DMatrix;
@@ -20,7 +20,7 @@ pub struct FaceModel3d {
     /// S₀, centred on its centroid.
     pub mean: Shape3,
     /// S₁..S_m, ordered by the variance they explain (largest first; in a skull-anchored model,
-    /// see `nrsfm::Options::skull_anchor`, the order they had before the anchor).
+    /// see `bases::Options::skull_anchor`, the order they had before the anchor).
     pub bases: Vec<Shape3>,
     /// The variance of each basis coefficient over the data the model was built from.
     pub variances: Vec<f32>,

@@ -6,9 +6,9 @@ use crate::camera::Camera;
 use crate::error::{Error, Result};
 use crate::face3d::FaceModel3d;
 use crate::fit::{Chain, FitOptions, FrameFit};
+use crate::io::video::{Frame, FrameSource};
+use crate::landmarks::track::{TrackedFrame, Tracker};
 use crate::shape::Shape;
-use crate::track::{TrackedFrame, Tracker};
-use crate::video::{Frame, FrameSource};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -138,8 +138,8 @@ impl Pipeline {
     pub fn with_fit(model: FaceModel3d, k: usize) -> Pipeline {
         Pipeline {
             tracker: Tracker::new(
-                crate::asm::AsmModel::default_model(),
-                crate::track::TrackerOptions::default(),
+                crate::landmarks::asm::AsmModel::default_model(),
+                crate::landmarks::track::TrackerOptions::default(),
             ),
             fit: Some(FitStage::new(model, k, FitOptions::default(), None)),
         }

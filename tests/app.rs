@@ -16,7 +16,7 @@ use facetrace::app::clip::ModelSource;
 use facetrace::app::commands::Command;
 use facetrace::app::worker::Input;
 use facetrace::app::{App, AppOptions};
-use facetrace::render::{Gpu, GraphicsApi};
+use facetrace::pictures::render::{Gpu, GraphicsApi};
 use std::time::{Duration, Instant};
 
 fn have_gpu() -> bool {
@@ -117,7 +117,7 @@ fn seek(h: &mut Harness<'_, App>, frame: usize) {
 fn main_window_on_the_demo_clip_renders() {
     let Some(mut h) = harness() else { return };
     wait_settled(&mut h);
-    let frames = facetrace::synth::SynthOptions::demo().frames;
+    let frames = facetrace::eval::synth::SynthOptions::demo().frames;
     assert_eq!(h.state().tracked_frames().0, frames);
     assert_eq!(*h.state().model_source(), ModelSource::OwnRobust);
     seek(&mut h, 40);
@@ -379,7 +379,7 @@ fn after_tracking_the_clips_own_bases_are_in_use_and_switching_models_is_instant
         "{}",
         text.lines().next().unwrap()
     );
-    let rows = facetrace::track_csv::read_track(&csv).unwrap().rows;
+    let rows = facetrace::io::track_csv::read_track(&csv).unwrap().rows;
     assert_eq!(
         rows.iter().filter(|r| r.shape.is_some()).count(),
         h.state().clip().tracked()
@@ -390,7 +390,7 @@ fn after_tracking_the_clips_own_bases_are_in_use_and_switching_models_is_instant
 /// A long H.264 clip made with the synth module: `frames` frames of 640 x 480 at 25 fps (a
 /// keyframe every 50), the first 250 rendered frames looped.
 fn long_clip(path: &std::path::Path, frames: usize) {
-    use facetrace::synth::{Synth, SynthOptions};
+    use facetrace::eval::synth::{Synth, SynthOptions};
     let synth = Synth::new(SynthOptions {
         frames: 250,
         size: (640, 480),
@@ -498,7 +498,7 @@ fn exports_write_the_track_the_3d_face_and_the_view() {
         );
         assert!(dir.join(name).exists(), "{name} not written");
     }
-    let track = facetrace::track_csv::read_track(&dir.join("track.csv")).unwrap();
+    let track = facetrace::io::track_csv::read_track(&dir.join("track.csv")).unwrap();
     assert!(track.rows.len() >= 30);
     assert!(dir.join("face.png").exists() && dir.join("face.mtl").exists());
     let view = image::open(dir.join("view.png")).unwrap();
@@ -686,7 +686,7 @@ fn small_clip(
     frames: usize,
     size: (u32, u32),
 ) -> std::path::PathBuf {
-    use facetrace::synth::{Synth, SynthOptions};
+    use facetrace::eval::synth::{Synth, SynthOptions};
     let path = dir.join(name);
     let synth = Synth::new(SynthOptions {
         frames,

@@ -1,9 +1,9 @@
 //! The ASM stage: shape model, model file, and search on an image with a known answer.
 
-use facetrace::asm::shape_model::{align, procrustes, ShapeModel};
-use facetrace::asm::{search, AsmModel, SearchOptions};
+use facetrace::eval::metrics::nme;
 use facetrace::gray::GrayImage;
-use facetrace::metrics::nme;
+use facetrace::landmarks::asm::shape_model::{align, procrustes, ShapeModel};
+use facetrace::landmarks::asm::{search, AsmModel, SearchOptions};
 use facetrace::shape::{parse_pts, Shape, N_POINTS};
 use facetrace::Error;
 use glam::Vec2;
@@ -125,7 +125,7 @@ fn bad_model_files_are_rejected_with_a_clear_message() {
     check(&extra, "unexpected bytes");
     let mut nan = bytes.clone();
     // The last stage ends with its bias row (136 f32) and then its 8-bit weights.
-    let weights = facetrace::asm::regression::DESCRIPTOR_ROWS * 136;
+    let weights = facetrace::landmarks::asm::regression::DESCRIPTOR_ROWS * 136;
     let at = nan.len() - weights - 4 * 136;
     nan[at..at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
     check(&nan, "non-finite");

@@ -14,18 +14,20 @@ use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use facetrace::asm::shape_model::{align, normalised, procrustes, ShapeModel, Similarity};
-use facetrace::asm::{AsmModel, SearchOptions};
-use facetrace::face3d::{self, FaceModel3d};
-use facetrace::gray::GrayImage;
-use facetrace::mesh::{self, MeshOptions};
-use facetrace::metrics::{
+use facetrace::eval::metrics::{
     cumulative_curve, e3d, jitter, nme, procrustes_rotation, rotation_error_deg, summarise,
 };
+use facetrace::face3d::{self, FaceModel3d};
+use facetrace::gray::GrayImage;
+use facetrace::io::track_csv::{read_track, FitColumns, TrackWriter};
+use facetrace::io::video;
+use facetrace::landmarks::asm::shape_model::{
+    align, normalised, procrustes, ShapeModel, Similarity,
+};
+use facetrace::landmarks::asm::{AsmModel, SearchOptions};
+use facetrace::landmarks::track;
+use facetrace::pictures::mesh::{self, MeshOptions};
 use facetrace::shape::{format_pts, read_pts, Shape, N_POINTS};
-use facetrace::track;
-use facetrace::track_csv::{read_track, FitColumns, TrackWriter};
-use facetrace::video;
 use facetrace::Error;
 use glam::Vec2;
 use video_support::{find, XorShift};
@@ -873,7 +875,7 @@ fn projection_and_search_from_degenerate_shapes_stay_finite() {
             assert!(proj.b.iter().all(|b| *b == 0.0));
         }
         for opts in [SearchOptions::default(), SearchOptions::paper()] {
-            let r = facetrace::asm::search(&model, &img, &s, &opts);
+            let r = facetrace::landmarks::asm::search(&model, &img, &s, &opts);
             let what = format!("{name}, regression {}: {r:?}", opts.regression);
             if name == "nan" || name == "huge" {
                 // Nothing to search from: a failed search, confidence 0.
@@ -976,6 +978,6 @@ fn track_rows_with_nan_are_refused_when_written() {
     w.write(11, 0.44, None, f32::NAN, None).unwrap();
     w.write(12, 0.48, Some(&good), 0.9, None).unwrap();
     let text = String::from_utf8(w.finish().unwrap()).unwrap();
-    let t = facetrace::track_csv::parse_track(&text, Path::new("w.csv")).unwrap();
+    let t = facetrace::io::track_csv::parse_track(&text, Path::new("w.csv")).unwrap();
     assert_eq!(t.rows.len(), 2, "only the good rows were written");
 }

@@ -142,7 +142,7 @@ fn analytic_jacobian_matches_finite_differences() {
         .into_iter()
         .chain((0..k).map(|j| 0.3 * (j as f64 - 3.0)))
         .collect();
-    for mask in [None, Some(facetrace::metrics::heldout_fit_mask())] {
+    for mask in [None, Some(facetrace::eval::metrics::heldout_fit_mask())] {
         let j = fit::jacobian(&model, &camera(), &shape, mask, &theta).unwrap();
         let rows = if mask.is_some() { 2 * 58 } else { 2 * N_POINTS };
         assert_eq!(j.len(), rows);
@@ -452,7 +452,7 @@ fn heldout_points_are_predicted_by_a_fit_on_the_rest() {
     let truth = pose(-6.0, 18.0, 4.0, Vec3::new(-1.0, 2.0, 50.0));
     let coeffs = draw_coeffs(&model, k, &mut rng);
     let shape = render(&model, &truth, &coeffs);
-    let fit_mask = facetrace::metrics::heldout_fit_mask();
+    let fit_mask = facetrace::eval::metrics::heldout_fit_mask();
     assert_eq!(fit_mask.iter().filter(|b| **b).count(), 58);
     let opts = FitOptions {
         mask: Some(fit_mask),
@@ -462,7 +462,7 @@ fn heldout_points_are_predicted_by_a_fit_on_the_rest() {
     let heldout = fit::rms_px(
         &f.project(&camera()),
         &shape,
-        Some(&facetrace::metrics::heldout_eval_mask()),
+        Some(&facetrace::eval::metrics::heldout_eval_mask()),
     );
     assert!(
         heldout < 1e-3,
@@ -470,7 +470,7 @@ fn heldout_points_are_predicted_by_a_fit_on_the_rest() {
     );
     // The points left out really were left out: moving them does not change the fit.
     let mut moved = shape;
-    for i in facetrace::metrics::HELDOUT_POINTS {
+    for i in facetrace::eval::metrics::HELDOUT_POINTS {
         moved[i] += Vec2::new(15.0, -9.0);
     }
     let g = fit::pose_and_coeffs(&model, &camera(), &moved, k, &opts, None).unwrap();
@@ -478,7 +478,7 @@ fn heldout_points_are_predicted_by_a_fit_on_the_rest() {
     let heldout_moved = fit::rms_px(
         &g.project(&camera()),
         &moved,
-        Some(&facetrace::metrics::heldout_eval_mask()),
+        Some(&facetrace::eval::metrics::heldout_eval_mask()),
     );
     assert!((heldout_moved - (15.0f32.hypot(9.0))).abs() < 1e-2);
 }
@@ -537,7 +537,7 @@ fn embedded_mean_face_reads_upright_and_frontal_with_the_default_model() {
     // frontal-ish photos that leans by a few degrees in the image (a Procrustes mean has no
     // preferred in-plane angle): its fit reads that lean as the roll, and nothing else.
     let model = facetrace::face3d::default_model();
-    let (img, shape) = facetrace::meanface::embedded();
+    let (img, shape) = facetrace::eval::meanface::embedded();
     let camera = Camera::from_frame_size(img.width(), img.height());
     let eyes = shape.0[45] - shape.0[36];
     let lean = eyes.y.atan2(eyes.x);

@@ -3,7 +3,7 @@
 use facetrace::camera::Camera;
 use facetrace::face3d::{self, Shape3};
 use facetrace::fit::project_shape;
-use facetrace::mesh::{self, Mesh, MeshOptions, N_COARSE, N_FOREHEAD, OPENINGS};
+use facetrace::pictures::mesh::{self, Mesh, MeshOptions, N_COARSE, N_FOREHEAD, OPENINGS};
 use facetrace::pose::Pose;
 use facetrace::shape::{read_pts, Shape, N_POINTS};
 use glam::{Vec2, Vec3};
@@ -357,7 +357,7 @@ fn bad_options_and_inputs_are_refused() {
 #[test]
 fn frontal_texture_keeps_what_frontal_frames_saw() {
     let model = face3d::default_model();
-    let (texture, shape2) = facetrace::meanface::embedded();
+    let (texture, shape2) = facetrace::eval::meanface::embedded();
     let opts = MeshOptions::default();
     let mut ft = mesh::FrontalTexture::new(128, &opts).unwrap();
     assert_eq!(

@@ -1,8 +1,8 @@
 //! Non-rigid structure from motion and the 3D model file, on synthetic data with known truth
 //! (no ../shared data needed).
 
+use facetrace::bases::{self, synthetic, Measurements, Method, Options};
 use facetrace::face3d::{default_model, FaceModel3d, Shape3};
-use facetrace::nrsfm::{self, synthetic, Measurements, Method, Options};
 use facetrace::shape::{Shape, MIRROR, N_POINTS, SKULL_POINTS};
 use facetrace::Error;
 use glam::{Vec2, Vec3};
@@ -50,7 +50,7 @@ fn two_basis_model() -> FaceModel3d {
     }
 }
 
-fn recovered_shapes(rec: &nrsfm::Reconstruction) -> Vec<Shape3> {
+fn recovered_shapes(rec: &bases::Reconstruction) -> Vec<Shape3> {
     (0..rec.frames.len()).map(|i| rec.frame_shape(i)).collect()
 }
 
@@ -60,8 +60,8 @@ fn rigid_shape_is_recovered_exactly_under_random_rotations() {
     let syn = synthetic::sequence(&model, 40, 0, 0.0, 11);
     let w = Measurements::from_shapes(&syn.shapes).unwrap();
     for method in [Method::Paper, Method::Robust] {
-        let rec = nrsfm::factorize(&w, 0, method, &mut |_| {}).unwrap();
-        let s = nrsfm::score(&rec, &syn.truth, &syn.rotations);
+        let rec = bases::factorize(&w, 0, method, &mut |_| {}).unwrap();
+        let s = bases::score(&rec, &syn.truth, &syn.rotations);
         // f32 input: numerical precision is about 1e-6 relative.
         assert!(s.e3d < 1e-4, "{method}: e3D {}", s.e3d);
         assert!(
@@ -96,7 +96,7 @@ fn reconstruction_is_in_the_upright_frontal_frame() {
     let syn = synthetic::sequence(&model, 40, 0, 0.0, 11);
     let w = Measurements::from_shapes(&syn.shapes).unwrap();
     for method in [Method::Paper, Method::Robust] {
-        let s = nrsfm::factorize(&w, 0, method, &mut |_| {})
+        let s = bases::factorize(&w, 0, method, &mut |_| {})
             .unwrap()
             .model
             .mean;
@@ -123,18 +123,18 @@ fn non_rigid_sequence_from_two_known_bases_is_recovered() {
     let model = two_basis_model();
     let syn = synthetic::sequence(&model, 200, 2, 0.0, 5);
     let w = Measurements::from_shapes(&syn.shapes).unwrap();
-    let paper = nrsfm::factorize(&w, 2, Method::Paper, &mut |_| {}).unwrap();
-    let sp = nrsfm::score(&paper, &syn.truth, &syn.rotations);
+    let paper = bases::factorize(&w, 2, Method::Paper, &mut |_| {}).unwrap();
+    let sp = bases::score(&paper, &syn.truth, &syn.rotations);
     assert!(sp.e3d < 1e-3 && sp.rotation_deg < 0.1, "paper: {sp:?}");
-    let robust = nrsfm::factorize(&w, 2, Method::Robust, &mut |_| {}).unwrap();
-    let sr = nrsfm::score(&robust, &syn.truth, &syn.rotations);
+    let robust = bases::factorize(&w, 2, Method::Robust, &mut |_| {}).unwrap();
+    let sr = bases::score(&robust, &syn.truth, &syn.rotations);
     // Noise-free, EM stops at the default tolerance after 7 iterations with about 0.4° of pose
     // error: the images hardly tell a turn of the head from a deformation (iterating on drifts
     // along that trade, to about 1° after 1,000 iterations).
     assert!(sr.e3d < 0.01 && sr.rotation_deg < 1.0, "robust: {sr:?}");
     // Without the bases the same data is clearly worse: the deformation is really there.
-    let rigid = nrsfm::factorize(&w, 0, Method::Robust, &mut |_| {}).unwrap();
-    let s0 = nrsfm::score(&rigid, &syn.truth, &syn.rotations);
+    let rigid = bases::factorize(&w, 0, Method::Robust, &mut |_| {}).unwrap();
+    let s0 = bases::score(&rigid, &syn.truth, &syn.rotations);
     assert!(
         s0.e3d > 3.0 * sr.e3d.max(1e-3),
         "rigid {s0:?} vs robust {sr:?}"
@@ -147,7 +147,8 @@ fn non_rigid_sequence_from_two_known_bases_is_recovered() {
         assert!(rec.model.variances[0] >= rec.model.variances[1]);
     }
     // The per-frame shapes are a linear model: recovered shapes have the truth's e3D.
-    let e = facetrace::metrics::mean_e3d(syn.truth.iter().zip(recovered_shapes(&paper).iter()));
+    let e =
+        facetrace::eval::metrics::mean_e3d(syn.truth.iter().zip(recovered_shapes(&paper).iter()));
     assert!((e - sp.e3d).abs() < 1e-6);
 }
 
@@ -167,7 +168,7 @@ fn speech_like_sequence() -> synthetic::Synthetic {
         (31..=35).chain(48..=54).collect(),
         (2..=14).collect(),
     ];
-    let mut rng = facetrace::ict::Rng::new(3);
+    let mut rng = facetrace::eval::ict::Rng::new(3);
     let mut gaussian3 = || {
         Vec3::new(
             rng.gaussian() as f32,
@@ -193,7 +194,7 @@ fn speech_like_sequence() -> synthetic::Synthetic {
         bases,
         provenance: "test".into(),
     };
-    let mut rng = facetrace::ict::Rng::new(4);
+    let mut rng = facetrace::eval::ict::Rng::new(4);
     let waves: Vec<(f64, f64)> = (0..model.num_bases())
         .map(|_| {
             (
@@ -212,7 +213,7 @@ fn speech_like_sequence() -> synthetic::Synthetic {
         let wave =
             |period: f64, phase: f64| (std::f64::consts::TAU * f as f64 / period + phase).sin();
         let yaw = 30.0 * wave(120.0, 0.0);
-        let r = facetrace::ict::rotation_from_angles(
+        let r = facetrace::eval::ict::rotation_from_angles(
             yaw,
             15.0 * wave(90.0, 1.0),
             8.0 * wave(150.0, 2.0),
@@ -265,12 +266,12 @@ fn skull_anchor_gives_the_head_turn_to_the_rotations() {
             skull_anchor,
             ..Options::default()
         };
-        nrsfm::factorize_with(&w, 8, method, &opts, &mut |_| {}).unwrap()
+        bases::factorize_with(&w, 8, method, &opts, &mut |_| {}).unwrap()
     };
     let (anchored, raw) = (run(Method::Robust, true), run(Method::Robust, false));
     let (sa, sr) = (
-        nrsfm::score(&anchored, &syn.truth, &syn.rotations),
-        nrsfm::score(&raw, &syn.truth, &syn.rotations),
+        bases::score(&anchored, &syn.truth, &syn.rotations),
+        bases::score(&raw, &syn.truth, &syn.rotations),
     );
     assert!(
         sa.rotation_deg < 0.8 && sa.rotation_deg < 0.5 * sr.rotation_deg,
@@ -318,16 +319,16 @@ fn perspective_correction_recovers_a_face_close_to_the_camera() {
     let model = two_basis_model();
     let syn = synthetic::sequence_seen_by(&model, 200, 2, 0.0, 5, Some(&camera));
     let w = Measurements::from_shapes(&syn.shapes).unwrap();
-    let weak = nrsfm::factorize(&w, 2, Method::Robust, &mut |_| {}).unwrap();
-    let sw = nrsfm::score(&weak, &syn.truth, &syn.rotations);
+    let weak = bases::factorize(&w, 2, Method::Robust, &mut |_| {}).unwrap();
+    let sw = bases::score(&weak, &syn.truth, &syn.rotations);
     let opts = Options {
         camera: Some(camera),
         ..Options::default()
     };
     let mut stages = Vec::new();
     let corrected =
-        nrsfm::factorize_with(&w, 2, Method::Robust, &opts, &mut |p| stages.push(p)).unwrap();
-    let sc = nrsfm::score(&corrected, &syn.truth, &syn.rotations);
+        bases::factorize_with(&w, 2, Method::Robust, &opts, &mut |p| stages.push(p)).unwrap();
+    let sc = bases::score(&corrected, &syn.truth, &syn.rotations);
     // Noise-free, about 0.009 and 0.4° (EM stops at its default tolerance).
     assert!(sc.e3d < 0.02 && sc.rotation_deg < 1.0, "corrected: {sc:?}");
     assert!(
@@ -363,7 +364,7 @@ fn perspective_correction_recovers_a_face_close_to_the_camera() {
     }
     assert_eq!(stages.last().unwrap().fraction, 1.0);
     // Without a camera nothing changes: the paper's weak perspective.
-    let again = nrsfm::factorize_with(&w, 2, Method::Robust, &Options::default(), &mut |_| {});
+    let again = bases::factorize_with(&w, 2, Method::Robust, &Options::default(), &mut |_| {});
     assert_eq!(again.unwrap(), weak);
 }
 
@@ -373,7 +374,7 @@ fn mirror_images_follow_their_shapes_and_keep_the_camera_geometry() {
     let model = two_basis_model();
     let mut syn = synthetic::sequence_seen_by(&model, 120, 2, 0.0, 9, Some(&camera));
     syn.shapes[3] = None;
-    let both = nrsfm::with_mirror_images(&syn.shapes, Some(camera.cx));
+    let both = bases::with_mirror_images(&syn.shapes, Some(camera.cx));
     assert_eq!(both.len(), 2 * syn.shapes.len());
     assert!(both[6].is_none() && both[7].is_none());
     let (s, m) = (both[0].unwrap(), both[1].unwrap());
@@ -382,7 +383,7 @@ fn mirror_images_follow_their_shapes_and_keep_the_camera_geometry() {
     let nose = 30;
     assert!((m.0[nose].x - (2.0 * camera.cx - s.0[nose].x)).abs() < 1e-4);
     assert_eq!(m.0[36].y, s.0[MIRROR[36]].y);
-    let twice = nrsfm::with_mirror_images(&[Some(m)], Some(camera.cx))[1].unwrap();
+    let twice = bases::with_mirror_images(&[Some(m)], Some(camera.cx))[1].unwrap();
     assert!(twice.0.iter().zip(&s.0).all(|(a, b)| a.distance(*b) < 1e-3));
     // The mirrored scene is seen by the same camera: the corrected factorisation of the pairs
     // still reconstructs this face, whose model is nearly symmetric.
@@ -391,10 +392,10 @@ fn mirror_images_follow_their_shapes_and_keep_the_camera_geometry() {
         camera: Some(camera),
         ..Options::default()
     };
-    let rec = nrsfm::factorize_with(&w, 2, Method::Robust, &opts, &mut |_| {}).unwrap();
+    let rec = bases::factorize_with(&w, 2, Method::Robust, &opts, &mut |_| {}).unwrap();
     let originals: Vec<f32> = (0..rec.frames.len())
         .filter(|&i| rec.frames[i].is_multiple_of(2))
-        .map(|i| facetrace::metrics::e3d(&syn.truth[rec.frames[i] / 2], &rec.frame_shape(i)))
+        .map(|i| facetrace::eval::metrics::e3d(&syn.truth[rec.frames[i] / 2], &rec.frame_shape(i)))
         .collect();
     let e = originals.iter().sum::<f32>() / originals.len() as f32;
     assert!(e < 0.03, "e3D of the original frames {e}");
@@ -417,7 +418,7 @@ fn a_raised_cancel_flag_stops_either_method() {
                 flag.cancel();
             }
             let mut reports_after = 0;
-            let r = nrsfm::factorize_with(&w, 2, method, &opts, &mut |p| {
+            let r = bases::factorize_with(&w, 2, method, &opts, &mut |p| {
                 if flag.is_cancelled() {
                     reports_after += 1;
                 } else if p.fraction > raise_at {
@@ -441,7 +442,7 @@ fn g_fit_residual_is_near_zero_on_noise_free_data() {
     let model = two_basis_model();
     let syn = synthetic::sequence(&model, 120, 2, 0.0, 9);
     let w = Measurements::from_shapes(&syn.shapes).unwrap();
-    let rec = nrsfm::factorize(&w, 2, Method::Paper, &mut |_| {}).unwrap();
+    let rec = bases::factorize(&w, 2, Method::Paper, &mut |_| {}).unwrap();
     let d = &rec.diagnostics;
     assert_eq!(d.rank, 9);
     assert!(d.g_fit_residual < 1e-5, "{}", d.g_fit_residual);
@@ -465,11 +466,11 @@ fn g_fit_residual_is_near_zero_on_noise_free_data() {
     // With noise the residual grows.
     let noisy = synthetic::sequence(&model, 120, 2, 1.0, 9);
     let wn = Measurements::from_shapes(&noisy.shapes).unwrap();
-    let rn = nrsfm::factorize(&wn, 2, Method::Paper, &mut |_| {}).unwrap();
+    let rn = bases::factorize(&wn, 2, Method::Paper, &mut |_| {}).unwrap();
     assert!(rn.diagnostics.g_fit_residual > 10.0 * d.g_fit_residual);
 }
 
-fn expect_invalid(r: facetrace::Result<nrsfm::Reconstruction>, needle: &str) {
+fn expect_invalid(r: facetrace::Result<bases::Reconstruction>, needle: &str) {
     match r {
         Err(Error::Invalid(msg)) => assert!(msg.contains(needle), "{msg}"),
         Err(e) => panic!("expected Invalid containing {needle:?}, got {e}"),
@@ -492,35 +493,35 @@ fn rank_and_input_size_errors_are_clear() {
     let w = Measurements::from_shapes(&syn.shapes).unwrap();
     // The paper's cap 3(m + 1) ≤ 67.
     expect_invalid(
-        nrsfm::factorize(&w, 22, Method::Paper, &mut |_| {}),
+        bases::factorize(&w, 22, Method::Paper, &mut |_| {}),
         "at most 21 bases",
     );
     // Fewer frames than the method needs.
     expect_invalid(
-        nrsfm::factorize(&w, 10, Method::Paper, &mut |_| {}),
+        bases::factorize(&w, 10, Method::Paper, &mut |_| {}),
         "needs at least 33 frames, got 30",
     );
     let short = Measurements::from_shapes(&syn.shapes[..3]).unwrap();
     expect_invalid(
-        nrsfm::factorize(&short, 0, Method::Robust, &mut |_| {}),
+        bases::factorize(&short, 0, Method::Robust, &mut |_| {}),
         "needs at least 4 frames, got 3",
     );
     expect_invalid(
-        nrsfm::factorize_shapes(&[None, None], 0, Method::Robust, &mut |_| {}),
+        bases::factorize_shapes(&[None, None], 0, Method::Robust, &mut |_| {}),
         "got 0",
     );
     // Rigid data cannot support bases in the paper's factorisation: W has rank 3.
     let rigid = synthetic::sequence(&rigid_model(), 30, 0, 0.0, 3);
     let wr = Measurements::from_shapes(&rigid.shapes).unwrap();
     expect_numeric(
-        nrsfm::factorize(&wr, 2, Method::Paper, &mut |_| {}),
+        bases::factorize(&wr, 2, Method::Paper, &mut |_| {}),
         "rank below",
     );
     // One view repeated: depth is unobservable.
     let same = vec![rigid.shapes[0]; 10];
     let ws = Measurements::from_shapes(&same).unwrap();
     expect_numeric(
-        nrsfm::factorize(&ws, 0, Method::Robust, &mut |_| {}),
+        bases::factorize(&ws, 0, Method::Robust, &mut |_| {}),
         "different head rotations",
     );
     // All points equal, NaN: named by frame.
@@ -541,10 +542,10 @@ fn lost_frames_are_skipped_and_indexed() {
     let mut shapes = syn.shapes.clone();
     shapes[3] = None;
     shapes[10] = None;
-    let rec = nrsfm::factorize_shapes(&shapes, 0, Method::Robust, &mut |_| {}).unwrap();
+    let rec = bases::factorize_shapes(&shapes, 0, Method::Robust, &mut |_| {}).unwrap();
     assert_eq!(rec.frames.len(), 18);
     assert!(!rec.frames.contains(&3) && !rec.frames.contains(&10) && rec.frames[3] == 4);
-    let s = nrsfm::score(&rec, &syn.truth, &syn.rotations);
+    let s = bases::score(&rec, &syn.truth, &syn.rotations);
     assert!(s.e3d < 1e-4 && s.rotation_deg < 0.01, "{s:?}");
 }
 
@@ -640,7 +641,7 @@ fn options_are_checked() {
         ..Options::default()
     };
     expect_invalid(
-        nrsfm::factorize_with(&w, 0, Method::Robust, &opts, &mut |_| {}),
+        bases::factorize_with(&w, 0, Method::Robust, &opts, &mut |_| {}),
         "eye distance",
     );
 }

@@ -1,10 +1,10 @@
 //! The whole method on a generated clip read back as a video: frames written as a PNG folder,
 //! decoded, tracked, fitted in 3D, and written as the track CSV.
 
-use facetrace::meanface::{embedded, moved_frame};
-use facetrace::metrics::nme;
+use facetrace::eval::meanface::{embedded, moved_frame};
+use facetrace::eval::metrics::nme;
+use facetrace::io::track_csv::{parse_track, FitColumns, TrackWriter};
 use facetrace::pipeline::{run, Pipeline};
-use facetrace::track_csv::{parse_track, FitColumns, TrackWriter};
 use glam::Vec2;
 use std::path::Path;
 
@@ -25,7 +25,7 @@ fn clip_is_decoded_tracked_fitted_and_written() {
         rgb.save(dir.join(format!("frame{t}.png"))).unwrap();
         truths.push(truth.unwrap());
     }
-    let mut source = facetrace::video::open(&dir).unwrap();
+    let mut source = facetrace::io::video::open(&dir).unwrap();
     assert_eq!(source.frame_count(), Some(30));
     let k = 10;
     let mut pipeline = Pipeline::with_fit(facetrace::face3d::default_model(), k);

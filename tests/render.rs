@@ -7,11 +7,11 @@
 use facetrace::camera::Camera;
 use facetrace::face3d;
 use facetrace::fit::project_shape;
-use facetrace::mesh::{self, Mesh, MeshOptions};
-use facetrace::pose::Pose;
-use facetrace::render::{
+use facetrace::pictures::mesh::{self, Mesh, MeshOptions};
+use facetrace::pictures::render::{
     FaceRenderer, Gpu, GraphicsApi, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT,
 };
+use facetrace::pose::Pose;
 use facetrace::shape::read_pts;
 use glam::{Vec2, Vec3};
 use image::{Rgb, RgbImage, RgbaImage};

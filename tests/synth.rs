@@ -1,12 +1,12 @@
 //! Synthetic talking heads (src/synth): the renderer agrees with the truth, the same seed gives
 //! the same frames, and the whole pipeline (detect, track, fit) recovers the truth.
 
+use facetrace::eval::meanface::embedded;
+use facetrace::eval::synth::score::Scorecard;
+use facetrace::eval::synth::{Synth, SynthOptions, SynthSource};
 use facetrace::face3d::default_model;
-use facetrace::meanface::embedded;
+use facetrace::io::video::FrameSource;
 use facetrace::pipeline::Pipeline;
-use facetrace::synth::score::Scorecard;
-use facetrace::synth::{Synth, SynthOptions, SynthSource};
-use facetrace::video::FrameSource;
 use glam::Vec2;
 use image::RgbImage;
 use std::sync::Arc;
@@ -267,7 +267,7 @@ fn the_synth_command_writes_a_video_and_its_truth() {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    let mut video = facetrace::video::open(&mp4).unwrap();
+    let mut video = facetrace::io::video::open(&mp4).unwrap();
     assert_eq!(video.frame_count(), Some(12));
     let synth = Synth::new(SynthOptions {
         frames: 12,
@@ -288,7 +288,7 @@ fn the_synth_command_writes_a_video_and_its_truth() {
         diff < 6.0,
         "decoded frame differs by {diff:.1} grey levels on average"
     );
-    let track = facetrace::track_csv::read_track(&dir.join("clip.csv")).unwrap();
+    let track = facetrace::io::track_csv::read_track(&dir.join("clip.csv")).unwrap();
     assert_eq!(track.rows.len(), 12);
     let truth = synth.truth(5);
     let row = &track.rows[5];

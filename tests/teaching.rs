@@ -1,9 +1,9 @@
 //! The teaching views' data (issue 10): the ASM search's own trace.
 
-use facetrace::asm::trace::{shape_of, SearchTrace};
-use facetrace::asm::{search, search_traced, AsmModel, SearchOptions};
+use facetrace::eval::meanface::embedded;
 use facetrace::gray::GrayImage;
-use facetrace::meanface::embedded;
+use facetrace::landmarks::asm::trace::{shape_of, SearchTrace};
+use facetrace::landmarks::asm::{search, search_traced, AsmModel, SearchOptions};
 use glam::Vec2;
 
 fn face() -> (GrayImage, facetrace::shape::Shape) {

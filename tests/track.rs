@@ -1,11 +1,11 @@
 //! The tracker on a synthetic clip with known landmarks: the shipped mean face moving over a
 //! textured background, leaving the frame and coming back.
 
-use facetrace::asm::AsmModel;
+use facetrace::eval::metrics::{jitter, nme};
 use facetrace::gray::GrayImage;
-use facetrace::metrics::{jitter, nme};
+use facetrace::landmarks::asm::AsmModel;
+use facetrace::landmarks::track::{OneEuroParams, ShapeSmoother, Tracker, TrackerOptions};
 use facetrace::shape::{parse_pts, Shape};
-use facetrace::track::{OneEuroParams, ShapeSmoother, Tracker, TrackerOptions};
 use glam::Vec2;
 use std::path::Path;
 

@@ -5,7 +5,7 @@ mod video_support;
 
 use std::path::{Path, PathBuf};
 
-use facetrace::video::{self, FrameSource, Y4mChroma, Y4mWriter};
+use facetrace::io::video::{self, FrameSource, Y4mChroma, Y4mWriter};
 use image::RgbImage;
 use video_support::*;
 

@@ -2,8 +2,8 @@
 //! accepts writes back to the same bytes, and searching with it does not panic.
 #![no_main]
 
-use facetrace::asm::{search, AsmModel, SearchOptions};
 use facetrace::gray::GrayImage;
+use facetrace::landmarks::asm::{search, AsmModel, SearchOptions};
 use glam::Vec2;
 use libfuzzer_sys::fuzz_target;
 use std::path::Path;

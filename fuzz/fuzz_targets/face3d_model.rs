@@ -3,7 +3,7 @@
 #![no_main]
 
 use facetrace::face3d::{default_model, FaceModel3d};
-use facetrace::mesh::{build, MeshOptions};
+use facetrace::pictures::mesh::{build, MeshOptions};
 use facetrace::shape::Shape;
 use glam::Vec2;
 use libfuzzer_sys::fuzz_target;

@@ -2,8 +2,8 @@
 //! writes back (TrackWriter) and reads again to the same frames.
 #![no_main]
 
+use facetrace::io::track_csv::{parse_track, TrackWriter};
 use facetrace::shape::{Shape, N_POINTS};
-use facetrace::track_csv::{parse_track, TrackWriter};
 use glam::Vec2;
 use libfuzzer_sys::fuzz_target;
 use std::path::Path;

@@ -2,7 +2,7 @@
 //! then decoding a few frames and seeking. Never panics; every frame has the declared size.
 #![no_main]
 
-use facetrace::video::{self, Y4mChroma, Y4mWriter};
+use facetrace::io::video::{self, Y4mChroma, Y4mWriter};
 use libfuzzer_sys::fuzz_target;
 use std::path::PathBuf;
 use std::sync::OnceLock;

@@ -6,11 +6,11 @@
 use super::frames::ImageCache;
 use super::worker::Input;
 use crate::camera::Camera;
+use crate::eval::synth::FrameTruth;
 use crate::face3d::FaceModel3d;
+use crate::landmarks::track::TrackedFrame;
 use crate::pipeline::{FitOutcome, FrameResult, Times};
 use crate::shape::Shape;
-use crate::synth::FrameTruth;
-use crate::track::TrackedFrame;
 use image::RgbImage;
 use std::path::PathBuf;
 use std::sync::Arc;

@@ -4,8 +4,8 @@
 
 use super::clip::Clip;
 use crate::error::{Error, Result};
-use crate::mesh::{self, Mesh};
-use crate::track_csv::{FitColumns, TrackWriter};
+use crate::io::track_csv::{FitColumns, TrackWriter};
+use crate::pictures::mesh::{self, Mesh};
 use std::io::Write as _;
 use std::path::Path;
 

@@ -6,7 +6,7 @@
 
 use super::task::{Reporter, Task, Wake};
 use super::worker::{open_input, Input};
-use crate::video::FrameSource;
+use crate::io::video::FrameSource;
 use image::RgbImage;
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::mpsc::{channel, Receiver, Sender};

@@ -5,9 +5,9 @@ use super::clip::{FitSet, FrameRecord};
 use super::commands::{Command, Commands};
 use super::state::{Mode3d, Settings};
 use crate::camera::Camera;
+use crate::eval::synth::score::pose_error;
 use crate::face3d::FaceModel3d;
 use crate::fit::{pose_and_coeffs, FitOptions, FrameFit};
-use crate::synth::score::pose_error;
 use eframe::egui;
 
 /// (clip, fit set, frame, k): which refit is cached.
@@ -137,7 +137,7 @@ impl Inspector {
                         let nme = entry
                             .and_then(|e| e.track.shape.as_ref())
                             .zip(truth.landmarks.as_ref())
-                            .map(|(s, t)| crate::metrics::nme(s, t));
+                            .map(|(s, t)| crate::eval::metrics::nme(s, t));
                         if let Some(nme) = nme {
                             ui.label("landmark NME");
                             ui.monospace(format!("{:5.2} %", 100.0 * nme));

@@ -23,8 +23,8 @@ pub mod video_panel;
 pub mod view3d;
 pub mod worker;
 
+use crate::bases::Reconstruction;
 use crate::face3d::FaceModel3d;
-use crate::nrsfm::Reconstruction;
 use crate::pipeline::FitOutcome;
 use clip::{Clip, FitSet, ModelSource};
 use commands::{Command, Commands};

@@ -1,13 +1,13 @@
 //! RMS reprojection error per frame with the 3D model in use, one curve per basis count
 //! fitted, with a cursor at the current frame; clicking the plot seeks there. On a synthetic
 //! clip, beside it, the errors against the truth: landmark NME and head-pose error. The curves
-//! are made once per change (at most every [`REFRESH`] while a clip grows) and thinned to about
-//! [`MAX_POINTS`] points each, keeping each stretch's highest and lowest value, so a long clip
+//! are made once per change (at most every 250 ms while a clip grows) and thinned to about
+//! 2,000 points each, keeping each stretch's highest and lowest value, so a long clip
 //! costs the UI frame no more than a short one.
 
 use super::clip::Clip;
 use super::commands::{Command, Commands};
-use crate::synth::score::pose_error;
+use crate::eval::synth::score::pose_error;
 use eframe::egui;
 use egui_plot::{Legend, Line, Plot, PlotPoints, VLine};
 use std::time::{Duration, Instant};
@@ -189,7 +189,7 @@ fn curves(clip: &Clip) -> (Series, Option<Series>) {
     }
     let nme = runs(clip.frames.iter().map(|f| {
         let truth = f.truth.as_ref()?.landmarks.as_ref()?;
-        Some(100.0 * crate::metrics::nme(f.track.shape.as_ref()?, truth) as f64)
+        Some(100.0 * crate::eval::metrics::nme(f.track.shape.as_ref()?, truth) as f64)
     }));
     let pose = runs(
         clip.frames

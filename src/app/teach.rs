@@ -9,9 +9,9 @@
 
 use super::clip::{Clip, FrameRecord, ModelSource};
 use super::task::{Task, Wake};
-use crate::asm::trace::{shape_of, SearchTrace, TraceStep};
-use crate::asm::{search_traced, AsmModel, SearchOptions};
-use crate::nrsfm::{self, Method, Reconstruction};
+use crate::bases::{self, Method, Reconstruction};
+use crate::landmarks::asm::trace::{shape_of, SearchTrace, TraceStep};
+use crate::landmarks::asm::{search_traced, AsmModel, SearchOptions};
 use crate::pose::angles_of;
 use crate::shape::{Shape, CONTOURS};
 use eframe::egui;
@@ -293,7 +293,7 @@ impl Teach {
                 "this clip's own track: {tracked} tracked frames of {}",
                 shapes.len()
             ));
-            ui.add(egui::Slider::new(&mut self.bases, 0..=nrsfm::PAPER_MAX_BASES).text("m"));
+            ui.add(egui::Slider::new(&mut self.bases, 0..=bases::PAPER_MAX_BASES).text("m"));
             ui.checkbox(&mut self.perspective, "correct for perspective")
                 .on_hover_text(
                     "re-factorises with each point moved to where weak perspective would have put \
@@ -324,11 +324,11 @@ impl Teach {
                     let (perspective, skull_anchor) = (self.perspective, self.skull_anchor);
                     let camera = clip.camera();
                     self.builds[k] = Some(Task::spawn("nrsfm", wake.clone(), move |rep| {
-                        let options = nrsfm::Options {
+                        let options = bases::Options {
                             camera: perspective.then_some(camera),
                             skull_anchor,
                             cancel: rep.cancel_flag().into(),
-                            ..nrsfm::Options::default()
+                            ..bases::Options::default()
                         };
                         super::worker::factorize(&shapes, bases, method, &options, rep)
                     }));

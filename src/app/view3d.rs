@@ -1,4 +1,4 @@
-//! The 3D face: the fitted (or inspector-edited) shape as a mesh drawn by `crate::render`
+//! The 3D face: the fitted (or inspector-edited) shape as a mesh drawn by `crate::pictures::render`
 //! offscreen and shown as a texture. Orbit by dragging, zoom by scrolling, double-click resets;
 //! textured, shaded, wireframe or basis colour-map modes; optionally the video camera's view
 //! over the frame.
@@ -7,8 +7,8 @@ use super::state::{Mode3d, Settings};
 use crate::camera::Camera;
 use crate::face3d::{FaceModel3d, Shape3};
 use crate::fit::FrameFit;
-use crate::mesh::{self, MeshOptions};
-use crate::render::{
+use crate::pictures::mesh::{self, MeshOptions};
+use crate::pictures::render::{
     FaceRenderer, Gpu, GraphicsApi, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT,
 };
 use crate::shape::Shape;
@@ -45,7 +45,7 @@ pub struct View3d {
     /// Time of the last render + read-back, ms.
     pub render_ms: f32,
     /// The mesh and the picture of the last render (what the exports write).
-    pub last_mesh: Option<crate::mesh::Mesh>,
+    pub last_mesh: Option<crate::pictures::mesh::Mesh>,
     pub last_image: Option<image::RgbaImage>,
     pub error: Option<String>,
 }

@@ -4,15 +4,15 @@
 
 use super::clip::{FitSet, ModelSource};
 use super::task::{Reporter, Task, Wake};
-use crate::asm::AsmModel;
+use crate::bases::{self, Method, Reconstruction};
 use crate::camera::Camera;
+use crate::eval::synth::{FrameTruth, Synth, SynthOptions, SynthSource};
 use crate::fit::FitOptions;
-use crate::nrsfm::{self, Method, Reconstruction};
+use crate::io::video::{self, FrameSource};
+use crate::landmarks::asm::AsmModel;
+use crate::landmarks::track::{Tracker, TrackerOptions};
 use crate::pipeline::{self, FitOutcome, FitStage, FrameResult, Pipeline};
 use crate::shape::Shape;
-use crate::synth::{FrameTruth, Synth, SynthOptions, SynthSource};
-use crate::track::{Tracker, TrackerOptions};
-use crate::video::{self, FrameSource};
 use image::RgbImage;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -140,18 +140,18 @@ pub fn build_bases(
     let what = source.label();
     Task::spawn("nrsfm", wake, move |rep| {
         let frames = shapes.iter().flatten().count();
-        // Each method's least frames for m bases (nrsfm::factorize_with).
+        // Each method's least frames for m bases (bases::factorize_with).
         let bases = match method {
             Method::Paper => OWN_BASES
-                .min(nrsfm::PAPER_MAX_BASES)
+                .min(bases::PAPER_MAX_BASES)
                 .min((frames / 3).saturating_sub(1)),
             Method::Robust => OWN_BASES.min(frames.saturating_sub(2)),
         };
-        let options = nrsfm::Options {
+        let options = bases::Options {
             camera: Some(camera),
             cancel: rep.cancel_flag().into(),
             provenance: format!("{what}: NRSfM of the clip's own track, {bases} bases"),
-            ..nrsfm::Options::default()
+            ..bases::Options::default()
         };
         factorize(&shapes, bases, method, &options, rep)
     })
@@ -162,12 +162,12 @@ pub fn factorize(
     shapes: &[Option<Shape>],
     bases: usize,
     method: Method,
-    options: &nrsfm::Options,
+    options: &bases::Options,
     rep: &Reporter<(), Result<Reconstruction, String>>,
 ) -> Result<Reconstruction, String> {
-    nrsfm::Measurements::from_shapes(shapes)
+    bases::Measurements::from_shapes(shapes)
         .and_then(|w| {
-            nrsfm::factorize_with(&w, bases, method, options, &mut |p| {
+            bases::factorize_with(&w, bases, method, options, &mut |p| {
                 rep.progress(p.fraction as f32, p.stage)
             })
         })

@@ -1,10 +1,10 @@
-//! `facetrace bench-nrsfm`: time of `nrsfm::factorize` on synthetic data (the embedded default
+//! `facetrace bench-nrsfm`: time of `bases::factorize` on synthetic data (the embedded default
 //! model under random poses, with noise, seen under weak perspective or through a close pinhole
 //! camera), release build, one thread.
 
+use facetrace::bases::{self, synthetic, Measurements, Method};
 use facetrace::camera::Camera;
 use facetrace::face3d::default_model;
-use facetrace::nrsfm::{self, synthetic, Measurements, Method};
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -21,7 +21,7 @@ pub struct Args {
     #[arg(long, default_value_t = 0.5)]
     noise: f32,
     /// See the faces through a 60° camera 640 px wide at 35-46 cm and time the factorisation
-    /// with its perspective correction (`nrsfm::Options::camera`).
+    /// with its perspective correction (`bases::Options::camera`).
     #[arg(long)]
     perspective: bool,
     /// Timed runs (the best and the median are reported).
@@ -33,9 +33,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let model = default_model();
     let camera = a.perspective.then(|| Camera::from_frame_size(640, 480));
     let syn = synthetic::sequence_seen_by(&model, a.frames, a.bases, a.noise, 42, camera.as_ref());
-    let opts = nrsfm::Options {
+    let opts = bases::Options {
         camera,
-        ..nrsfm::Options::default()
+        ..bases::Options::default()
     };
     let t = std::time::Instant::now();
     let w = Measurements::from_shapes(&syn.shapes)?;
@@ -46,7 +46,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     for _ in 0..a.repeat.max(1) {
         let c = thread_cpu_ms();
         let t = std::time::Instant::now();
-        let rec = nrsfm::factorize_with(&w, a.bases, a.method, &opts, &mut |_| {})?;
+        let rec = bases::factorize_with(&w, a.bases, a.method, &opts, &mut |_| {})?;
         times.push(t.elapsed().as_secs_f64() * 1e3);
         if let (Some(c0), Some(c1)) = (c, thread_cpu_ms()) {
             cpu_times.push(c1 - c0);
@@ -62,7 +62,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         .map(|c| format!(", CPU median {c:.1} ms"))
         .unwrap_or_default();
     let rec = last.expect("at least one run");
-    let s = nrsfm::score(&rec, &syn.truth, &syn.rotations);
+    let s = bases::score(&rec, &syn.truth, &syn.rotations);
     println!(
         "nrsfm {}{} F={} m={} noise={} px: factorize best {:.1} ms, median {:.1} ms over {} runs{} (building W {:.1} ms); {} iterations, e3D {:.4}, pose error {:.2}°",
         a.method,

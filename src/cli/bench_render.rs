@@ -1,8 +1,8 @@
 //! `bench-render`: time of an offscreen render + read-back of the textured face.
 
 use facetrace::face3d;
-use facetrace::mesh::{self, MeshOptions};
-use facetrace::render::{
+use facetrace::pictures::mesh::{self, MeshOptions};
+use facetrace::pictures::render::{
     FaceRenderer, Gpu, GraphicsApi, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT,
 };
 use std::time::Instant;
@@ -45,7 +45,7 @@ fn summary(label: &str, ms: &mut [f64]) {
 pub fn run(a: Args) -> anyhow::Result<()> {
     anyhow::ensure!(a.frames > 0, "--frames must be at least 1");
     let model = face3d::default_model();
-    let (texture, shape2) = facetrace::meanface::embedded();
+    let (texture, shape2) = facetrace::eval::meanface::embedded();
     let opts = MeshOptions {
         subdivisions: a.subdivisions,
         ..Default::default()

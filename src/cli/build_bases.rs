@@ -2,11 +2,11 @@
 //! `.pts` stills) by non-rigid structure from motion.
 
 use anyhow::Context;
+use facetrace::bases::{self, Measurements, Method, Options};
 use facetrace::camera::Camera;
-use facetrace::chart::{LinePlot, Series};
-use facetrace::nrsfm::{self, Measurements, Method, Options};
+use facetrace::io::track_csv::read_track;
+use facetrace::pictures::chart::{LinePlot, Series};
 use facetrace::shape::read_pts;
-use facetrace::track_csv::read_track;
 use std::path::{Path, PathBuf};
 
 #[derive(clap::Args)]
@@ -35,7 +35,7 @@ pub struct Args {
     perspective: Option<(u32, u32)>,
     /// Robust method: `on` anchors the bases on the skull points, so that the head's turn is
     /// the turn of those points (for landmarks fixed on the face, not silhouette contours; see
-    /// `nrsfm::Options::skull_anchor`); `off`: the bases as factorised, as in the paper.
+    /// `bases::Options::skull_anchor`); `off`: the bases as factorised, as in the paper.
     #[arg(long, default_value = "off")]
     skull_anchor: String,
     /// Focal length in pixels for --perspective.
@@ -122,7 +122,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         None => Camera::from_frame_size(w, h),
     });
     let shapes = if a.mirror {
-        nrsfm::with_mirror_images(&shapes, camera.map(|c| c.cx))
+        bases::with_mirror_images(&shapes, camera.map(|c| c.cx))
     } else {
         shapes
     };
@@ -144,7 +144,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         ..Options::default()
     };
     let mut last = String::new();
-    let rec = nrsfm::factorize_with(&w, a.bases, a.method, &opts, &mut |p| {
+    let rec = bases::factorize_with(&w, a.bases, a.method, &opts, &mut |p| {
         // One line per stage change; EM iterations overwrite each other.
         let key: String = p
             .stage

@@ -1,4 +1,4 @@
-use facetrace::asm::train::list_faces;
+use facetrace::landmarks::asm::train::list_faces;
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
@@ -21,7 +21,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let faces = list_faces(&a.dirs)?;
     let mut bar = super::progress::Progress::new("averaging");
     let (img, shape) =
-        facetrace::meanface::build(&faces, a.size, a.radius, &mut |d, t| bar.update(d, t))?;
+        facetrace::eval::meanface::build(&faces, a.size, a.radius, &mut |d, t| bar.update(d, t))?;
     img.save(&a.out)
         .map_err(|e| anyhow::anyhow!("{}: {e}", a.out.display()))?;
     let pts = a.out.with_extension("pts");

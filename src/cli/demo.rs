@@ -4,9 +4,9 @@
 
 use super::synth::SynthArgs;
 use super::track::{Tally, TrackerArgs};
+use facetrace::eval::synth::score::Scorecard;
+use facetrace::eval::synth::Synth;
 use facetrace::pipeline::{FitStage, Pipeline};
-use facetrace::synth::score::Scorecard;
-use facetrace::synth::Synth;
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
@@ -35,7 +35,7 @@ pub struct Args {
 }
 
 /// Mean, median and 95th percentile of a set of errors that are not NME (degrees, cm).
-fn spread(s: &facetrace::metrics::ErrorSummary) -> serde_json::Value {
+fn spread(s: &facetrace::eval::metrics::ErrorSummary) -> serde_json::Value {
     serde_json::json!({"count": s.count, "mean": s.mean, "median": s.median, "p95": s.p95})
 }
 
@@ -131,7 +131,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         if let Some(d) = &a.out {
             let mut canvas = frame.rgb.clone();
             if let Some(s) = &r.track.shape {
-                facetrace::overlay::draw_shape(&mut canvas, s, [0, 255, 0]);
+                facetrace::pictures::overlay::draw_shape(&mut canvas, s, [0, 255, 0]);
             }
             let p = d.join(format!("{t:04}.png"));
             canvas

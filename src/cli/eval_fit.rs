@@ -6,10 +6,10 @@ use super::fit_common::{
     ict_nrsfm_model, ict_pca_model, nrsfm_model, on_off, parse_list, NrsfmChoices,
 };
 use anyhow::{bail, Context};
+use facetrace::eval::ict::{self, IctModel, Projection, SequenceConfig};
+use facetrace::eval::metrics;
 use facetrace::face3d::FaceModel3d;
 use facetrace::fit::{self, FitOptions};
-use facetrace::ict::{self, IctModel, Projection, SequenceConfig};
-use facetrace::metrics;
 use glam::Mat3;
 use std::path::PathBuf;
 
@@ -44,7 +44,7 @@ pub struct Args {
     #[arg(long, default_value = "own,nrsfm,pca")]
     pub models: String,
     /// NRSfM for `own` and `nrsfm`: `on` corrects for perspective with the known camera
-    /// (`nrsfm::Options::camera`), `off` assumes weak perspective as the paper does.
+    /// (`bases::Options::camera`), `off` assumes weak perspective as the paper does.
     #[arg(long, default_value = "on")]
     pub correction: String,
     /// NRSfM for `own` and `nrsfm`: `on` adds every 2D shape's mirror image (mirrored about
@@ -52,7 +52,7 @@ pub struct Args {
     #[arg(long, default_value = "on")]
     pub mirror: String,
     /// NRSfM for `own` and `nrsfm`: `on` anchors the bases on the skull points
-    /// (`nrsfm::Options::skull_anchor`), `off` leaves them as factorised (the paper).
+    /// (`bases::Options::skull_anchor`), `off` leaves them as factorised (the paper).
     #[arg(long, default_value = "off")]
     pub skull_anchor: String,
     /// A 3D model file (face3d format) for `--models file`.

@@ -1,7 +1,7 @@
-use facetrace::asm::train::{list_faces, load_gray};
-use facetrace::asm::{AsmModel, SearchOptions};
-use facetrace::detect::Detector;
-use facetrace::metrics::{nme, summarise};
+use facetrace::eval::metrics::{nme, summarise};
+use facetrace::landmarks::asm::train::{list_faces, load_gray};
+use facetrace::landmarks::asm::{AsmModel, SearchOptions};
+use facetrace::landmarks::detect::Detector;
 use std::path::PathBuf;
 use std::time::Instant;
 
@@ -122,7 +122,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let found = if a.no_search {
             init
         } else {
-            facetrace::asm::search(&model, &img, &init, &opts).shape
+            facetrace::landmarks::asm::search(&model, &img, &init, &opts).shape
         };
         t_search += t1.elapsed().as_secs_f64();
         errors.push(nme(&found, &face.shape));

@@ -1,11 +1,11 @@
 //! `facetrace eval-nrsfm`: NRSfM against 3D truth nobody here designed. Sequences sampled from
 //! the ICT face model (one person, smooth expressions and head motion) are projected, noised,
 //! reconstructed by each method for each m, and scored by e3D and pose error (DESIGN.md §3;
-//! the gauge rotation is fitted once per sequence, see `nrsfm::score`).
+//! the gauge rotation is fitted once per sequence, see `bases::score`).
 
 use super::fit_common::on_off;
-use facetrace::ict::{sample_sequence, IctModel, Projection, SequenceConfig};
-use facetrace::nrsfm::{self, Measurements, Method};
+use facetrace::bases::{self, Measurements, Method};
+use facetrace::eval::ict::{sample_sequence, IctModel, Projection, SequenceConfig};
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
@@ -36,7 +36,7 @@ pub struct Args {
     #[arg(long, value_delimiter = ',', default_value = "off,on")]
     correction: Vec<String>,
     /// Robust method: anchor the bases on the skull points (`on`, see
-    /// `nrsfm::Options::skull_anchor`) and/or leave them as factorised (`off`). The paper's
+    /// `bases::Options::skull_anchor`) and/or leave them as factorised (`off`). The paper's
     /// method is never anchored.
     #[arg(long, value_delimiter = ',', default_value = "off")]
     skull_anchor: Vec<String>,
@@ -52,14 +52,14 @@ struct Row {
     bases: usize,
     noise_px: f32,
     projection: String,
-    /// Corrected for perspective with the known camera (see `nrsfm::Options::camera`).
+    /// Corrected for perspective with the known camera (see `bases::Options::camera`).
     perspective_corrected: bool,
-    /// The bases anchored on the skull points (see `nrsfm::Options::skull_anchor`).
+    /// The bases anchored on the skull points (see `bases::Options::skull_anchor`).
     skull_anchor: bool,
     e3d: Option<f32>,
     rotation_deg: Option<f32>,
     /// The pose error under the gauge fitted to the shapes instead of the rotations (see
-    /// `nrsfm::score`), for comparison.
+    /// `bases::score`), for comparison.
     rotation_shape_gauge_deg: Option<f32>,
     seconds: f64,
     /// Why there is no result (an error of the method), else absent.
@@ -139,17 +139,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                         eprint!(
                             "\r[{cell}] {method} F={frames} m={m} σ={noise} {projection}        "
                         );
-                        let opts = nrsfm::Options {
+                        let opts = bases::Options {
                             camera: correct.then_some(seq.camera),
                             skull_anchor: anchor,
-                            ..nrsfm::Options::default()
+                            ..bases::Options::default()
                         };
                         let t = std::time::Instant::now();
-                        let result = nrsfm::factorize_with(&w, m, method, &opts, &mut |_| {});
+                        let result = bases::factorize_with(&w, m, method, &opts, &mut |_| {});
                         let seconds = t.elapsed().as_secs_f64();
                         let (e3d, rotation_deg, rotation_shape_gauge_deg, error) = match result {
                             Ok(rec) => {
-                                let s = nrsfm::score(&rec, &truth, &rots);
+                                let s = bases::score(&rec, &truth, &rots);
                                 (
                                     Some(s.e3d),
                                     Some(s.rotation_deg),

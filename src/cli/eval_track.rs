@@ -1,5 +1,5 @@
 use super::track::{Tally, TrackerArgs};
-use facetrace::metrics::{jitter, nme, summarise};
+use facetrace::eval::metrics::{jitter, nme, summarise};
 use facetrace::pipeline::Pipeline;
 use facetrace::shape::Shape;
 use std::path::PathBuf;
@@ -40,10 +40,10 @@ struct Summary {
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     let reference = match &a.reference {
-        Some(p) => Some(facetrace::track_csv::read_track(p)?.shapes()),
+        Some(p) => Some(facetrace::io::track_csv::read_track(p)?.shapes()),
         None => None,
     };
-    let mut source = facetrace::video::open(&a.video)?;
+    let mut source = facetrace::io::video::open(&a.video)?;
     let total = a.frames.or(source.frame_count()).unwrap_or(0);
     let mut pipeline = Pipeline {
         tracker: a.tracker.tracker()?,

@@ -1,7 +1,7 @@
 //! `export-mesh`: one frame's textured 3D face as OBJ + MTL + PNG and as a coloured PLY.
 
 use super::face_input::{FaceInput, MeshArgs};
-use facetrace::mesh;
+use facetrace::pictures::mesh;
 use std::path::PathBuf;
 
 #[derive(clap::Args)]

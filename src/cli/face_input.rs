@@ -2,15 +2,15 @@
 //! still image (detect, ASM, fit), through the same pipeline as `track`.
 
 use anyhow::{bail, Context};
-use facetrace::asm::AsmModel;
 use facetrace::camera::Camera;
 use facetrace::face3d::{self, FaceModel3d};
 use facetrace::fit::{FitOptions, FrameFit};
-use facetrace::mesh::{self, FrontalTexture, MeshOptions};
+use facetrace::io::video::Frame;
+use facetrace::landmarks::asm::AsmModel;
+use facetrace::landmarks::track::{Tracker, TrackerOptions};
+use facetrace::pictures::mesh::{self, FrontalTexture, MeshOptions};
 use facetrace::pipeline::{FitStage, FrameResult, Pipeline};
 use facetrace::shape::Shape;
-use facetrace::track::{Tracker, TrackerOptions};
-use facetrace::video::Frame;
 use image::RgbImage;
 use std::path::PathBuf;
 
@@ -98,7 +98,7 @@ impl FaceInput {
             (path.display().to_string(), frame, r)
         } else {
             let path = self.video.as_ref().expect("clap requires VIDEO or --image");
-            let mut source = facetrace::video::open(path)?;
+            let mut source = facetrace::io::video::open(path)?;
             if let Some(n) = source.frame_count() {
                 if self.frame >= n {
                     bail!(
@@ -213,8 +213,8 @@ pub struct MeshArgs {
 }
 
 impl MeshArgs {
-    pub fn options(&self) -> facetrace::mesh::MeshOptions {
-        facetrace::mesh::MeshOptions {
+    pub fn options(&self) -> facetrace::pictures::mesh::MeshOptions {
+        facetrace::pictures::mesh::MeshOptions {
             subdivisions: self.subdivisions,
             closed_lips: self.closed_lips,
             curved: !self.flat,

@@ -2,8 +2,8 @@
 
 use anyhow::{bail, Context};
 use facetrace::camera::Camera;
+use facetrace::eval::ict::{self, IctModel, Projection, SequenceConfig};
 use facetrace::face3d::FaceModel3d;
-use facetrace::ict::{self, IctModel, Projection, SequenceConfig};
 use std::path::Path;
 
 /// Parses a comma-separated list (`0,5,10`).
@@ -77,9 +77,9 @@ pub fn model_from_ict(ict_path: &Path, seed: u64) -> anyhow::Result<(IctModel, F
 /// How [`nrsfm_model`] factorises, beyond its data and m (default: neither, as the paper).
 #[derive(Clone, Copy, Debug, Default)]
 pub struct NrsfmChoices {
-    /// Add every shape's mirror image (see `nrsfm::with_mirror_images`).
+    /// Add every shape's mirror image (see `bases::with_mirror_images`).
     pub mirror: bool,
-    /// Anchor the bases on the skull points (`nrsfm::Options::skull_anchor`).
+    /// Anchor the bases on the skull points (`bases::Options::skull_anchor`).
     pub skull_anchor: bool,
 }
 
@@ -92,19 +92,19 @@ pub fn nrsfm_model(
     camera: Option<Camera>,
     choices: NrsfmChoices,
 ) -> anyhow::Result<FaceModel3d> {
-    use facetrace::nrsfm::{self, Method, Options};
+    use facetrace::bases::{self, Method, Options};
     let NrsfmChoices {
         mirror,
         skull_anchor,
     } = choices;
     let mirrored;
     let shapes = if mirror {
-        mirrored = nrsfm::with_mirror_images(shapes, camera.map(|c| c.cx));
+        mirrored = bases::with_mirror_images(shapes, camera.map(|c| c.cx));
         &mirrored
     } else {
         shapes
     };
-    let w = nrsfm::Measurements::from_shapes(shapes)?;
+    let w = bases::Measurements::from_shapes(shapes)?;
     let opts = Options {
         provenance: format!(
             "NRSfM (robust{}{}{}) of {what}, {m} bases",
@@ -120,7 +120,7 @@ pub fn nrsfm_model(
         skull_anchor,
         ..Options::default()
     };
-    let rec = nrsfm::factorize_with(&w, m, Method::Robust, &opts, &mut |_| {})
+    let rec = bases::factorize_with(&w, m, Method::Robust, &opts, &mut |_| {})
         .with_context(|| format!("factorising {what}"))?;
     Ok(rec.model)
 }

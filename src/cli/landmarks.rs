@@ -1,5 +1,5 @@
-use facetrace::asm::{AsmModel, SearchOptions};
-use facetrace::detect::Detector;
+use facetrace::landmarks::asm::{AsmModel, SearchOptions};
+use facetrace::landmarks::detect::Detector;
 use facetrace::shape::write_pts;
 use std::path::PathBuf;
 
@@ -41,10 +41,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let opts: SearchOptions = a.mode.options();
     let init = model.shape_in_box(face);
     let t = std::time::Instant::now();
-    let found = facetrace::asm::search(&model, &gray, &init, &opts);
+    let found = facetrace::landmarks::asm::search(&model, &gray, &init, &opts);
     let ms = t.elapsed().as_secs_f64() * 1e3;
     if let Some(p) = &a.trace {
-        let (_, trace) = facetrace::asm::search_traced(&model, &gray, &init, &opts);
+        let (_, trace) = facetrace::landmarks::asm::search_traced(&model, &gray, &init, &opts);
         let json = serde_json::to_string(&trace)?;
         std::fs::write(p, json).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
         println!(
@@ -66,8 +66,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     if let Some(p) = &a.png {
         let mut canvas = rgb.clone();
-        facetrace::overlay::draw_shape(&mut canvas, &found.shape, [0, 255, 0]);
-        facetrace::overlay::draw_box(&mut canvas, face, [255, 200, 0]);
+        facetrace::pictures::overlay::draw_shape(&mut canvas, &found.shape, [0, 255, 0]);
+        facetrace::pictures::overlay::draw_box(&mut canvas, face, [255, 200, 0]);
         canvas
             .save(p)
             .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;

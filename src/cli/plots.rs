@@ -1,6 +1,6 @@
 //! The PNG figures the evaluation commands write.
 
-use facetrace::chart::{LinePlot, Series};
+use facetrace::pictures::chart::{LinePlot, Series};
 use std::path::Path;
 
 /// Cumulative error curves (NME in % on x, fraction of faces on y) up to 8 %.
@@ -9,7 +9,7 @@ pub fn cumulative_error_png(path: &Path, curves: &[(String, Vec<f32>)]) -> anyho
         .iter()
         .map(|(name, errors)| Series {
             name: name.clone(),
-            points: facetrace::metrics::cumulative_curve(errors, 0.10, 200)
+            points: facetrace::eval::metrics::cumulative_curve(errors, 0.10, 200)
                 .into_iter()
                 .map(|(x, y)| (100.0 * x, y))
                 .collect(),

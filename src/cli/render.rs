@@ -2,8 +2,8 @@
 
 use super::face_input::{FaceInput, MeshArgs};
 use anyhow::Context;
-use facetrace::mesh;
-use facetrace::render::{
+use facetrace::pictures::mesh;
+use facetrace::pictures::render::{
     FaceRenderer, Gpu, GraphicsApi, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT,
 };
 use std::path::PathBuf;

@@ -1,14 +1,14 @@
 //! `facetrace rms-vs-k`: the paper's figure 7. Each frame of a 2D track is fitted with the first
 //! k bases for several k; per-frame RMS reprojection error as CSV and PNG (time on x, one curve
 //! per k), the mean per k, and a held-out error: the fit on 58 points, the error on the 10 left
-//! out ([`facetrace::metrics::HELDOUT_POINTS`]), which tells a better face from mere overfitting.
+//! out ([`facetrace::eval::metrics::HELDOUT_POINTS`]), which tells a better face from mere overfitting.
 
 use super::fit_common::{model_from_ict, nrsfm_model, parse_list, NrsfmChoices};
 use anyhow::{bail, Context};
 use facetrace::camera::Camera;
-use facetrace::chart::{LinePlot, Series};
 use facetrace::face3d::FaceModel3d;
 use facetrace::fit::{self, FitOptions, SequenceFit};
+use facetrace::pictures::chart::{LinePlot, Series};
 use facetrace::shape::Shape;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -44,7 +44,7 @@ pub struct Args {
     #[arg(long)]
     pub train_frames: Option<String>,
     /// Factorise --train-track under weak perspective, as the paper does, instead of
-    /// correcting it for perspective with this command's camera (`nrsfm::Options::camera`).
+    /// correcting it for perspective with this command's camera (`bases::Options::camera`).
     #[arg(long)]
     pub weak_nrsfm: bool,
     /// Add every --train-track shape's mirror image before factorising (see build-bases
@@ -161,7 +161,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             "failed": runs.iter().map(|r| r.all.failures.len()).collect::<Vec<_>>(),
             "frames": track.shapes.len(),
             "frames_with_shape": present,
-            "heldout_points": facetrace::metrics::HELDOUT_POINTS,
+            "heldout_points": facetrace::eval::metrics::HELDOUT_POINTS,
             "model": model.provenance,
             "camera": camera,
         });
@@ -183,7 +183,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     );
     println!(
         "held-out points (fit on the other 58): {:?}",
-        facetrace::metrics::HELDOUT_POINTS
+        facetrace::eval::metrics::HELDOUT_POINTS
     );
     println!(
         "{:>4} {:>7} | {:>8} {:>12} {:>9} {:>6} {:>6}",
@@ -280,7 +280,7 @@ fn collect_pts(dir: &Path, out: &mut Vec<PathBuf>) -> anyhow::Result<()> {
 }
 
 /// The per-frame fitting loop over a track for every (λ, k): once on all 68 points, once on the
-/// 58 of [`facetrace::metrics::heldout_fit_mask`] with the error measured on the other 10. A `None` frame is a
+/// 58 of [`facetrace::eval::metrics::heldout_fit_mask`] with the error measured on the other 10. A `None` frame is a
 /// lost face (the next fit starts cold).
 fn fit_all(
     model: &FaceModel3d,
@@ -289,7 +289,7 @@ fn fit_all(
     ks: &[usize],
     lambdas: &[f32],
 ) -> anyhow::Result<Vec<Run>> {
-    let eval_mask = facetrace::metrics::heldout_eval_mask();
+    let eval_mask = facetrace::eval::metrics::heldout_eval_mask();
     let mut runs = Vec::new();
     for &lambda in lambdas {
         for &k in ks {
@@ -299,7 +299,7 @@ fn fit_all(
             };
             let all = fit::sequence(model, camera, shapes, k, &opts)?;
             let held_opts = FitOptions {
-                mask: Some(facetrace::metrics::heldout_fit_mask()),
+                mask: Some(facetrace::eval::metrics::heldout_fit_mask()),
                 ..opts
             };
             let heldout = fit::sequence(model, camera, shapes, k, &held_opts)?;
@@ -391,7 +391,7 @@ fn track_video(
     tracker: &super::track::TrackerArgs,
     frames: Option<usize>,
 ) -> anyhow::Result<(Track, (u32, u32))> {
-    let mut source = facetrace::video::open(path)?;
+    let mut source = facetrace::io::video::open(path)?;
     let size = source.size();
     let total = frames.or(source.frame_count()).unwrap_or(0);
     let mut pipeline = facetrace::pipeline::Pipeline {
@@ -416,11 +416,11 @@ fn track_video(
 }
 
 /// Reads a 2D track CSV in either of the two layouts (see [`Args::track`]) with the shared
-/// reader ([`facetrace::track_csv::read_track`]) and lays it out by frame number: frames
+/// reader ([`facetrace::io::track_csv::read_track`]) and lays it out by frame number: frames
 /// missing from the file, and rows with `success` 0, become `None`; the times come from
 /// `timestamp` when present, else from the frame number and `fps`.
 pub fn read_track(path: &Path, fps: f64) -> anyhow::Result<Track> {
-    let file = facetrace::track_csv::read_track(path)?;
+    let file = facetrace::io::track_csv::read_track(path)?;
     let frames = file
         .rows
         .iter()

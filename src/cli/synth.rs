@@ -1,9 +1,9 @@
 //! `facetrace synth`: a synthetic talking head with exact ground truth, written as PNG frames
 //! or a Y4M video, and its truth as a track CSV (the `track` columns with every basis).
 
-use facetrace::synth::{Synth, SynthOptions};
-use facetrace::track_csv::TrackWriter;
-use facetrace::video::{Mp4Writer, Y4mChroma, Y4mWriter};
+use facetrace::eval::synth::{Synth, SynthOptions};
+use facetrace::io::track_csv::TrackWriter;
+use facetrace::io::video::{Mp4Writer, Y4mChroma, Y4mWriter};
 use std::path::{Path, PathBuf};
 
 /// How the synthetic clip is made, shared by `synth` and `demo`.

@@ -1,9 +1,9 @@
-use facetrace::asm::AsmModel;
 use facetrace::face3d::FaceModel3d;
 use facetrace::fit::FitOptions;
+use facetrace::io::track_csv::{FitColumns, TrackWriter};
+use facetrace::landmarks::asm::AsmModel;
+use facetrace::landmarks::track::{OneEuroParams, Tracker, TrackerOptions};
 use facetrace::pipeline::{FitStage, FrameResult, Pipeline, Times};
-use facetrace::track::{OneEuroParams, Tracker, TrackerOptions};
-use facetrace::track_csv::{FitColumns, TrackWriter};
 use std::path::PathBuf;
 
 /// How to track, shared by `track`, `eval-track` and `rms-vs-k`.
@@ -147,7 +147,7 @@ impl Tally {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let mut source = facetrace::video::open(&a.video)?;
+    let mut source = facetrace::io::video::open(&a.video)?;
     let total = a.frames.or(source.frame_count()).unwrap_or(0);
     let fit = match a.k {
         Some(k) => {

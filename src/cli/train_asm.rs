@@ -1,4 +1,4 @@
-use facetrace::asm::train::{list_faces, train, TrainOptions};
+use facetrace::landmarks::asm::train::{list_faces, train, TrainOptions};
 use std::path::PathBuf;
 
 #[derive(clap::Args)]

@@ -1,7 +1,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use facetrace::video::{self, Backend};
+use facetrace::io::video::{self, Backend};
 
 #[derive(clap::Args)]
 pub struct Args {

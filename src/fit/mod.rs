@@ -43,7 +43,7 @@ pub struct FitOptions {
     pub max_iters: u32,
     /// Stop once an accepted step lowers the cost by less than this fraction of it.
     pub tol: f64,
-    /// The points to fit on (`None`: all 68), e.g. [`heldout_fit_mask`].
+    /// The points to fit on (`None`: all 68), e.g. [`crate::eval::metrics::heldout_fit_mask`].
     pub mask: Option<[bool; N_POINTS]>,
 }
 

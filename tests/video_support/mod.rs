@@ -5,7 +5,7 @@
 
 // Not every test file that includes this module uses all of them.
 #[allow(unused_imports)]
-pub use facetrace::video::mp4_writer::{mux_mp4, H264Encoder, H264Track};
+pub use facetrace::io::video::mp4_writer::{mux_mp4, H264Encoder, H264Track};
 use image::RgbImage;
 
 pub const W: u32 = 96;

@@ -13,7 +13,7 @@
 //! function of [`SequenceConfig::seed`].
 //!
 //! ```no_run
-//! use facetrace::ict::{IctModel, Projection, SequenceConfig, sample_sequence};
+//! use facetrace::eval::ict::{IctModel, Projection, SequenceConfig, sample_sequence};
 //! let model = IctModel::load("../shared/data/ict68/ict68.json".as_ref())?;
 //! let cfg = SequenceConfig { frames: 300, noise_px: 0.5, projection: Projection::Perspective,
 //!     ..SequenceConfig::default() };

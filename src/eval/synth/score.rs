@@ -2,9 +2,9 @@
 //! the demo prints, the app shows beside the RMS plot and the tests assert.
 
 use super::FrameTruth;
+use crate::eval::metrics::rotation_error_deg;
+use crate::eval::metrics::{nme, summarise, ErrorSummary};
 use crate::fit::FrameFit;
-use crate::metrics::rotation_error_deg;
-use crate::metrics::{nme, summarise, ErrorSummary};
 use crate::pipeline::FrameResult;
 
 /// One frame's errors; None where there is nothing to compare.

@@ -4,9 +4,9 @@
 use super::{
     profile, regression, AsmConfig, AsmModel, BoxPlacement, FaceFrame, ProfileModel, ShapeModel,
 };
-use crate::detect::{Detector, FaceBox};
 use crate::error::{Error, Result};
 use crate::gray::GrayImage;
+use crate::landmarks::detect::{Detector, FaceBox};
 use crate::shape::{read_pts, Shape, N_POINTS};
 use glam::Vec2;
 use std::path::{Path, PathBuf};

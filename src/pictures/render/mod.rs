@@ -19,8 +19,8 @@ pub use renderer::FaceRenderer;
 
 use crate::camera::Camera;
 use crate::error::{Error, Result};
-use crate::mesh::Mesh;
-use crate::orbit::Orbit;
+use crate::pictures::mesh::Mesh;
+use crate::pictures::orbit::Orbit;
 use glam::{Mat4, Vec3};
 use image::RgbImage;
 
@@ -209,7 +209,7 @@ pub struct Scene<'a> {
     pub mesh: &'a Mesh,
     /// The frame the mesh's texture coordinates point into (textured mode and background).
     pub texture: Option<&'a RgbImage>,
-    /// One value per vertex for [`Mode::Basis`] (e.g. [`crate::mesh::basis_displacement`]).
+    /// One value per vertex for [`Mode::Basis`] (e.g. [`crate::pictures::mesh::basis_displacement`]).
     pub scalars: Option<&'a [f32]>,
     pub mode: Mode,
     pub view: View,

@@ -2,8 +2,8 @@
 //! after fixing the one global rotation NRSfM cannot know (its model frame versus the truth's).
 
 use super::Reconstruction;
+use crate::eval::metrics::{e3d, procrustes_rotation, rotation_error_deg};
 use crate::face3d::Shape3;
-use crate::metrics::{e3d, procrustes_rotation, rotation_error_deg};
 use glam::{Mat3, Vec3};
 
 /// Mean errors over the frames.
@@ -90,5 +90,5 @@ fn rotation_gauge(rec: &Reconstruction, rotations: &[Mat3]) -> Mat3 {
             sum += rt.as_dmat3().transpose() * rec.rotations[i].as_dmat3();
         }
     }
-    crate::metrics::polar_rotation(&sum).as_mat3()
+    crate::eval::metrics::polar_rotation(&sum).as_mat3()
 }

@@ -3,7 +3,7 @@
 //! (shipped in `assets/fonts/`, see its licence there).
 //!
 //! ```no_run
-//! use facetrace::chart::{LinePlot, Series};
+//! use facetrace::pictures::chart::{LinePlot, Series};
 //! let mut plot = LinePlot::new("Cumulative error", "NME (%)", "fraction of faces");
 //! plot.series.push(Series::new("facetrace", vec![(0.0, 0.0), (3.0, 0.6), (8.0, 0.98)]));
 //! plot.save_png(std::path::Path::new("ced.png")).unwrap();
@@ -20,7 +20,7 @@ use std::path::Path;
 pub const MAX_DIM: u32 = 8192;
 
 /// The font every chart's text is set in (registered once with plotters).
-const FONT: &[u8] = include_bytes!("../assets/fonts/DejaVuSans.ttf");
+const FONT: &[u8] = include_bytes!("../../assets/fonts/DejaVuSans.ttf");
 const FAMILY: &str = "sans-serif";
 
 /// Series colours, in order (then repeated).

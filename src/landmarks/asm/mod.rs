@@ -13,8 +13,8 @@ pub mod train;
 pub use search::{search, search_traced, SearchOptions, SearchResult};
 pub use shape_model::{ShapeModel, Similarity};
 
-use crate::detect::FaceBox;
 use crate::gray::GrayImage;
+use crate::landmarks::detect::FaceBox;
 use crate::shape::{Shape, N_POINTS};
 use glam::Vec2;
 
@@ -91,7 +91,7 @@ pub struct AsmModel {
     pub provenance: String,
 }
 
-static DEFAULT_MODEL: &[u8] = include_bytes!("../../assets/asm68.ftasm");
+static DEFAULT_MODEL: &[u8] = include_bytes!("../../../assets/asm68.ftasm");
 
 impl AsmModel {
     /// The model shipped in `assets/`, embedded in the binary.

@@ -3,8 +3,8 @@
 
 use super::regression::{Cascade, Stage, DESCRIPTOR_ROWS};
 use super::{AsmConfig, AsmModel, BoxPlacement, ProfileModel, ShapeModel};
-use crate::binio::{Reader, Writer};
 use crate::error::{Error, Result};
+use crate::io::binio::{Reader, Writer};
 use crate::shape::{Shape, N_POINTS};
 use glam::Vec2;
 use std::path::Path;

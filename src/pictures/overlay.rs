@@ -1,6 +1,6 @@
 //! Drawing landmarks, their contours and detector boxes over an RGB image (for overlay PNGs).
 
-use crate::detect::FaceBox;
+use crate::landmarks::detect::FaceBox;
 use crate::shape::{Shape, CONTOURS};
 use glam::Vec2;
 use image::RgbImage;

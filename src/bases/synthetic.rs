@@ -1,11 +1,11 @@
 //! Synthetic NRSfM input with known truth, needing no data files: a linear 3D model
 //! (`S₀ + Σ pₖ Sₖ`) seen under random head poses by a weak-perspective camera, or by a pinhole
-//! one. For tests and the benchmark; the ICT sampler ([`crate::ict`]) is the evaluation
+//! one. For tests and the benchmark; the ICT sampler ([`crate::eval::ict`]) is the evaluation
 //! against real 3D faces.
 
 use crate::camera::Camera;
+use crate::eval::ict::{rotation_from_angles, Rng};
 use crate::face3d::{FaceModel3d, Shape3};
-use crate::ict::{rotation_from_angles, Rng};
 use crate::shape::Shape;
 use glam::{Mat3, Vec2, Vec3};
 

@@ -20,10 +20,10 @@
 //! anchored on the skull points ([`Options::skull_anchor`]).
 //!
 //! ```no_run
-//! use facetrace::nrsfm::{self, Measurements, Method};
+//! use facetrace::bases::{self, Measurements, Method};
 //! # let shapes: Vec<Option<facetrace::shape::Shape>> = vec![];
 //! let w = Measurements::from_shapes(&shapes)?;
-//! let rec = nrsfm::factorize(&w, 10, Method::Robust, &mut |p| eprintln!("{} {:.0}%", p.stage, 100.0 * p.fraction))?;
+//! let rec = bases::factorize(&w, 10, Method::Robust, &mut |p| eprintln!("{} {:.0}%", p.stage, 100.0 * p.fraction))?;
 //! rec.model.save("bases.ftb".as_ref())?;
 //! # Ok::<(), facetrace::Error>(())
 //! ```

@@ -6,9 +6,9 @@
 //! cost of a converged face and of a search started on background overlap), while the
 //! detector on a crop costs little and answers the question directly.
 
-use crate::asm::{search, AsmModel, SearchOptions};
-use crate::detect::{Detector, FaceBox};
 use crate::gray::GrayImage;
+use crate::landmarks::asm::{search, AsmModel, SearchOptions};
+use crate::landmarks::detect::{Detector, FaceBox};
 use crate::shape::{Shape, N_POINTS};
 use glam::Vec2;
 use std::time::Instant;
@@ -198,7 +198,7 @@ impl Tracker {
     /// The model's mean shape placed by the similarity that best fits `s`.
     fn mean_on(&self, s: &Shape) -> Shape {
         let mean = &self.model.shape.mean;
-        crate::asm::shape_model::align(mean, s, None).apply_shape(mean)
+        crate::landmarks::asm::shape_model::align(mean, s, None).apply_shape(mean)
     }
 }
 

@@ -7,11 +7,11 @@
 //! up face after face and the mean stays sharp; outside the mesh (hair, ears, neck) each face is
 //! moved by the similarity that best aligns its landmarks.
 
-use crate::asm::shape_model::{align, procrustes};
-use crate::asm::train::AnnotatedFace;
 use crate::error::{Error, Result};
-use crate::mesh::{self, MeshOptions};
-use crate::sampling::{bilinear, scan_triangle};
+use crate::landmarks::asm::shape_model::{align, procrustes};
+use crate::landmarks::asm::train::AnnotatedFace;
+use crate::pictures::mesh::{self, MeshOptions};
+use crate::pictures::sampling::{bilinear, scan_triangle};
 use crate::shape::Shape;
 use glam::Vec2;
 use image::RgbImage;
@@ -107,8 +107,8 @@ pub fn build(
     Ok((out, target))
 }
 
-static MEAN_FACE_PNG: &[u8] = include_bytes!("../assets/meanface.png");
-static MEAN_FACE_PTS: &str = include_str!("../assets/meanface.pts");
+static MEAN_FACE_PNG: &[u8] = include_bytes!("../../assets/meanface.png");
+static MEAN_FACE_PTS: &str = include_str!("../../assets/meanface.pts");
 
 /// The shipped mean face (built by `facetrace build-mean-face` from the 300-W training faces)
 /// and its 68 landmarks.

@@ -1,5 +1,5 @@
 //! Synthetic talking heads with exact ground truth: the shipped 3D model (S₀ + Σ pᵢSᵢ) posed
-//! along a smooth head path, its coefficients driven by expressions, meshed by [`crate::mesh`],
+//! along a smooth head path, its coefficients driven by expressions, meshed by [`crate::pictures::mesh`],
 //! textured with the mean face, lit and drawn by the CPU rasteriser ([`raster`]) through the
 //! same [`Camera`] the fit uses, over a generated background.
 //!
@@ -13,13 +13,13 @@ pub mod score;
 
 use crate::camera::Camera;
 use crate::error::{Error, Result};
+use crate::eval::ict::Rng;
 use crate::face3d::{FaceModel3d, Shape3};
-use crate::ict::Rng;
-use crate::mesh::{self, MeshOptions};
+use crate::io::track_csv::FitColumns;
+use crate::io::video::{self, Backend, Frame, FrameSource, VideoInfo, MAX_DIMENSION};
+use crate::pictures::mesh::{self, MeshOptions};
 use crate::pose::Pose;
 use crate::shape::{Shape, N_POINTS};
-use crate::track_csv::FitColumns;
-use crate::video::{self, Backend, Frame, FrameSource, VideoInfo, MAX_DIMENSION};
 use glam::{Vec2, Vec3};
 use image::RgbImage;
 use raster::{Canvas, Light, Material};
@@ -179,7 +179,7 @@ pub struct Synth {
 impl Synth {
     /// A clip of the embedded 3D model and mean face.
     pub fn new(options: SynthOptions) -> Result<Synth> {
-        let (texture, shape) = crate::meanface::embedded();
+        let (texture, shape) = crate::eval::meanface::embedded();
         Synth::with_model(options, crate::face3d::default_model(), texture, shape)
     }
 
@@ -280,7 +280,7 @@ impl Synth {
         let (w, h) = self.options.size;
         let rendered: Vec<image::RgbImage> =
             (0..distinct.max(1)).map(|t| self.frame(t).0.rgb).collect();
-        let mut out = crate::video::Mp4Writer::create(path, w, h, 25.0)?;
+        let mut out = crate::io::video::Mp4Writer::create(path, w, h, 25.0)?;
         for t in 0..frames {
             out.write_frame(&rendered[t % rendered.len()])?;
         }

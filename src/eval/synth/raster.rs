@@ -4,7 +4,7 @@
 //! so tests need no GPU.
 
 use crate::camera::Camera;
-use crate::sampling::{bilinear, scan_triangle};
+use crate::pictures::sampling::{bilinear, scan_triangle};
 use glam::{Vec2, Vec3};
 use image::RgbImage;
 

@@ -487,7 +487,7 @@ fn mean_turn_deg(a: &[DMat3], b: &[DMat3]) -> f64 {
     for (p, q) in a.iter().zip(b) {
         acc += p.transpose() * *q;
     }
-    let g = crate::metrics::polar_rotation(&acc);
+    let g = crate::eval::metrics::polar_rotation(&acc);
     let mut sum = 0.0;
     for (p, q) in a.iter().zip(b) {
         let d = *p * g - *q;

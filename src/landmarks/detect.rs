@@ -5,7 +5,7 @@ use crate::gray::GrayImage;
 use crate::shape::Shape;
 use glam::Vec2;
 
-static SEETA_MODEL: &[u8] = include_bytes!("../assets/seeta_fd_frontal_v1.0.bin");
+static SEETA_MODEL: &[u8] = include_bytes!("../../assets/seeta_fd_frontal_v1.0.bin");
 
 /// Detection runs on a copy whose longer side is at most this many pixels.
 const DETECT_MAX_SIDE: usize = 400;

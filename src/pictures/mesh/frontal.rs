@@ -11,7 +11,7 @@
 use super::{build, coarse_vertices, Mesh, MeshOptions, REFERENCE_LAYOUT};
 use crate::error::{Error, Result};
 use crate::face3d::Shape3;
-use crate::sampling::bilinear;
+use crate::pictures::sampling::bilinear;
 use crate::shape::{Shape, N_POINTS};
 use glam::{Vec2, Vec3};
 use image::{Rgb, RgbImage};
@@ -107,7 +107,7 @@ impl FrontalTexture {
             let src = [a, b, c].map(|i| mesh.uvs[i] * fsize - 0.5);
             let size = (self.size, self.size);
             // A little past the edges, so neighbouring triangles leave no cracks.
-            crate::sampling::scan_triangle(dst, size, 1e-3, |x, y, l| {
+            crate::pictures::sampling::scan_triangle(dst, size, 1e-3, |x, y, l| {
                 let q = l[0] * src[0] + l[1] * src[1] + l[2] * src[2];
                 let Some(rgb) = bilinear(frame, q) else {
                     return;
