@@ -387,39 +387,15 @@ fn after_tracking_the_clips_own_bases_are_in_use_and_switching_models_is_instant
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// A long H.264 clip made with the synth module: `frames` frames of 640 x 480 at 25 fps (a
-/// keyframe every 50), the first 250 rendered frames looped.
-fn long_clip(path: &std::path::Path, frames: usize) {
-    use facetrace::eval::synth::{Synth, SynthOptions};
-    let synth = Synth::new(SynthOptions {
-        frames: 250,
-        size: (640, 480),
-        absent: None,
-        ..SynthOptions::demo()
-    })
-    .unwrap();
-    synth.write_looped_mp4(path, frames, 250).unwrap();
-}
-
 #[test]
 fn a_long_h264_clip_plays_in_real_time_with_its_images_and_3d_faces() {
-    if !have_gpu() {
-        return;
-    }
-    let dir = std::env::temp_dir().join(format!("facetrace-long-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let clip = dir.join("long.mp4");
-    long_clip(&clip, 3000);
-    // 64 frames of budget: the clip overflows it 47 times.
+    // 64 frames of budget: the clip overflows it 47 times. 250 rendered frames looped
+    // (rendering is the slow part).
     let budget = 64 * 640 * 480 * 3;
-    let Some(mut h) = harness_with(AppOptions {
-        video: Some(clip),
-        image_budget_bytes: Some(budget),
-        ..AppOptions::default()
-    }) else {
+    let Some((mut h, dir)) = harness_on_clip("long.mp4", 3000, 250, (640, 480), Some(budget))
+    else {
         return;
     };
-    step_while(&mut h, 60, "the clip never opened", App::opening);
     // Play while it is being tracked, then after, with a jump in between.
     let start = Instant::now();
     let play_for = |h: &mut Harness<'_, App>, seconds: f64| {
@@ -679,24 +655,50 @@ fn every_kind_of_bad_file_shows_an_error_and_the_clip_stays() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
-/// A synthetic clip of `frames` frames at `size` as H.264 in `dir`, named `name`.
-fn small_clip(
+/// A synthetic H.264 clip in `dir`: `frames` frames at `size`, 25 fps (a keyframe every 50),
+/// the first `distinct` rendered frames looped.
+fn synth_clip(
     dir: &std::path::Path,
     name: &str,
     frames: usize,
+    distinct: usize,
     size: (u32, u32),
 ) -> std::path::PathBuf {
     use facetrace::eval::synth::{Synth, SynthOptions};
     let path = dir.join(name);
     let synth = Synth::new(SynthOptions {
-        frames,
+        frames: distinct,
         size,
         absent: None,
         ..SynthOptions::demo()
     })
     .unwrap();
-    synth.write_looped_mp4(&path, frames, frames).unwrap();
+    synth.write_looped_mp4(&path, frames, distinct).unwrap();
     path
+}
+
+/// A harness that has opened a [`synth_clip`] made in a folder of its own (returned, to
+/// remove), with an image budget of `budget` bytes (None: the default).
+fn harness_on_clip(
+    name: &str,
+    frames: usize,
+    distinct: usize,
+    size: (u32, u32),
+    budget: Option<usize>,
+) -> Option<(Harness<'static, App>, std::path::PathBuf)> {
+    if !have_gpu() {
+        return None;
+    }
+    let dir = std::env::temp_dir().join(format!("facetrace-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let clip = synth_clip(&dir, name, frames, distinct, size);
+    let mut h = harness_with(AppOptions {
+        video: Some(clip),
+        image_budget_bytes: budget,
+        ..AppOptions::default()
+    })?;
+    step_while(&mut h, 120, "the clip never opened", App::opening);
+    Some((h, dir))
 }
 
 #[test]
@@ -705,7 +707,7 @@ fn twenty_files_opened_faster_than_they_load_leave_the_last_one_shown() {
     wait_tracked(&mut h, 10);
     let dir = std::env::temp_dir().join(format!("facetrace-twenty-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
-    let clip = small_clip(&dir, "clip.mp4", 40, (320, 240));
+    let clip = synth_clip(&dir, "clip.mp4", 40, 40, (320, 240));
     let mut last = None;
     for i in 0..20 {
         let p = dir.join(format!("clip{i:02}.mp4"));
@@ -730,16 +732,9 @@ fn twenty_files_opened_faster_than_they_load_leave_the_last_one_shown() {
 
 #[test]
 fn stopping_tracking_half_way_keeps_what_was_tracked_and_builds_no_bases() {
-    let dir = std::env::temp_dir().join(format!("facetrace-stop-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let clip = small_clip(&dir, "stop.mp4", 400, (320, 240));
-    let Some(mut h) = harness_with(AppOptions {
-        video: Some(clip),
-        ..AppOptions::default()
-    }) else {
+    let Some((mut h, dir)) = harness_on_clip("stop.mp4", 400, 400, (320, 240), None) else {
         return;
     };
-    step_while(&mut h, 60, "the clip never opened", App::opening);
     wait_tracked(&mut h, 30);
     h.get_by_label("Stop tracking").click();
     h.step();
@@ -764,18 +759,10 @@ fn stopping_tracking_half_way_keeps_what_was_tracked_and_builds_no_bases() {
 
 #[test]
 fn a_3840_x_2160_clip_opens_tracks_and_keeps_to_the_image_budget() {
-    let dir = std::env::temp_dir().join(format!("facetrace-4k-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let clip = small_clip(&dir, "uhd.mp4", 12, (3840, 2160));
     let budget = 4 * 3840 * 2160 * 3;
-    let Some(mut h) = harness_with(AppOptions {
-        video: Some(clip),
-        image_budget_bytes: Some(budget),
-        ..AppOptions::default()
-    }) else {
+    let Some((mut h, dir)) = harness_on_clip("uhd.mp4", 12, 12, (3840, 2160), Some(budget)) else {
         return;
     };
-    step_while(&mut h, 120, "the clip never opened", App::opening);
     wait_tracked(&mut h, usize::MAX);
     assert_eq!(h.state().tracked_frames(), (12, true));
     assert!(
