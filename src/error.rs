@@ -26,6 +26,13 @@ pub enum Error {
     Image { path: PathBuf, msg: String },
     #[error("{path}: {msg}")]
     Video { path: PathBuf, msg: String },
+    /// Frames of a video that could not be decoded; the stream goes on after them (see
+    /// `video::FrameSource::next_frame`).
+    #[error("{path}: {damage}")]
+    Damaged {
+        path: PathBuf,
+        damage: crate::video::Damage,
+    },
     #[error("{path}:{line}: {msg}")]
     Csv {
         path: PathBuf,

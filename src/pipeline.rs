@@ -8,7 +8,7 @@ use crate::face3d::FaceModel3d;
 use crate::fit::{Chain, FitOptions, FrameFit};
 use crate::shape::Shape;
 use crate::track::{TrackedFrame, Tracker};
-use crate::video::{Frame, FrameSource};
+use crate::video::{Damage, Frame, FrameSource};
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -180,29 +180,87 @@ impl Pipeline {
     }
 }
 
+/// What [`run`] hands to its caller, frame by frame in display order.
+pub enum Item<'a> {
+    /// A decoded frame and what the pipeline made of it.
+    Frame(Frame, &'a FrameResult),
+    /// A frame the source could not decode.
+    Damaged {
+        index: usize,
+        timestamp_s: f64,
+        /// Why (the same for every frame of a damaged span).
+        reason: &'a str,
+    },
+}
+
 /// How a run over a video ended.
 #[derive(Clone, Debug, Default)]
 pub struct RunSummary {
+    /// Frames decoded and processed.
     pub frames: usize,
-    /// A decode error that ended the run early: the frames before it were processed.
+    /// The spans of frames the source could not decode, in order; each of their frames was
+    /// handed over as [`Item::Damaged`].
+    pub damage: Vec<Damage>,
+    /// An error that ended the run early (damage does not): the frames before it were handed
+    /// over.
     pub error: Option<String>,
 }
 
-/// Runs the pipeline over `source` from its current position, at most `max_frames` frames,
-/// handing each frame and its result to `on_frame` (which returns false to stop). A decode error ends the run
-/// and is reported in the summary, after every frame before it has been handed over.
+impl RunSummary {
+    /// Frames lost to damage.
+    pub fn frames_damaged(&self) -> usize {
+        self.damage.iter().map(|d| d.frames.len()).sum()
+    }
+}
+
+/// Runs the pipeline over `source` from its current position, at most `max_frames` frames
+/// (damaged ones included), handing each frame, or each frame lost to damage, to `on_item`
+/// (which returns false to stop). Damage does not stop the run: the tracker treats the gap as a
+/// loss, so the next good frame is detected afresh and fitted cold. Any other decode error ends
+/// the run and is reported in the summary, after every frame before it has been handed over.
 pub fn run(
     source: &mut dyn FrameSource,
     pipeline: &mut Pipeline,
     max_frames: Option<usize>,
-    on_frame: &mut dyn FnMut(Frame, &FrameResult) -> bool,
+    on_item: &mut dyn FnMut(Item<'_>) -> bool,
 ) -> Result<RunSummary> {
     let mut summary = RunSummary::default();
-    while max_frames.is_none_or(|m| summary.frames < m) {
+    let mut handed = 0;
+    while max_frames.is_none_or(|m| handed < m) {
         let t = Instant::now();
         let frame = match source.next_frame() {
             Ok(Some(f)) => f,
             Ok(None) => break,
+            Err(Error::Damaged { damage, .. }) => {
+                pipeline.tracker.reset();
+                let start = damage.frames.start;
+                let room = max_frames.map_or(usize::MAX, |m| m - handed);
+                let mut end = damage.frames.end.min(start.saturating_add(room));
+                let mut go_on = true;
+                for index in start..end {
+                    let timestamp_s = source
+                        .timestamp_s(index)
+                        .unwrap_or(index as f64 / source.fps());
+                    go_on = on_item(Item::Damaged {
+                        index,
+                        timestamp_s,
+                        reason: &damage.reason,
+                    });
+                    if !go_on {
+                        end = index + 1;
+                        break;
+                    }
+                }
+                handed += end - start;
+                summary.damage.push(Damage {
+                    frames: start..end,
+                    reason: damage.reason,
+                });
+                if !go_on {
+                    break;
+                }
+                continue;
+            }
             Err(e) => {
                 summary.error = Some(e.to_string());
                 break;
@@ -211,7 +269,8 @@ pub fn run(
         let decode_ms = t.elapsed().as_secs_f64() * 1e3;
         let result = pipeline.process(&frame, decode_ms);
         summary.frames += 1;
-        if !on_frame(frame, &result) {
+        handed += 1;
+        if !on_item(Item::Frame(frame, &result)) {
             break;
         }
     }

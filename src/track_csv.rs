@@ -206,15 +206,27 @@ impl From<&crate::fit::FrameFit> for FitColumns {
 /// Writes a track in the OpenFace-like dialect, one row at a time:
 /// `frame, timestamp, success, confidence, x_0..x_67, y_0..y_67`, then, with `k` = Some, the 3D
 /// columns `pose_Rx, pose_Ry, pose_Rz, pose_Tx, pose_Ty, pose_Tz, X_0..X_67, Y_0..Y_67,
-/// Z_0..Z_67, p_1..p_k, rms`. Lost frames get `success = 0` and empty values. A row with a NaN
-/// or infinite number is refused (`InvalidInput`), so that every file written reads back.
+/// Z_0..Z_67, p_1..p_k, rms`, then, made [`with_reason`](Self::with_reason), `reason`: why a
+/// frame could not be decoded, empty for the others. Lost and undecodable frames get
+/// `success = 0` and empty values. A row with a NaN or infinite number is refused
+/// (`InvalidInput`), so that every file written reads back.
 pub struct TrackWriter<W: std::io::Write> {
     out: W,
     k: Option<usize>,
+    reason: bool,
 }
 
 impl<W: std::io::Write> TrackWriter<W> {
-    pub fn new(mut out: W, k: Option<usize>) -> std::io::Result<Self> {
+    pub fn new(out: W, k: Option<usize>) -> std::io::Result<Self> {
+        Self::create(out, k, false)
+    }
+
+    /// A writer with the `reason` column, for tracks of videos that may be damaged.
+    pub fn with_reason(out: W, k: Option<usize>) -> std::io::Result<Self> {
+        Self::create(out, k, true)
+    }
+
+    fn create(mut out: W, k: Option<usize>, reason: bool) -> std::io::Result<Self> {
         let mut h = String::from("frame,timestamp,success,confidence");
         for axis in ['x', 'y'] {
             for i in 0..N_POINTS {
@@ -233,8 +245,11 @@ impl<W: std::io::Write> TrackWriter<W> {
             }
             h.push_str(",rms");
         }
+        if reason {
+            h.push_str(",reason");
+        }
         writeln!(out, "{h}")?;
-        Ok(TrackWriter { out, k })
+        Ok(TrackWriter { out, k, reason })
     }
 
     pub fn write(
@@ -299,6 +314,38 @@ impl<W: std::io::Write> TrackWriter<W> {
                 None => s.push_str(&",".repeat(6 + 3 * N_POINTS + k + 1)),
             }
         }
+        if self.reason {
+            s.push(',');
+        }
+        writeln!(self.out, "{s}")
+    }
+
+    /// Writes the row of a frame that could not be decoded: `success = 0` and, in the `reason`
+    /// column where there is one, why (commas become semicolons and line breaks spaces, since
+    /// the reader splits rows at every comma).
+    pub fn write_damaged(
+        &mut self,
+        frame: usize,
+        timestamp: f64,
+        reason: &str,
+    ) -> std::io::Result<()> {
+        if !timestamp.is_finite() {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                format!("track row of frame {frame}: the timestamp is NaN or infinite"),
+            ));
+        }
+        let mut s = format!("{frame},{timestamp:.4},0,0");
+        let empty = 2 * N_POINTS + self.k.map_or(0, |k| 6 + 3 * N_POINTS + k + 1);
+        s.push_str(&",".repeat(empty));
+        if self.reason {
+            s.push(',');
+            s.extend(reason.chars().map(|c| match c {
+                ',' => ';',
+                '\n' | '\r' => ' ',
+                c => c,
+            }));
+        }
         writeln!(self.out, "{s}")
     }
 
@@ -327,6 +374,30 @@ mod tests {
         assert_eq!(t.rows[0].shape, Some(a));
         assert_eq!(t.rows[1].shape, None);
         assert_eq!(t.rows[1].timestamp, Some(0.04));
+    }
+
+    #[test]
+    fn damaged_rows_carry_a_reason_and_read_back_as_lost() {
+        let mut a = Shape::default();
+        for (i, p) in a.0.iter_mut().enumerate() {
+            *p = Vec2::new(i as f32, 1.0);
+        }
+        for k in [None, Some(2)] {
+            let mut w = TrackWriter::with_reason(Vec::new(), k).unwrap();
+            w.write(0, 0.0, Some(&a), 1.0, None).unwrap();
+            w.write_damaged(1, 0.04, "sample 1 is damaged: bad, very\nbad")
+                .unwrap();
+            let text = String::from_utf8(w.finish().unwrap()).unwrap();
+            let lines: Vec<&str> = text.lines().collect();
+            assert!(lines[0].ends_with(",reason"));
+            assert!(lines[1].ends_with(','), "{}", lines[1]);
+            assert!(lines[2].starts_with("1,0.0400,0,0,"), "{}", lines[2]);
+            assert!(lines[2].ends_with(",sample 1 is damaged: bad; very bad"));
+            let t = parse_track(&text, Path::new("t.csv")).unwrap();
+            assert_eq!(t.rows.len(), 2);
+            assert_eq!(t.rows[0].shape, Some(a));
+            assert_eq!((t.rows[1].frame, t.rows[1].shape), (1, None));
+        }
     }
 
     #[test]

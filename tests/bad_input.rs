@@ -22,13 +22,18 @@ use facetrace::mesh::{self, MeshOptions};
 use facetrace::metrics::{
     cumulative_curve, e3d, jitter, nme, procrustes_rotation, rotation_error_deg, summarise,
 };
+use facetrace::pipeline::{self, Item, Pipeline};
 use facetrace::shape::{format_pts, read_pts, Shape, N_POINTS};
+use facetrace::synth::{Synth, SynthOptions};
 use facetrace::track;
 use facetrace::track_csv::{read_track, FitColumns, TrackWriter};
-use facetrace::video;
+use facetrace::video::{self, Y4mChroma, Y4mWriter};
 use facetrace::Error;
 use glam::Vec2;
-use video_support::{find, XorShift};
+use image::RgbImage;
+use video_support::{
+    break_gif_frame, encode_frames, find, gif_of, mux_mp4, sample_offsets, XorShift,
+};
 
 /// The largest single allocation a bad input may cause.
 const ALLOC_LIMIT: usize = 64 << 20;
@@ -648,16 +653,14 @@ fn broken_track_csvs() {
 
 // ---------- the command line ----------
 
-/// Runs the built binary; returns (exit code, stderr).
-fn facetrace(args: &[&std::ffi::OsStr]) -> (Option<i32>, String) {
+/// Runs the built binary; returns (exit code, stdout, stderr).
+fn facetrace(args: &[&std::ffi::OsStr]) -> (Option<i32>, String, String) {
     let out = Command::new(env!("CARGO_BIN_EXE_facetrace"))
         .args(args)
         .output()
         .unwrap();
-    (
-        out.status.code(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    )
+    let text = |b: &[u8]| String::from_utf8_lossy(b).into_owned();
+    (out.status.code(), text(&out.stdout), text(&out.stderr))
 }
 
 #[test]
@@ -734,7 +737,7 @@ fn the_cli_reports_bad_files_without_panicking() {
     ];
     for (args, named) in runs {
         let argv: Vec<&std::ffi::OsStr> = args.iter().map(|a| a.as_os_str()).collect();
-        let (code, stderr) = facetrace(&argv);
+        let (code, _, stderr) = facetrace(&argv);
         let shown = format!(
             "facetrace {}",
             args.join(std::ffi::OsStr::new(" ")).to_string_lossy()
@@ -745,6 +748,178 @@ fn the_cli_reports_bad_files_without_panicking() {
         let name = named.file_name().unwrap().to_string_lossy();
         assert!(stderr.contains(name.as_ref()), "{shown}: {stderr}");
     }
+}
+
+// ---------- damaged clips, tracked past the damage ----------
+
+/// Frames of a synthetic talking head, and a copy of each clip damaged at fixed places: an
+/// H.264 MP4 with one sample's framing broken, a Y4M with a frame cut short, a GIF with one
+/// frame's pixels broken, and a JPEG folder with three unreadable files. Each with the frames
+/// it must lose.
+fn damaged_clips(dir: &Path) -> Vec<(PathBuf, Vec<usize>)> {
+    let synth = Synth::new(SynthOptions {
+        frames: CLIP,
+        size: (320, 240),
+        pose_amplitude_deg: [15.0, 8.0, 4.0],
+        ..SynthOptions::default()
+    })
+    .unwrap();
+    let frames: Vec<RgbImage> = (0..CLIP).map(|t| synth.frame(t).0.rgb).collect();
+    let mut clips = Vec::new();
+
+    // An IDR every 8 frames; sample 10's first NAL claims more bytes than the sample holds.
+    let track = encode_frames(&frames, 8);
+    let mut mp4 = mux_mp4(&track, 24, 1, true);
+    let at = sample_offsets(&mp4, &track)[10];
+    mp4[at..at + 4].copy_from_slice(&u32::MAX.to_be_bytes());
+    clips.push((write(dir, "damaged.mp4", &mp4), vec![10]));
+
+    let p = dir.join("damaged.y4m");
+    let mut w = Y4mWriter::create(&p, 320, 240, 25.0, Y4mChroma::C420).unwrap();
+    frames.iter().for_each(|f| w.write_frame(f).unwrap());
+    w.finish().unwrap();
+    let y4m = std::fs::read(&p).unwrap();
+    let frame = 6 + 320 * 240 * 3 / 2;
+    let f12 = y4m.len() - (CLIP - 12) * frame;
+    let cut = [&y4m[..f12 + frame / 2], &y4m[f12 + frame..]].concat();
+    clips.push((write(dir, "damaged.y4m", &cut), vec![12]));
+
+    let (mut gif, starts) = gif_of(&frames, 4);
+    break_gif_frame(&mut gif, starts[12]);
+    clips.push((write(dir, "damaged.gif", &gif), vec![12]));
+
+    let folder = dir.join("jpegs");
+    std::fs::create_dir_all(&folder).unwrap();
+    for (t, f) in frames.iter().enumerate() {
+        f.save(folder.join(format!("{t:03}.jpg"))).unwrap();
+    }
+    let mut rng = XorShift(0x1bad);
+    for t in [5, 12, 13] {
+        std::fs::write(folder.join(format!("{t:03}.jpg")), rng.bytes(2000)).unwrap();
+    }
+    clips.push((folder, vec![5, 12, 13]));
+    clips
+}
+
+const CLIP: usize = 24;
+
+#[test]
+fn damaged_clips_are_tracked_past_the_damage() {
+    let dir = tmp("damaged_clips");
+    for (clip, lost) in damaged_clips(&dir) {
+        let name = clip.file_name().unwrap().to_string_lossy().into_owned();
+        // The pipeline: every frame handed over in order; after each gap the next frame is
+        // detected afresh and fitted cold (its fit does not start from the pose before).
+        let mut source = video::open(&clip).unwrap();
+        let mut pipeline = Pipeline::with_fit(face3d::default_model(), 10);
+        let (mut order, mut after_gap, mut tracked) = (Vec::new(), false, 0);
+        let summary = pipeline::run(source.as_mut(), &mut pipeline, None, &mut |item| {
+            match item {
+                Item::Frame(f, r) => {
+                    order.push(f.index);
+                    if after_gap {
+                        assert!(
+                            r.track.detected,
+                            "{name}: frame {} not re-detected",
+                            f.index
+                        );
+                    }
+                    tracked += r.track.shape.is_some() as usize;
+                    after_gap = false;
+                }
+                Item::Damaged { index, reason, .. } => {
+                    assert!(!reason.is_empty());
+                    order.push(index);
+                    after_gap = true;
+                }
+            }
+            true
+        })
+        .unwrap();
+        assert_eq!(order, (0..CLIP).collect::<Vec<_>>(), "{name}");
+        let reported: Vec<usize> = summary
+            .damage
+            .iter()
+            .flat_map(|d| d.frames.clone())
+            .collect();
+        assert_eq!(reported, lost, "{name}");
+        assert_eq!(summary.frames_damaged(), lost.len());
+        assert!(summary.error.is_none());
+        // Every readable frame is tracked: the frames an H.264 decoder conceals after a lost
+        // reference are readable too, if a little smeared.
+        assert_eq!(tracked, CLIP - lost.len(), "{name}");
+
+        // The command line: exit 0, a row per frame, the lost ones with success = 0 and why.
+        let out = dir.join(format!("{name}.csv"));
+        let args = [
+            "track".as_ref(),
+            clip.as_os_str(),
+            "--out".as_ref(),
+            out.as_os_str(),
+            "--json".as_ref(),
+        ];
+        let (code, stdout, stderr) = facetrace(&args);
+        assert_eq!(code, Some(0), "{name}: {stderr}");
+        let j: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+        assert_eq!(j["frames"], CLIP, "{name}: {j}");
+        assert_eq!(j["frames_damaged"], lost.len(), "{name}: {j}");
+        assert_eq!(j["tracked"], CLIP - lost.len(), "{name}: {j}");
+        let firsts: Vec<u64> = j["damage_spans"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|s| s["first"].as_u64().unwrap())
+            .collect();
+        assert_eq!(firsts, lost.iter().map(|&i| i as u64).collect::<Vec<_>>());
+        let t = read_track(&out).unwrap();
+        assert_eq!(t.rows.len(), CLIP);
+        let text = std::fs::read_to_string(&out).unwrap();
+        assert!(text.lines().next().unwrap().ends_with(",reason"));
+        for (row, line) in t.rows.iter().zip(text.lines().skip(1)) {
+            let reason = line.rsplit(',').next().unwrap();
+            let damaged = lost.contains(&(row.frame as usize));
+            assert_eq!(row.shape.is_none(), damaged, "{name}: {line:.40}");
+            assert_eq!(!reason.is_empty(), damaged, "{name}: {reason}");
+        }
+    }
+}
+
+#[test]
+fn strict_tracking_stops_at_the_first_damaged_frame() {
+    let dir = tmp("strict");
+    let clips = damaged_clips(&dir);
+    let (clip, lost) = &clips[1];
+    let out = dir.join("t.csv");
+    let args = [
+        "track".as_ref(),
+        clip.as_os_str(),
+        "--out".as_ref(),
+        out.as_os_str(),
+        "--strict".as_ref(),
+    ];
+    let (code, _, stderr) = facetrace(&args);
+    assert_eq!(code, Some(1), "{stderr}");
+    assert!(
+        stderr.contains(&format!("stopped after {} frames", lost[0])),
+        "{stderr}"
+    );
+    assert!(
+        stderr.contains("damaged.y4m") && stderr.contains("cut short"),
+        "{stderr}"
+    );
+    assert_eq!(read_track(&out).unwrap().rows.len(), lost[0]);
+    // eval-track counts the damage of the folder in its summary, rows aligned with frames.
+    let (folder, lost) = &clips[3];
+    let (code, stdout, stderr) =
+        facetrace(&["eval-track".as_ref(), folder.as_os_str(), "--json".as_ref()]);
+    assert_eq!(code, Some(0), "{stderr}");
+    let j: serde_json::Value = serde_json::from_str(&stdout).unwrap();
+    assert_eq!(
+        (j["frames"].as_u64(), j["frames_damaged"].as_u64()),
+        (Some(CLIP as u64), Some(lost.len() as u64)),
+        "{j}"
+    );
+    assert_eq!(j["damage_spans"].as_array().unwrap().len(), 3, "{j}");
 }
 
 #[test]

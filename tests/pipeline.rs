@@ -3,7 +3,7 @@
 
 use facetrace::meanface::{embedded, moved_frame};
 use facetrace::metrics::nme;
-use facetrace::pipeline::{run, Pipeline};
+use facetrace::pipeline::{run, Item, Pipeline};
 use facetrace::track_csv::{parse_track, FitColumns, TrackWriter};
 use glam::Vec2;
 use std::path::Path;
@@ -31,7 +31,10 @@ fn clip_is_decoded_tracked_fitted_and_written() {
     let mut pipeline = Pipeline::with_fit(facetrace::face3d::default_model(), k);
     let mut writer = TrackWriter::new(Vec::new(), Some(k)).unwrap();
     let mut results = Vec::new();
-    let summary = run(source.as_mut(), &mut pipeline, None, &mut |_, r| {
+    let summary = run(source.as_mut(), &mut pipeline, None, &mut |item| {
+        let Item::Frame(_, r) = item else {
+            panic!("every frame decodes");
+        };
         let fit = r.fit.as_ref().map(FitColumns::from);
         writer
             .write(

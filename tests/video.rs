@@ -20,21 +20,70 @@ const HIGH_MP4: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/data/high_bfr
 /// Frames and rate of the committed file (see tests/data/README.md).
 const HIGH_FRAMES: usize = 30;
 
-/// Reads a source to its end: the frames, then the error that ended it (if any).
-fn drain(src: &mut dyn FrameSource) -> (Vec<video::Frame>, Option<String>) {
-    let mut frames = Vec::new();
+/// A source read to its end.
+#[derive(Default)]
+struct Drained {
+    frames: Vec<video::Frame>,
+    /// The damage reports, in order.
+    damage: Vec<video::Damage>,
+    /// The error that ended the stream early, if one did.
+    end: Option<String>,
+}
+
+impl Drained {
+    fn clean(&self) -> bool {
+        self.damage.is_empty() && self.end.is_none()
+    }
+
+    /// The display indices reported lost.
+    fn lost(&self) -> Vec<usize> {
+        self.damage.iter().flat_map(|d| d.frames.clone()).collect()
+    }
+}
+
+/// Reads a source to its end, checking the damage policy on the way: frames and damage reports
+/// come in display order, each report moves the position past its frames, and together they
+/// cover every index from the start to the frame count (unless an error ends the stream, after
+/// which it is over).
+fn drain(src: &mut dyn FrameSource) -> Drained {
+    let mut d = Drained::default();
+    let mut next = src.position();
     loop {
         match src.next_frame() {
-            Ok(Some(f)) => frames.push(f),
-            Ok(None) => return (frames, None),
-            Err(e) => {
+            Ok(Some(f)) => {
+                assert_eq!(
+                    f.index, next,
+                    "frames in display order, none skipped unreported"
+                );
+                next += 1;
+                d.frames.push(f);
+            }
+            Ok(None) => {
+                if let Some(n) = src.frame_count() {
+                    assert_eq!(next, n, "every frame handed out or reported lost");
+                }
+                return d;
+            }
+            Err(facetrace::Error::Damaged { damage, .. }) => {
                 // Shown with --nocapture, to read the messages users get.
-                eprintln!("after {} frames: {e}", frames.len());
-                // After the error the stream is over.
-                assert!(matches!(src.next_frame(), Ok(None)));
-                return (frames, Some(e.to_string()));
+                eprintln!("damaged: {damage}");
+                assert_eq!(damage.frames.start, next, "{damage}");
+                assert!(!damage.frames.is_empty(), "{damage}");
+                next = damage.frames.end;
+                d.damage.push(damage);
+            }
+            Err(e) => {
+                eprintln!("after {} frames: {e}", d.frames.len());
+                assert!(
+                    matches!(src.next_frame(), Ok(None)),
+                    "the stream is over after an error other than damage"
+                );
+                d.end = Some(e.to_string());
+                return d;
             }
         }
+        assert_eq!(src.position(), next);
+        assert!(next <= 100_000, "the stream does not end");
     }
 }
 
@@ -84,12 +133,12 @@ fn png_folder_in_natural_order() {
     assert_eq!(src.frame_count(), Some(12));
     assert_eq!(src.size(), (W, H));
     assert_eq!(src.fps(), 25.0);
-    let (frames, err) = drain(src.as_mut());
-    assert!(err.is_none());
-    assert_eq!(frames.len(), 12);
+    let d = drain(src.as_mut());
+    assert!(d.clean());
+    assert_eq!(d.frames.len(), 12);
     // PNG is lossless: exact pixels ("f10" sorts after "f9").
-    check_frames(&frames, 0, 25.0, 0.0);
-    for f in &frames {
+    check_frames(&d.frames, 0, 25.0, 0.0);
+    for f in &d.frames {
         assert_eq!(f.rgb, draw(f.index, W, H));
     }
     check_seeks(src.as_mut(), 12, 25.0, 0.0);
@@ -115,29 +164,58 @@ fn jpeg_folder_and_a_damaged_frame() {
         draw(i, W, H).save(dir.join(format!("{i:03}.jpg"))).unwrap();
     }
     let mut src = video::open(&dir).unwrap();
-    let (frames, err) = drain(src.as_mut());
-    assert!(err.is_none());
-    check_frames(&frames, 0, 25.0, 6.0);
-    // Damage frame 2 after opening: frames 0 and 1, then an error naming the file.
+    let d = drain(src.as_mut());
+    assert!(d.clean());
+    check_frames(&d.frames, 0, 25.0, 6.0);
+    // Damage frame 2 after opening: frames 0, 1 and 3, and a report of frame 2 naming the file.
     let bytes = std::fs::read(dir.join("002.jpg")).unwrap();
     std::fs::write(dir.join("002.jpg"), &bytes[..bytes.len() / 3]).unwrap();
     src.seek(0).unwrap();
-    let (frames, err) = drain(src.as_mut());
-    assert_eq!(frames.len(), 2);
-    assert!(err.unwrap().contains("002.jpg"));
+    let d = drain(src.as_mut());
+    assert_eq!(d.lost(), [2]);
+    assert!(d.damage[0].reason.contains("002.jpg"), "{}", d.damage[0]);
+    check_frames(&d.frames[..2], 0, 25.0, 6.0);
+    check_frames(&d.frames[2..], 3, 25.0, 6.0);
+}
+
+#[test]
+fn folder_with_three_unreadable_jpegs_gives_every_other_frame() {
+    let dir = tmp("jpgbad");
+    for i in 0..10 {
+        draw(i, W, H).save(dir.join(format!("{i:03}.jpg"))).unwrap();
+    }
+    // Before opening: one cut short, one all noise, one empty.
+    let cut = std::fs::read(dir.join("002.jpg")).unwrap();
+    std::fs::write(dir.join("002.jpg"), &cut[..cut.len() / 2]).unwrap();
+    std::fs::write(dir.join("005.jpg"), XorShift(5).bytes(3000)).unwrap();
+    std::fs::write(dir.join("006.jpg"), b"").unwrap();
+    let mut src = video::open(&dir).unwrap();
+    assert_eq!(src.frame_count(), Some(10));
+    let d = drain(src.as_mut());
+    assert_eq!(d.lost(), [2, 5, 6]);
+    for (r, name) in d.damage.iter().zip(["002.jpg", "005.jpg", "006.jpg"]) {
+        assert!(r.reason.contains(name), "{r}");
+    }
+    let good: Vec<usize> = d.frames.iter().map(|f| f.index).collect();
+    assert_eq!(good, [0, 1, 3, 4, 7, 8, 9]);
+    for f in &d.frames {
+        check_frames(std::slice::from_ref(f), f.index, 25.0, 6.0);
+    }
+    // Seeking onto a damaged frame reports it, then goes on.
+    src.seek(5).unwrap();
+    let d = drain(src.as_mut());
+    assert_eq!(d.lost(), [5, 6]);
+    assert_eq!(d.frames[0].index, 7);
 }
 
 // ---------- GIF ----------
 
-fn write_gif(path: &Path, n: usize, delay_cs: u16) {
-    let mut out = std::fs::File::create(path).unwrap();
-    let mut enc = gif::Encoder::new(&mut out, W as u16, H as u16, &[]).unwrap();
-    for i in 0..n {
-        let img = draw(i, W, H);
-        let mut f = gif::Frame::from_rgb_speed(W as u16, H as u16, img.as_raw(), 10);
-        f.delay = delay_cs;
-        enc.write_frame(&f).unwrap();
-    }
+/// `n` drawn frames as a GIF; returns where each frame's blocks start.
+fn write_gif(path: &Path, n: usize, delay_cs: u16) -> Vec<usize> {
+    let frames: Vec<RgbImage> = (0..n).map(|i| draw(i, W, H)).collect();
+    let (bytes, starts) = gif_of(&frames, delay_cs);
+    std::fs::write(path, bytes).unwrap();
+    starts
 }
 
 #[test]
@@ -151,11 +229,38 @@ fn gif_frames_timing_and_seeking() {
     assert_eq!(src.size(), (W, H));
     assert!((src.fps() - 25.0).abs() < 1e-9);
     assert_eq!(src.timestamp_s(3), Some(0.12));
-    let (frames, err) = drain(src.as_mut());
-    assert!(err.is_none());
+    let d = drain(src.as_mut());
+    assert!(d.clean());
     // Palette quantisation costs a little.
-    check_frames(&frames, 0, 25.0, 6.0);
+    check_frames(&d.frames, 0, 25.0, 6.0);
     check_seeks(src.as_mut(), 10, 25.0, 6.0);
+}
+
+#[test]
+fn gif_with_one_broken_frame_gives_every_other_frame() {
+    let dir = tmp("gifbroken");
+    let p = dir.join("clip.gif");
+    let starts = write_gif(&p, 8, 4);
+    let mut bytes = std::fs::read(&p).unwrap();
+    break_gif_frame(&mut bytes, starts[4]);
+    std::fs::write(&p, &bytes).unwrap();
+    let mut src = video::open(&p).unwrap();
+    assert_eq!(src.frame_count(), Some(8));
+    let d = drain(src.as_mut());
+    assert_eq!(d.lost(), [4]);
+    assert!(
+        d.damage[0].reason.contains("GIF frame 4 is damaged"),
+        "{}",
+        d.damage[0]
+    );
+    // Every frame covers the whole canvas, so the ones after the broken one are whole.
+    check_frames(&d.frames[..4], 0, 25.0, 6.0);
+    check_frames(&d.frames[4..], 5, 25.0, 6.0);
+    // A seek past it composites without it; one onto it reports it.
+    check_frames(&[src.frame_at(6).unwrap()], 6, 25.0, 6.0);
+    src.seek(4).unwrap();
+    let d = drain(src.as_mut());
+    assert_eq!((d.lost(), d.frames.len()), (vec![4], 3));
 }
 
 #[test]
@@ -199,8 +304,9 @@ fn gif_composites_partial_and_transparent_frames() {
         }
     }
     let mut src = video::open(&p).unwrap();
-    let (f, err) = drain(src.as_mut());
-    assert!(err.is_none());
+    let d = drain(src.as_mut());
+    assert!(d.clean());
+    let f = d.frames;
     assert_eq!(f.len(), 4);
     let px = |k: usize, x, y| f[k].rgb.get_pixel(x, y).0;
     assert_eq!(px(0, 0, 0), [255, 0, 0]);
@@ -234,10 +340,10 @@ fn truncated_gif_gives_frames_then_error() {
         std::fs::write(&q, &bytes[..cut]).unwrap();
         match video::open(&q) {
             Ok(mut s) => {
-                let (frames, err) = drain(s.as_mut());
-                assert!(frames.len() < 6, "cut at {cut}");
-                check_frames(&frames, 0, 25.0, 6.0);
-                assert!(err.is_some(), "cut at {cut}: no error");
+                let d = drain(s.as_mut());
+                assert!(d.frames.len() < 6, "cut at {cut}");
+                check_frames(&d.frames, 0, 25.0, 6.0);
+                assert!(!d.clean(), "cut at {cut}: no error");
             }
             Err(e) => assert!(cut < 800, "cut at {cut}: {e}"),
         }
@@ -269,9 +375,9 @@ fn y4m_round_trip_444_and_420() {
         assert_eq!(src.size(), (W, H));
         let fps = src.fps();
         assert!((fps - 29.97).abs() < 0.001);
-        let (frames, err) = drain(src.as_mut());
-        assert!(err.is_none());
-        check_frames(&frames, 0, fps, tol);
+        let d = drain(src.as_mut());
+        assert!(d.clean());
+        check_frames(&d.frames, 0, fps, tol);
         check_seeks(src.as_mut(), 9, fps, tol);
     }
 }
@@ -310,16 +416,48 @@ fn truncated_y4m_gives_frames_then_error() {
         let q = dir.join(format!("cut{cut}.y4m"));
         std::fs::write(&q, &bytes[..cut]).unwrap();
         let mut s = video::open(&q).unwrap();
-        assert_eq!(s.frame_count(), Some(complete));
-        let (frames, err) = drain(s.as_mut());
-        assert_eq!(frames.len(), complete);
-        check_frames(&frames, 0, 25.0, 3.0);
-        if cut > header {
-            assert!(err.unwrap().contains("truncated"));
+        // The frame begun at the cut is counted, and reported lost.
+        let begun = (cut > header) as usize;
+        assert_eq!(s.frame_count(), Some(complete + begun));
+        let d = drain(s.as_mut());
+        assert_eq!(d.frames.len(), complete);
+        check_frames(&d.frames, 0, 25.0, 3.0);
+        assert_eq!(d.lost().len(), begun);
+        if let Some(r) = d.damage.first() {
+            assert!(r.reason.contains("truncated"), "{r}");
         }
     }
     std::fs::write(dir.join("h.y4m"), &bytes[..20]).unwrap();
     assert!(video::open(dir.join("h.y4m")).is_err());
+}
+
+#[test]
+fn y4m_frame_cut_short_in_the_middle_loses_only_that_frame() {
+    let dir = tmp("y4mshort");
+    let p = dir.join("clip.y4m");
+    write_y4m(&p, 8, 25.0, Y4mChroma::C420);
+    let bytes = std::fs::read(&p).unwrap();
+    let pixels = (W * H * 3 / 2) as usize;
+    let header = bytes.len() - 8 * (6 + pixels);
+    // Frame 3 keeps its FRAME line and the first 1000 bytes of its pixels; frame 4 follows.
+    let f3 = header + 3 * (6 + pixels) + 6;
+    let short = [&bytes[..f3 + 1000], &bytes[f3 + pixels..]].concat();
+    std::fs::write(&p, &short).unwrap();
+    let mut src = video::open(&p).unwrap();
+    assert_eq!(src.frame_count(), Some(8));
+    let d = drain(src.as_mut());
+    assert_eq!(d.lost(), [3]);
+    assert!(d.damage[0].reason.contains("cut short"), "{}", d.damage[0]);
+    check_frames(&d.frames[..3], 0, 25.0, 3.0);
+    check_frames(&d.frames[3..], 4, 25.0, 3.0);
+    // Its timestamp is still its own, and a seek onto it reports it.
+    assert_eq!(src.timestamp_s(3), Some(0.12));
+    src.seek(3).unwrap();
+    assert!(matches!(
+        src.next_frame(),
+        Err(facetrace::Error::Damaged { damage, .. }) if damage.frames == (3..4)
+    ));
+    check_frames(&[src.next_frame().unwrap().unwrap()], 4, 25.0, 3.0);
 }
 
 #[test]
@@ -383,10 +521,10 @@ fn mp4_baseline_encoded_here() {
         assert_eq!(src.frame_count(), Some(30));
         assert_eq!(src.size(), (W, H));
         assert!((src.fps() - 24.0).abs() < 1e-9);
-        let (frames, err) = drain(src.as_mut());
-        assert!(err.is_none(), "{err:?}");
-        assert_eq!(frames.len(), 30);
-        check_frames(&frames, 0, 24.0, 3.0);
+        let d = drain(src.as_mut());
+        assert!(d.clean(), "{:?}", d.damage);
+        assert_eq!(d.frames.len(), 30);
+        check_frames(&d.frames, 0, 24.0, 3.0);
         check_seeks(src.as_mut(), 30, 24.0, 3.0);
     }
 }
@@ -399,17 +537,17 @@ fn mp4_high_profile_with_b_frames() {
     assert_eq!(src.frame_count(), Some(HIGH_FRAMES));
     assert_eq!(src.size(), (W, H));
     assert!((src.fps() - 24.0).abs() < 1e-6);
-    let (frames, err) = drain(src.as_mut());
-    assert!(err.is_none(), "{err:?}");
-    assert_eq!(frames.len(), HIGH_FRAMES);
+    let d = drain(src.as_mut());
+    assert!(d.clean(), "{:?}", d.damage);
+    assert_eq!(d.frames.len(), HIGH_FRAMES);
     // Display order restored from decode order: every frame shows its own index.
-    check_frames(&frames, 0, 24.0, 3.0);
+    check_frames(&d.frames, 0, 24.0, 3.0);
     check_seeks(src.as_mut(), HIGH_FRAMES, 24.0, 3.0);
     // Sequential after a seek continues in display order.
     src.seek(13).unwrap();
-    let (rest, err) = drain(src.as_mut());
-    assert!(err.is_none());
-    check_frames(&rest, 13, 24.0, 3.0);
+    let rest = drain(src.as_mut());
+    assert!(rest.clean());
+    check_frames(&rest.frames, 13, 24.0, 3.0);
 }
 
 #[test]
@@ -434,17 +572,18 @@ fn truncated_mp4_gives_frames_then_error() {
         std::fs::write(&p, &full[..cut]).unwrap();
         let mut src = video::open(&p).unwrap();
         assert_eq!(src.frame_count(), Some(30), "the index is intact");
-        let (frames, err) = drain(src.as_mut());
-        assert!(frames.len() < 30);
-        check_frames(&frames, 0, 24.0, 3.0);
-        let err = err.expect("truncation must be reported");
-        assert!(err.contains("truncated"), "{err}");
+        let d = drain(src.as_mut());
+        check_frames(&d.frames, 0, 24.0, 3.0);
+        // The frames past the cut are reported, as one span to the end.
+        assert_eq!(d.damage.len(), 1, "{:?}", d.damage);
+        assert_eq!(d.damage[0].frames, d.frames.len()..30);
+        assert!(d.damage[0].reason.contains("truncated"), "{}", d.damage[0]);
         // The frames up to the cut are all there.
         if frac >= 0.5 {
             assert!(
-                frames.len() >= 10,
+                d.frames.len() >= 10,
                 "only {} frames before a cut at {frac}",
-                frames.len()
+                d.frames.len()
             );
         }
     }
@@ -460,55 +599,94 @@ fn truncated_mp4_gives_frames_then_error() {
 }
 
 #[test]
-fn mp4_with_garbage_samples_errors_cleanly() {
+fn mp4_with_garbage_samples_keeps_every_frame_accounted_for() {
     let dir = tmp("mp4garbage");
     let track = encode_h264(12, 6);
     let full = mux_mp4(&track, 24, 1, true);
-    let mdat = find(&full, b"mdat").unwrap() + 4;
+    let at = sample_offsets(&full, &track);
     let mut rng = XorShift(0x9e3779b97f4a7c15);
     // Whole payload random; then only the bytes after each length prefix (valid framing,
     // garbage slices); then one damaged frame in the middle.
     let mut variants = Vec::new();
     let mut v = full.clone();
-    let noise = rng.bytes(v.len() - mdat);
-    v[mdat..].copy_from_slice(&noise);
+    let noise = rng.bytes(v.len() - at[0]);
+    v[at[0]..].copy_from_slice(&noise);
     variants.push((v, 0));
     let mut v = full.clone();
-    let mut off = mdat;
-    for s in &track.samples {
-        let n = s.data.len() - 5;
-        let noise = rng.bytes(n);
-        v[off + 5..off + 5 + n].copy_from_slice(&noise);
-        off += s.data.len();
+    for (s, &o) in track.samples.iter().zip(&at) {
+        let noise = rng.bytes(s.data.len() - 5);
+        v[o + 5..o + s.data.len()].copy_from_slice(&noise);
     }
     variants.push((v, 0));
     let mut v = full.clone();
-    let start: usize = mdat
-        + track.samples[..8]
-            .iter()
-            .map(|s| s.data.len())
-            .sum::<usize>();
     let n = track.samples[8].data.len();
     let noise = rng.bytes(n - 4);
-    v[start + 4..start + n].copy_from_slice(&noise);
+    v[at[8] + 4..at[8] + n].copy_from_slice(&noise);
     variants.push((v, 8));
     for (k, (bytes, good)) in variants.into_iter().enumerate() {
         let p = dir.join(format!("g{k}.mp4"));
         std::fs::write(&p, &bytes).unwrap();
         let mut src = video::open(&p).unwrap();
-        let (frames, err) = drain(src.as_mut());
-        // Frames before the damage decode; damaged ones never pass as clean frames.
-        assert!(frames.len() >= good.min(frames.len()));
-        check_frames(&frames[..good.min(frames.len())], 0, 24.0, 3.0);
+        // Every frame is handed out (whole or concealed) or reported lost (drain checks).
+        let d = drain(src.as_mut());
+        // Frames before the damage decode as they were.
         assert!(
-            err.is_some() || frames.len() < 12,
-            "variant {k}: garbage decoded as {} frames without an error",
-            frames.len()
+            d.frames.len() >= good,
+            "variant {k}: {} frames",
+            d.frames.len()
         );
-        if let Some(e) = err {
-            assert!(e.contains("g") && e.contains(".mp4"), "{e}");
-        }
+        check_frames(&d.frames[..good], 0, 24.0, 3.0);
     }
+    // Random framing: the samples cannot even be split into NAL units, and every frame is lost.
+    let p = dir.join("g0.mp4");
+    let d = drain(video::open(&p).unwrap().as_mut());
+    assert_eq!((d.frames.len(), d.lost().len()), (0, 12));
+}
+
+#[test]
+fn damaged_h264_samples_cost_at_most_the_frames_up_to_the_next_keyframe() {
+    let dir = tmp("mp4damage");
+    let track = encode_h264(30, 10);
+    let mut bytes = mux_mp4(&track, 24, 1, true);
+    let at = sample_offsets(&bytes, &track);
+    // Sample 5: its NAL length runs past the sample (the framing is broken: it is not fed).
+    bytes[at[5]..at[5] + 4].copy_from_slice(&u32::MAX.to_be_bytes());
+    // Sample 17: its slice data overwritten after the first bytes (the decoder conceals).
+    let n = track.samples[17].data.len();
+    let noise = XorShift(17).bytes(n - 8);
+    bytes[at[17] + 8..at[17] + n].copy_from_slice(&noise);
+    let p = dir.join("damaged.mp4");
+    std::fs::write(&p, &bytes).unwrap();
+    let mut src = video::open(&p).unwrap();
+    let d = drain(src.as_mut());
+    let lost = d.lost();
+    assert!(lost.contains(&5), "{lost:?}");
+    assert!(
+        d.damage[0].reason.contains("sample 5 is damaged"),
+        "{}",
+        d.damage[0]
+    );
+    assert!(
+        lost.iter()
+            .all(|i| (5..10).contains(i) || (17..20).contains(i)),
+        "{lost:?}"
+    );
+    // Before the damage and from the next keyframe on, every frame is there as it was.
+    let whole: Vec<&video::Frame> = d
+        .frames
+        .iter()
+        .filter(|f| f.index < 5 || (10..17).contains(&f.index) || f.index >= 20)
+        .collect();
+    assert_eq!(whole.len(), 5 + 7 + 10);
+    for f in whole {
+        check_frames(std::slice::from_ref(f), f.index, 24.0, 3.0);
+    }
+    // Seeking onto a lost frame reports it and goes on, as sequential reading does.
+    src.seek(5).unwrap();
+    assert!(matches!(
+        src.next_frame(),
+        Err(facetrace::Error::Damaged { damage, .. }) if damage.frames.start == 5
+    ));
 }
 
 // ---------- bad input of every kind ----------
@@ -538,9 +716,9 @@ fn empty_random_and_unknown_files_error_without_panic() {
             let p = dir.join(format!("r{k}_{len}.bin"));
             std::fs::write(&p, &b).unwrap();
             if let Ok(mut s) = video::open(&p) {
-                // If something opened, decoding must end (error or not) without panicking.
-                let (frames, _) = drain(s.as_mut());
-                assert!(frames.len() <= 100_000);
+                // If something opened, decoding must end (error or not) without panicking,
+                // every frame accounted for.
+                drain(s.as_mut());
             }
         }
     }
@@ -618,9 +796,9 @@ mod with_ffmpeg {
         assert_eq!(ff.frame_count(), Some(12));
         assert_eq!(ff.size(), (W, H));
         assert!((ff.fps() - 25.0).abs() < 1e-9);
-        let (frames, err) = drain(ff.as_mut());
-        assert!(err.is_none(), "{err:?}");
-        check_frames(&frames, 0, 25.0, 2.0);
+        let d = drain(ff.as_mut());
+        assert!(d.clean(), "{:?} {:?}", d.damage, d.end);
+        check_frames(&d.frames, 0, 25.0, 2.0);
         check_seeks(ff.as_mut(), 12, 25.0, 2.0);
     }
 
@@ -629,11 +807,10 @@ mod with_ffmpeg {
         let mut native = video::open(HIGH_MP4).unwrap();
         let mut ff = video::open_ffmpeg(HIGH_MP4).unwrap();
         assert_eq!(ff.frame_count(), Some(HIGH_FRAMES));
-        let (a, ea) = drain(native.as_mut());
-        let (b, eb) = drain(ff.as_mut());
-        assert!(ea.is_none() && eb.is_none(), "{ea:?} {eb:?}");
-        assert_eq!(a.len(), b.len());
-        for (x, y) in a.iter().zip(&b) {
+        let (a, b) = (drain(native.as_mut()), drain(ff.as_mut()));
+        assert!(a.clean() && b.clean(), "{:?} {:?}", a.damage, b.damage);
+        assert_eq!(a.frames.len(), b.frames.len());
+        for (x, y) in a.frames.iter().zip(&b.frames) {
             assert_eq!(x.index, y.index);
             assert!((x.timestamp_s - y.timestamp_s).abs() < 1e-6);
             // Same bitstream, two decoders: only the YUV->RGB conversions differ.
@@ -648,26 +825,59 @@ mod with_ffmpeg {
         let p = dir.join("clip.gif");
         write_gif(&p, 8, 4);
         let mut ff = video::open_ffmpeg(&p).unwrap();
-        let (frames, err) = drain(ff.as_mut());
-        assert!(err.is_none(), "{err:?}");
-        assert_eq!(frames.len(), 8);
-        check_frames(&frames, 0, 25.0, 6.0);
+        let d = drain(ff.as_mut());
+        assert!(d.clean(), "{:?} {:?}", d.damage, d.end);
+        assert_eq!(d.frames.len(), 8);
+        check_frames(&d.frames, 0, 25.0, 6.0);
 
         // A faststart MP4 cut in its media data: the index still declares 30 frames.
         let full = mux_mp4(&encode_h264(30, 10), 24, 1, true);
         let q = dir.join("cut.mp4");
         std::fs::write(&q, &full[..full.len() / 2]).unwrap();
         let mut ff = video::open_ffmpeg(&q).unwrap();
-        let (frames, err) = drain(ff.as_mut());
+        assert_eq!(ff.frame_count(), Some(30));
+        let d = drain(ff.as_mut());
         assert!(
-            !frames.is_empty() && frames.len() < 30,
+            !d.frames.is_empty() && d.frames.len() < 30,
             "{} frames",
-            frames.len()
+            d.frames.len()
         );
         // swscale's YUV->RGB differs a little from OpenH264's on these sharp edges.
-        check_frames(&frames, 0, 24.0, 4.0);
-        let err = err.expect("truncation must be reported");
-        assert!(err.contains("truncated"), "{err}");
+        check_frames(&d.frames, 0, 24.0, 4.0);
+        // The frames past the cut are reported lost, up to the 30 the index declares.
+        assert_eq!(d.damage.last().unwrap().frames.end, 30);
+        assert!(
+            d.damage.iter().any(|r| r.reason.contains("truncated")),
+            "{:?}",
+            d.damage
+        );
+    }
+
+    #[test]
+    fn ffmpeg_goes_past_damaged_h264_samples() {
+        let dir = tmp("ffdamage");
+        let track = encode_h264(30, 10);
+        let mut bytes = mux_mp4(&track, 24, 1, true);
+        let at = sample_offsets(&bytes, &track);
+        let n = track.samples[17].data.len();
+        let noise = XorShift(17).bytes(n - 8);
+        bytes[at[17] + 8..at[17] + n].copy_from_slice(&noise);
+        bytes[at[5]..at[5] + 4].copy_from_slice(&u32::MAX.to_be_bytes());
+        let p = dir.join("damaged.mp4");
+        std::fs::write(&p, &bytes).unwrap();
+        // Every frame accounted for (drain checks); the ones before the damage and from the
+        // keyframe after the last of it are as they were.
+        let d = drain(video::open_ffmpeg(&p).unwrap().as_mut());
+        let lost = d.lost();
+        assert!(
+            lost.iter()
+                .all(|i| (5..10).contains(i) || (17..20).contains(i)),
+            "{lost:?}"
+        );
+        for f in d.frames.iter().filter(|f| f.index < 5 || f.index >= 20) {
+            check_frames(std::slice::from_ref(f), f.index, 24.0, 4.0);
+        }
+        assert!(d.frames.len() >= 15, "{} frames", d.frames.len());
     }
 
     #[test]
@@ -783,8 +993,8 @@ fn mutated_mp4_headers_never_panic() {
         std::fs::write(&p, &m).unwrap();
         if let Ok(mut s) = video::open(&p) {
             opened += 1;
-            let (frames, _) = drain(s.as_mut());
-            assert!(frames.len() <= 8 + 2);
+            let d = drain(s.as_mut());
+            assert!(d.frames.len() <= 8 + 2);
         }
     }
     // Most single-bit flips land in fields that do not matter; the test must exercise decoding.

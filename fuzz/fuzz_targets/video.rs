@@ -1,5 +1,7 @@
-//! The video container path: `video::open` on any bytes (raw, or an edited MP4, Y4M or GIF),
-//! then decoding a few frames and seeking. Never panics; every frame has the declared size.
+//! The video container path: `video::open` on any bytes (raw, or an edited MP4, Y4M or GIF, or
+//! the MP4 with damage inside its samples only, the container intact), then decoding and
+//! seeking. Never panics; every frame has the declared size; frames and damage reports come in
+//! display order, and a report never stops the stream.
 #![no_main]
 
 use facetrace::video::{self, Y4mChroma, Y4mWriter};
@@ -68,14 +70,32 @@ fn path() -> &'static PathBuf {
     })
 }
 
+/// The committed MP4's media data: where its samples lie.
+fn samples() -> std::ops::Range<usize> {
+    let at = MP4
+        .windows(4)
+        .position(|w| w == b"mdat")
+        .expect("an mdat box")
+        - 4;
+    let size = u32::from_be_bytes([MP4[at], MP4[at + 1], MP4[at + 2], MP4[at + 3]]) as usize;
+    at + 8..at + size
+}
+
 fuzz_target!(|data: &[u8]| {
-    let kind = data.first().map_or(0, |m| (m >> 1) % 3);
-    let base = match kind {
-        0 => MP4,
-        1 => y4m(),
-        _ => gif(),
+    let kind = data.first().map_or(0, |m| (m >> 1) % 4);
+    let file = match (kind, data) {
+        (3, [mode, edits @ ..]) if mode % 2 == 1 => {
+            facetrace_fuzz::edit_within(MP4, edits, samples())
+        }
+        _ => {
+            let base = match kind {
+                1 => y4m(),
+                2 => gif(),
+                _ => MP4,
+            };
+            facetrace_fuzz::file_from(data, base).0
+        }
     };
-    let (file, _) = facetrace_fuzz::file_from(data, base);
     std::fs::write(path(), &file).unwrap();
     let Ok(mut src) = video::open(path()) else {
         return;
@@ -86,18 +106,29 @@ fuzz_target!(|data: &[u8]| {
         assert_eq!(f.rgb.dimensions(), (w, h));
         assert!(f.timestamp_s.is_finite());
     };
-    for _ in 0..6 {
+    let mut next = 0;
+    for _ in 0..40 {
         match src.next_frame() {
-            Ok(Some(f)) => check(&f),
+            Ok(Some(f)) => {
+                check(&f);
+                assert_eq!(f.index, next, "frames in display order");
+                next += 1;
+            }
             Ok(None) => break,
+            Err(facetrace::Error::Damaged { damage, .. }) => {
+                assert_eq!(damage.frames.start, next, "{damage}");
+                assert!(!damage.frames.is_empty(), "{damage}");
+                next = damage.frames.end;
+            }
             Err(_) => {
                 assert!(
                     matches!(src.next_frame(), Ok(None)),
-                    "the stream is over after an error"
+                    "the stream is over after an error other than damage"
                 );
                 break;
             }
         }
+        assert_eq!(src.position(), next);
     }
     if let Some(n) = src.frame_count() {
         for i in [n / 2, 0, n] {

@@ -22,11 +22,29 @@ pub fn edit(base: &[u8], edits: &[u8]) -> Vec<u8> {
     let Some((&cut, rest)) = edits.split_first() else {
         return b;
     };
-    for e in rest.chunks_exact(9) {
-        if b.is_empty() {
-            break;
-        }
-        let at = u32::from_le_bytes([e[1], e[2], e[3], e[4]]) as usize % b.len();
+    overwrite(&mut b, rest, 0..base.len());
+    if cut != 0 {
+        b.truncate(b.len() * cut as usize / 256);
+    }
+    b
+}
+
+/// `base` with the 9-byte edits of [`edit`] (no cut) landing only inside `within`: damage to
+/// the samples of a video whose container stays valid.
+pub fn edit_within(base: &[u8], edits: &[u8], within: std::ops::Range<usize>) -> Vec<u8> {
+    let mut b = base.to_vec();
+    overwrite(&mut b, edits, within);
+    b
+}
+
+/// Applies 9-byte edits at offsets taken modulo `within`'s length from its start.
+fn overwrite(b: &mut [u8], edits: &[u8], within: std::ops::Range<usize>) {
+    if within.is_empty() {
+        return;
+    }
+    for e in edits.chunks_exact(9) {
+        let at =
+            within.start + u32::from_le_bytes([e[1], e[2], e[3], e[4]]) as usize % within.len();
         let v = u32::from_le_bytes([e[5], e[6], e[7], e[8]]);
         let bytes: Vec<u8> = match e[0] % 4 {
             0 => vec![v as u8],
@@ -34,11 +52,7 @@ pub fn edit(base: &[u8], edits: &[u8]) -> Vec<u8> {
             2 => v.to_be_bytes().to_vec(),
             _ => (v as u16).to_be_bytes().to_vec(),
         };
-        let n = bytes.len().min(b.len() - at);
+        let n = bytes.len().min(within.end - at);
         b[at..at + n].copy_from_slice(&bytes[..n]);
     }
-    if cut != 0 {
-        b.truncate(b.len() * cut as usize / 256);
-    }
-    b
 }

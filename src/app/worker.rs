@@ -72,7 +72,11 @@ pub fn track(input: Input, fits: &FitSet, wake: Wake) -> Task<Tracked, TrackEnd>
             tracker: Tracker::new(AsmModel::default_model(), TrackerOptions::default()),
             fit: Some(stage),
         };
-        let summary = pipeline::run(source.as_mut(), &mut pipeline, None, &mut |frame, r| {
+        let summary = pipeline::run(source.as_mut(), &mut pipeline, None, &mut |item| {
+            // The clip holds frames 0.. without gaps: damage ends its track, as it did before.
+            let pipeline::Item::Frame(frame, r) = item else {
+                return false;
+            };
             let truth = synth.as_ref().map(|s| s.truth(frame.index));
             rep.item(Tracked::Frame(Box::new((
                 r.clone(),
@@ -81,7 +85,9 @@ pub fn track(input: Input, fits: &FitSet, wake: Wake) -> Task<Tracked, TrackEnd>
             )))) && !rep.cancelled()
         })
         .map_err(|e| e.to_string())?;
-        Ok(summary.error)
+        Ok(summary
+            .error
+            .or_else(|| summary.damage.first().map(|d| d.to_string())))
     })
 }
 

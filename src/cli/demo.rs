@@ -3,11 +3,12 @@
 //! synthetic talking head, scored against its exact truth.
 
 use super::synth::SynthArgs;
-use super::track::{Tally, TrackerArgs};
-use facetrace::pipeline::{FitStage, Pipeline};
+use super::track::{damage_json, Tally, TrackerArgs};
+use facetrace::pipeline::{FitStage, Item, Pipeline};
 use facetrace::synth::score::Scorecard;
-use facetrace::synth::Synth;
+use facetrace::synth::{Synth, SynthSource};
 use std::path::PathBuf;
+use std::sync::Arc;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -52,7 +53,7 @@ fn memory_mb() -> Option<(f64, f64)> {
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     let start = std::time::Instant::now();
-    let synth = Synth::new(a.clip.options())?;
+    let synth = Arc::new(Synth::new(a.clip.options())?);
     let model = match &a.bases {
         Some(path) => facetrace::face3d::FaceModel3d::load(path)?,
         None => synth.model.clone(),
@@ -100,15 +101,23 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             "frame,pitch_deg,yaw_deg,roll_deg,tracked,nme,rotation_deg,translation_cm,rms_px\n",
         )
     });
-    for t in 0..o.frames {
-        let t0 = std::time::Instant::now();
-        let (frame, truth) = synth.frame(t);
-        let decode_ms = t0.elapsed().as_secs_f64() * 1e3;
-        render_ms += decode_ms;
-        let r = pipeline.process(&frame, decode_ms);
+    // Through the same run as a video file (the clip renders itself as its frames are read).
+    let mut source = SynthSource::new(synth.clone());
+    let mut failure: Option<anyhow::Error> = None;
+    let summary = facetrace::pipeline::run(&mut source, &mut pipeline, None, &mut |item| {
+        let (frame, r) = match item {
+            Item::Frame(frame, r) => (frame, r),
+            Item::Damaged { .. } => {
+                tally.damaged += 1;
+                return true;
+            }
+        };
+        let t = frame.index;
+        let truth = synth.truth(t);
+        render_ms += r.times.decode_ms;
         first_frame_s.get_or_insert(start.elapsed().as_secs_f64());
-        tally.add(&r);
-        score.add(&r, &truth);
+        tally.add(r);
+        score.add(r, &truth);
         if let Some(csv) = errors_csv.as_mut() {
             let e = score.errors.last().copied().unwrap_or_default();
             let opt = |v: Option<f32>| v.map_or(String::new(), |v| format!("{v:.4}"));
@@ -129,18 +138,26 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             rss_samples.extend(memory_mb().map(|m| m.0));
         }
         if let Some(d) = &a.out {
-            let mut canvas = frame.rgb.clone();
+            let mut canvas = frame.rgb;
             if let Some(s) = &r.track.shape {
                 facetrace::overlay::draw_shape(&mut canvas, s, [0, 255, 0]);
             }
             let p = d.join(format!("{t:04}.png"));
-            canvas
-                .save(&p)
-                .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+            if let Err(e) = canvas.save(&p) {
+                failure = Some(anyhow::anyhow!("{}: {e}", p.display()));
+                return false;
+            }
         }
         if !a.json {
             bar.update(t + 1, o.frames);
         }
+        true
+    })?;
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    if let Some(e) = summary.error {
+        anyhow::bail!("the synthetic clip stopped: {e}");
     }
     if let (Some(p), Some(csv)) = (&a.errors, &errors_csv) {
         std::fs::write(p, csv).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
@@ -156,6 +173,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             "false_tracks": score.false_tracks(),
             "missed": score.missed(),
             "reacquired_after": score.reacquired_after,
+            "frames_damaged": summary.frames_damaged(),
+            "damage_spans": damage_json(&summary.damage),
             "nme": nme,
             "rotation_deg": spread(&rot),
             "translation_cm": spread(&trans),

@@ -1,6 +1,6 @@
-use super::track::{Tally, TrackerArgs};
+use super::track::{damage_json, warn_damage, Tally, TrackerArgs};
 use facetrace::metrics::{jitter, nme, summarise};
-use facetrace::pipeline::Pipeline;
+use facetrace::pipeline::{Item, Pipeline};
 use facetrace::shape::Shape;
 use std::path::PathBuf;
 
@@ -19,12 +19,17 @@ pub struct Args {
     json: bool,
     #[command(flatten)]
     tracker: TrackerArgs,
+    #[command(flatten)]
+    decoder: super::DecoderArgs,
 }
 
 #[derive(serde::Serialize)]
 struct Summary {
+    /// Every frame, decoded or not.
     frames: usize,
     tracked: usize,
+    frames_damaged: usize,
+    damage_spans: serde_json::Value,
     redetections: usize,
     nme_mean: Option<f32>,
     nme_median: Option<f32>,
@@ -43,7 +48,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         Some(p) => Some(facetrace::track_csv::read_track(p)?.shapes()),
         None => None,
     };
-    let mut source = facetrace::video::open(&a.video)?;
+    let mut source = a.decoder.open(&a.video)?;
     let total = a.frames.or(source.frame_count()).unwrap_or(0);
     let mut pipeline = Pipeline {
         tracker: a.tracker.tracker()?,
@@ -54,17 +59,30 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut tally = Tally::default();
     let mut bar = super::progress::Progress::new("tracking");
     let summary =
-        facetrace::pipeline::run(source.as_mut(), &mut pipeline, a.frames, &mut |_, r| {
-            tally.add(r);
-            if !a.json {
-                bar.update(tally.frames, total);
+        facetrace::pipeline::run(source.as_mut(), &mut pipeline, a.frames, &mut |item| {
+            // Row i stays frame i (the reference's layout): a damaged frame is a lost one.
+            match item {
+                Item::Frame(_, r) => {
+                    tally.add(r);
+                    raw.push(r.track.raw);
+                    smoothed.push(r.track.shape);
+                }
+                Item::Damaged { .. } => {
+                    tally.damaged += 1;
+                    raw.push(None);
+                    smoothed.push(None);
+                }
             }
-            raw.push(r.track.raw);
-            smoothed.push(r.track.shape);
+            if !a.json {
+                bar.update(tally.total(), total);
+            }
             true
         })?;
     if let Some(e) = &summary.error {
         eprintln!("warning: the video ended early: {e}");
+    }
+    if !a.json {
+        warn_damage(&a.video, &summary.damage);
     }
     let errors: Vec<f32> = match &reference {
         Some(reference) => smoothed
@@ -77,8 +95,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let s = (!errors.is_empty()).then(|| summarise(&errors));
     let n = tally.frames.max(1) as f64;
     let out = Summary {
-        frames: tally.frames,
+        frames: tally.total(),
         tracked: tally.tracked,
+        frames_damaged: summary.frames_damaged(),
+        damage_spans: damage_json(&summary.damage),
         // The first frame's detection is not a re-detection.
         redetections: tally.detections.saturating_sub(1),
         nme_mean: s.as_ref().map(|s| s.mean),
@@ -91,7 +111,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             .flatten(),
         reference_jitter_px: reference
             .as_ref()
-            .and_then(|r| jitter(&r[..r.len().min(tally.frames)])),
+            .and_then(|r| jitter(&r[..r.len().min(tally.total())])),
         fps_track: tally.fps(tally.times.detect_ms + tally.times.asm_ms),
         fps_decode: tally.fps(tally.times.decode_ms),
         ms_detect: tally.times.detect_ms / n,

@@ -29,6 +29,29 @@ mod track;
 mod train_asm;
 mod video_info;
 
+/// Which decoder reads a video.
+#[derive(clap::Args, Clone)]
+pub struct DecoderArgs {
+    /// Decode through FFmpeg even where a native decoder exists (to compare the two; FFmpeg
+    /// conceals damage in H.264 B-frames that OpenH264 cannot).
+    #[cfg(feature = "ffmpeg")]
+    #[arg(long)]
+    ffmpeg: bool,
+}
+
+impl DecoderArgs {
+    pub fn open(
+        &self,
+        path: &std::path::Path,
+    ) -> facetrace::Result<Box<dyn facetrace::video::FrameSource>> {
+        #[cfg(feature = "ffmpeg")]
+        if self.ffmpeg {
+            return facetrace::video::open_ffmpeg(path);
+        }
+        facetrace::video::open(path)
+    }
+}
+
 #[derive(Parser)]
 #[command(
     name = "facetrace",

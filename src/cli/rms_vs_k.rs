@@ -8,6 +8,7 @@ use anyhow::{bail, Context};
 use facetrace::camera::Camera;
 use facetrace::face3d::FaceModel3d;
 use facetrace::fit::{self, FitOptions, SequenceFit};
+use facetrace::pipeline::Item;
 use facetrace::plot::{LinePlot, Series};
 use facetrace::shape::Shape;
 use std::fmt::Write as _;
@@ -404,15 +405,21 @@ fn track_video(
         times: Vec::new(),
     };
     let mut bar = super::progress::Progress::new("tracking");
-    let summary = facetrace::pipeline::run(source.as_mut(), &mut pipeline, frames, &mut |_, r| {
-        track.shapes.push(r.track.shape);
-        track.times.push(r.timestamp_s);
+    let summary = facetrace::pipeline::run(source.as_mut(), &mut pipeline, frames, &mut |item| {
+        // A frame that could not be decoded is a lost one, in its place.
+        let (shape, t) = match item {
+            Item::Frame(_, r) => (r.track.shape, r.timestamp_s),
+            Item::Damaged { timestamp_s, .. } => (None, timestamp_s),
+        };
+        track.shapes.push(shape);
+        track.times.push(t);
         bar.update(track.shapes.len(), total);
         true
     })?;
     if let Some(e) = summary.error {
         eprintln!("warning: the video ended early: {e}");
     }
+    super::track::warn_damage(path, &summary.damage);
     Ok((track, size))
 }
 

@@ -1,9 +1,10 @@
 use facetrace::asm::AsmModel;
 use facetrace::face3d::FaceModel3d;
 use facetrace::fit::FitOptions;
-use facetrace::pipeline::{FitStage, FrameResult, Pipeline, Times};
+use facetrace::pipeline::{FitStage, FrameResult, Item, Pipeline, Times};
 use facetrace::track::{OneEuroParams, Tracker, TrackerOptions};
 use facetrace::track_csv::{FitColumns, TrackWriter};
+use facetrace::video::Damage;
 use std::path::PathBuf;
 
 /// How to track, shared by `track`, `eval-track` and `rms-vs-k`.
@@ -83,14 +84,26 @@ pub struct Args {
     /// Only the first N frames.
     #[arg(long)]
     frames: Option<usize>,
+    /// Stop at the first frame that cannot be decoded (exit 1), instead of writing its row with
+    /// `success = 0` and the reason, and going on.
+    #[arg(long)]
+    strict: bool,
+    /// Print the summary as one JSON object.
+    #[arg(long)]
+    json: bool,
     #[command(flatten)]
     tracker: TrackerArgs,
+    #[command(flatten)]
+    decoder: super::DecoderArgs,
 }
 
 /// Sums of per-stage times and counts over a run.
 #[derive(Default)]
 pub struct Tally {
+    /// Frames decoded (the per-frame times are over these).
     pub frames: usize,
+    /// Frames that could not be decoded.
+    pub damaged: usize,
     pub tracked: usize,
     pub detections: usize,
     pub fit_failures: usize,
@@ -109,6 +122,11 @@ impl Tally {
         self.times.fit_ms += r.times.fit_ms;
     }
 
+    /// Every frame of the run, decoded or not.
+    pub fn total(&self) -> usize {
+        self.frames + self.damaged
+    }
+
     /// Frames per second of a stage that took `ms` in all.
     pub fn fps(&self, ms: f64) -> f64 {
         self.frames as f64 / (ms / 1e3).max(1e-9)
@@ -116,11 +134,15 @@ impl Tally {
 
     pub fn print(&self) {
         let t = &self.times;
+        let damaged = match self.damaged {
+            0 => String::new(),
+            n => format!(" ({n} could not be decoded)"),
+        };
         println!(
-            "frames {}  tracked {} ({:.1} %)  detections {} (first frame and re-detections)",
-            self.frames,
+            "frames {}{damaged}  tracked {} ({:.1} %)  detections {} (first frame and re-detections)",
+            self.total(),
             self.tracked,
-            100.0 * self.tracked as f64 / self.frames.max(1) as f64,
+            100.0 * self.tracked as f64 / self.total().max(1) as f64,
             self.detections
         );
         let n = self.frames.max(1) as f64;
@@ -146,8 +168,33 @@ impl Tally {
     }
 }
 
+/// The damaged spans of a run for a JSON summary: first and last frame (inclusive), and why.
+pub fn damage_json(spans: &[Damage]) -> serde_json::Value {
+    spans
+        .iter()
+        .map(|d| {
+            serde_json::json!({
+                "first": d.frames.start,
+                "last": d.frames.end - 1,
+                "reason": d.reason,
+            })
+        })
+        .collect()
+}
+
+/// Tells of the damaged spans on stderr, the first few in full.
+pub fn warn_damage(video: &std::path::Path, spans: &[Damage]) {
+    const SHOWN: usize = 10;
+    for d in spans.iter().take(SHOWN) {
+        eprintln!("damaged: {}: {d}", video.display());
+    }
+    if spans.len() > SHOWN {
+        eprintln!("damaged: ... and {} more spans", spans.len() - SHOWN);
+    }
+}
+
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let mut source = facetrace::video::open(&a.video)?;
+    let mut source = a.decoder.open(&a.video)?;
     let total = a.frames.or(source.frame_count()).unwrap_or(0);
     let fit = match a.k {
         Some(k) => {
@@ -175,31 +222,50 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     }
     let file =
         std::fs::File::create(&a.out).map_err(|e| anyhow::anyhow!("{}: {e}", a.out.display()))?;
-    let mut writer = TrackWriter::new(std::io::BufWriter::new(file), a.k)?;
+    let mut writer = TrackWriter::with_reason(std::io::BufWriter::new(file), a.k)?;
     let mut tally = Tally::default();
     let mut bar = super::progress::Progress::new("tracking");
     let mut failure: Option<anyhow::Error> = None;
     let summary =
-        facetrace::pipeline::run(source.as_mut(), &mut pipeline, a.frames, &mut |_, r| {
-            tally.add(r);
-            bar.update(tally.frames, total);
-            let fit = r.fit.as_ref().map(FitColumns::from);
-            let written = writer
-                .write(
-                    r.index,
-                    r.timestamp_s,
-                    r.track.shape.as_ref(),
-                    r.track.confidence,
-                    fit.as_ref(),
-                )
-                .map_err(|e| anyhow::anyhow!("{}: {e}", a.out.display()))
-                .and_then(|_| match (&a.pts_dir, &r.track.shape) {
-                    (Some(d), Some(s)) => {
-                        facetrace::shape::write_pts(&d.join(format!("{:06}.pts", r.index)), s)?;
-                        Ok(())
-                    }
-                    _ => Ok(()),
-                });
+        facetrace::pipeline::run(source.as_mut(), &mut pipeline, a.frames, &mut |item| {
+            let written = match item {
+                Item::Frame(_, r) => {
+                    tally.add(r);
+                    let fit = r.fit.as_ref().map(FitColumns::from);
+                    writer
+                        .write(
+                            r.index,
+                            r.timestamp_s,
+                            r.track.shape.as_ref(),
+                            r.track.confidence,
+                            fit.as_ref(),
+                        )
+                        .map_err(|e| anyhow::anyhow!("{}: {e}", a.out.display()))
+                        .and_then(|_| match (&a.pts_dir, &r.track.shape) {
+                            (Some(d), Some(s)) => {
+                                let p = d.join(format!("{:06}.pts", r.index));
+                                facetrace::shape::write_pts(&p, s)?;
+                                Ok(())
+                            }
+                            _ => Ok(()),
+                        })
+                }
+                // --strict: the run stops here and the damage is the error.
+                Item::Damaged { .. } if a.strict => return false,
+                Item::Damaged {
+                    index,
+                    timestamp_s,
+                    reason,
+                } => {
+                    tally.damaged += 1;
+                    writer
+                        .write_damaged(index, timestamp_s, reason)
+                        .map_err(|e| anyhow::anyhow!("{}: {e}", a.out.display()))
+                }
+            };
+            if !a.json {
+                bar.update(tally.total(), total);
+            }
             match written {
                 Ok(()) => true,
                 Err(e) => {
@@ -212,13 +278,36 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if let Some(e) = failure {
         return Err(e);
     }
-    if tally.frames > 0 && total > 0 && tally.frames < total {
-        eprintln!();
+    if a.strict {
+        if let Some(d) = summary.damage.first() {
+            anyhow::bail!(
+                "stopped after {} frames: {}: {d}",
+                summary.frames,
+                a.video.display()
+            );
+        }
     }
-    tally.print();
-    println!("wrote {}", a.out.display());
+    if a.json {
+        let j = serde_json::json!({
+            "frames": tally.total(),
+            "tracked": tally.tracked,
+            "detections": tally.detections,
+            "frames_damaged": summary.frames_damaged(),
+            "damage_spans": damage_json(&summary.damage),
+            "fps_track": tally.fps(tally.times.detect_ms + tally.times.asm_ms),
+            "error": summary.error,
+        });
+        println!("{j}");
+    } else {
+        if tally.total() > 0 && total > 0 && tally.total() < total {
+            eprintln!();
+        }
+        tally.print();
+        warn_damage(&a.video, &summary.damage);
+        println!("wrote {}", a.out.display());
+    }
     if let Some(e) = summary.error {
-        anyhow::bail!("stopped after {} frames: {e}", summary.frames);
+        anyhow::bail!("stopped after {} frames: {e}", tally.total());
     }
     Ok(())
 }

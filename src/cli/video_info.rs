@@ -1,7 +1,7 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use facetrace::video::{self, Backend};
+use facetrace::video::Backend;
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -16,22 +16,13 @@ pub struct Args {
     /// Where --frame writes its picture.
     #[arg(long, requires = "frame")]
     png: Option<PathBuf>,
-    /// Decode through FFmpeg even where a native decoder exists (to compare the two).
-    #[cfg(feature = "ffmpeg")]
-    #[arg(long)]
-    ffmpeg: bool,
+    #[command(flatten)]
+    decoder: super::DecoderArgs,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     let t_open = Instant::now();
-    #[cfg(feature = "ffmpeg")]
-    let mut src = if a.ffmpeg {
-        video::open_ffmpeg(&a.video)?
-    } else {
-        video::open(&a.video)?
-    };
-    #[cfg(not(feature = "ffmpeg"))]
-    let mut src = video::open(&a.video)?;
+    let mut src = a.decoder.open(&a.video)?;
     let open_s = t_open.elapsed().as_secs_f64();
     let info = src.info().clone();
     println!("file:        {}", info.path.display());
@@ -73,21 +64,21 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if a.decode {
         src.seek(0)?;
         let t = Instant::now();
-        let mut n = 0usize;
-        let mut result = Ok(());
+        let (mut n, mut lost, mut damage) = (0usize, 0usize, Vec::new());
         loop {
             match src.next_frame() {
                 Ok(Some(f)) => {
-                    if f.index != n {
-                        eprintln!("warning: frame {n} came back as index {}", f.index);
+                    if f.index != n + lost {
+                        eprintln!("warning: frame {} came back as index {}", n + lost, f.index);
                     }
                     n += 1;
                 }
                 Ok(None) => break,
-                Err(e) => {
-                    result = Err(e);
-                    break;
+                Err(facetrace::Error::Damaged { damage: d, .. }) => {
+                    lost += d.frames.len();
+                    damage.push(d);
                 }
+                Err(e) => return Err(e.into()),
             }
         }
         let s = t.elapsed().as_secs_f64();
@@ -95,7 +86,15 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             "decoded:     {n} frames in {s:.2} s = {:.0} frames/s (one thread, incl. RGB conversion)",
             n as f64 / s.max(1e-9)
         );
-        result?;
+        if lost > 0 {
+            super::track::warn_damage(&a.video, &damage);
+            anyhow::bail!(
+                "{}: {lost} of {} frames could not be decoded ({} damaged spans)",
+                a.video.display(),
+                n + lost,
+                damage.len()
+            );
+        }
     }
     Ok(())
 }

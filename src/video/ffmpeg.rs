@@ -8,8 +8,11 @@
 //! Opening demuxes the whole video stream once without decoding (milliseconds): that gives the
 //! exact frame count, every presentation timestamp and the keyframes, which WebM does not store
 //! up front. Decoding is single-threaded, so speed numbers compare with the native paths.
+//!
+//! Damage: FFmpeg's decoders conceal what they can; a packet they refuse is passed over, and the
+//! frames that never come out (known by their timestamps) are reported, each run as one
+//! [`crate::Error::Damaged`].
 
-use std::collections::VecDeque;
 use std::path::Path;
 use std::sync::Once;
 
@@ -20,7 +23,7 @@ use image::RgbImage;
 
 use super::{
     check_dimensions, check_seek, fps_from_timestamps, video_err, Backend, Frame, FrameSource,
-    VideoInfo,
+    Output, VideoInfo,
 };
 use crate::error::Result;
 
@@ -50,12 +53,11 @@ pub struct FfmpegSource {
     pts: Vec<i64>,
     /// Keyframe packet timestamps, sorted.
     key_pts: Vec<i64>,
+    /// The frame count: those demuxed, and those the header declares past them (lost).
+    frames: usize,
     tail_damage: Option<String>,
-    next_index: usize,
-    skip_until: usize,
+    out: Output,
     pos: usize,
-    pending: VecDeque<Frame>,
-    pending_err: Option<String>,
     eof_sent: bool,
     ended: bool,
     frame: ff::frame::Video,
@@ -148,27 +150,32 @@ impl FfmpegSource {
         } else {
             fps_from_timestamps(&ts, 25.0)
         };
-        if tail_damage.is_none() {
-            // A cut file ends cleanly at EOF for the demuxer; the header still says how long
-            // it should be.
-            if declared_frames > 0 && (declared_frames as usize) > pts.len() {
-                tail_damage = Some(format!(
+        // Frames the header declares past the last one demuxed: lost to a cut or to damage of
+        // the container (a cut file ends cleanly at EOF for the demuxer). At least one where
+        // the container is damaged.
+        let scanned_s = (last_end - t0) as f64 * time_base;
+        let declared_s = format_duration as f64 / ff::ffi::AV_TIME_BASE as f64;
+        let tail = if declared_frames > 0 && (declared_frames as usize) > pts.len() {
+            tail_damage.get_or_insert_with(|| {
+                format!(
                     "the stream ends after {} of the {declared_frames} frames its header \
                      declares: the file is truncated",
                     pts.len()
-                ));
-            } else if format_duration > 0 {
-                let declared_s = format_duration as f64 / ff::ffi::AV_TIME_BASE as f64;
-                let scanned_s = (last_end - t0) as f64 * time_base;
-                if declared_s - scanned_s > 1.0 + 2.0 / fps {
-                    tail_damage = Some(format!(
-                        "the stream ends at {scanned_s:.2} s but its header declares \
-                         {declared_s:.2} s: the file is truncated"
-                    ));
-                }
-            }
-        }
-        let n = pts.len();
+                )
+            });
+            declared_frames as usize - pts.len()
+        } else if format_duration > 0 && declared_s - scanned_s > 1.0 + 2.0 / fps {
+            tail_damage.get_or_insert_with(|| {
+                format!(
+                    "the stream ends at {scanned_s:.2} s but its header declares \
+                     {declared_s:.2} s: the file is truncated"
+                )
+            });
+            ((declared_s - scanned_s) * fps).round() as usize
+        } else {
+            tail_damage.is_some() as usize
+        };
+        let n = pts.len() + tail;
         let mut src = FfmpegSource {
             info: VideoInfo {
                 path: path.to_path_buf(),
@@ -187,12 +194,10 @@ impl FfmpegSource {
             time_base,
             pts,
             key_pts,
+            frames: n,
             tail_damage,
-            next_index: 0,
-            skip_until: 0,
+            out: Output::default(),
             pos: 0,
-            pending: VecDeque::new(),
-            pending_err: None,
             eof_sent: false,
             ended: false,
             frame: ff::frame::Video::empty(),
@@ -202,7 +207,8 @@ impl FfmpegSource {
         Ok(src)
     }
 
-    fn seek_to_pts(&mut self, key: i64, first_index: usize) -> Result<()> {
+    /// Restarts demuxing at keyframe `key`; the next frame wanted is `index`.
+    fn seek_to_pts(&mut self, key: i64, index: usize) -> Result<()> {
         // SAFETY: plain FFI call on the live format context we own.
         let ret = unsafe {
             ff::ffi::av_seek_frame(
@@ -216,11 +222,9 @@ impl FfmpegSource {
             return Err(ff_err(&self.info.path, "seek failed", ff::Error::from(ret)));
         }
         self.decoder.flush();
-        self.pending.clear();
-        self.pending_err = None;
+        self.out.reset(index);
         self.eof_sent = false;
         self.ended = false;
-        self.next_index = first_index;
         Ok(())
     }
 
@@ -255,17 +259,18 @@ impl FfmpegSource {
         Ok(RgbImage::from_raw(w, h, out).expect("buffer matches size"))
     }
 
+    /// The display index of a timestamp; `fallback` where it is not one of the stream's.
+    fn index_of(&self, pts: Option<i64>, fallback: usize) -> usize {
+        pts.and_then(|t| self.pts.binary_search(&t).ok())
+            .unwrap_or(fallback)
+    }
+
     /// One step of the decode loop: takes a frame out of the decoder or feeds it a packet.
     fn step(&mut self) {
         match self.decoder.receive_frame(&mut self.frame) {
             Ok(()) => {
-                let index = self
-                    .frame
-                    .timestamp()
-                    .and_then(|t| self.pts.binary_search(&t).ok())
-                    .unwrap_or(self.next_index);
-                self.next_index = index + 1;
-                if index < self.skip_until {
+                let index = self.index_of(self.frame.timestamp(), self.out.next());
+                if !self.out.wants(index) {
                     return;
                 }
                 match self.convert() {
@@ -273,41 +278,31 @@ impl FfmpegSource {
                         let timestamp_s = self
                             .timestamp_s(index)
                             .unwrap_or(index as f64 / self.info.fps);
-                        self.pending.push_back(Frame {
+                        self.out.frame(Frame {
                             index,
                             timestamp_s,
                             rgb,
                         });
                     }
-                    Err(m) => self.fail(format!("frame {index}: {m}")),
+                    Err(m) => self.out.complain(index, format!("frame {index}: {m}")),
                 }
                 return;
             }
             Err(ff::Error::Eof) => {
-                self.ended = true;
-                if let Some(m) = self.tail_damage.clone() {
-                    self.pending_err = Some(m);
-                } else if self.next_index < self.pts.len() && self.skip_until < self.pts.len() {
-                    self.pending_err = Some(format!(
-                        "the stream ended after {} of {} frames (damaged data)",
-                        self.next_index,
-                        self.pts.len()
-                    ));
-                }
+                self.end();
                 return;
             }
             Err(ff::Error::Other { errno }) if errno == ff::error::EAGAIN => {}
+            // A frame the decoder gave up on: the frames never handed out are reported.
             Err(e) => {
-                self.fail(format!(
-                    "decoder error after frame {}: {e}",
-                    self.next_index
-                ));
-                return;
+                let at = self.out.next();
+                self.out
+                    .complain(at, format!("decoder error after frame {at}: {e}"));
             }
         }
         if self.eof_sent {
             // The decoder wants input after EOF: nothing more will come.
-            self.ended = true;
+            self.end();
             return;
         }
         match self.packet.read(&mut self.input) {
@@ -316,16 +311,16 @@ impl FfmpegSource {
                     return;
                 }
                 if let Err(e) = self.decoder.send_packet(&self.packet) {
-                    self.fail(format!(
-                        "frame data after frame {} is damaged: {e}",
-                        self.next_index
-                    ));
+                    // Passed over: its frame is reported when the next one comes out.
+                    let at = self.index_of(self.packet.pts(), self.out.next());
+                    self.out
+                        .complain(at, format!("the packet of frame {at} is damaged: {e}"));
                 }
             }
             Err(e) => {
                 if e != ff::Error::Eof && self.tail_damage.is_none() {
                     self.tail_damage =
-                        Some(format!("read error after frame {}: {e}", self.next_index));
+                        Some(format!("read error after frame {}: {e}", self.out.next()));
                 }
                 self.eof_sent = true;
                 let _ = self.decoder.send_eof();
@@ -333,29 +328,15 @@ impl FfmpegSource {
         }
     }
 
-    /// Drains what the decoder still holds, then reports `msg`.
-    fn fail(&mut self, msg: String) {
-        let _ = self.decoder.send_eof();
-        self.eof_sent = true;
-        while self.decoder.receive_frame(&mut self.frame).is_ok() {
-            let index = self.next_index;
-            self.next_index += 1;
-            if index >= self.skip_until {
-                if let Ok(rgb) = self.convert() {
-                    let timestamp_s = self.timestamp_s(index).unwrap_or(0.0);
-                    self.pending.push_back(Frame {
-                        index,
-                        timestamp_s,
-                        rgb,
-                    });
-                }
-            }
+    /// Reports the frames that never came out, those of the packets read first, then those the
+    /// header declares past them (explained by the damage found while opening), and ends the
+    /// stream.
+    fn end(&mut self) {
+        self.out.missing_until(self.pts.len());
+        if let Some(m) = self.tail_damage.clone() {
+            self.out.complain(self.pts.len(), m);
         }
-        // Damage found while opening (a cut file) explains most decode failures at the end.
-        self.pending_err = Some(match &self.tail_damage {
-            Some(t) => format!("{msg}; {t}"),
-            None => msg,
-        });
+        self.out.missing_until(self.frames);
         self.ended = true;
     }
 }
@@ -377,12 +358,9 @@ impl FrameSource for FfmpegSource {
 
     fn next_frame(&mut self) -> Result<Option<Frame>> {
         loop {
-            if let Some(f) = self.pending.pop_front() {
-                self.pos = f.index + 1;
-                return Ok(Some(f));
-            }
-            if let Some(m) = self.pending_err.take() {
-                return Err(video_err(&self.info.path, m));
+            if let Some((item, pos)) = self.out.pop(&self.info.path) {
+                self.pos = pos;
+                return item;
             }
             if self.ended {
                 return Ok(None);
@@ -392,14 +370,12 @@ impl FrameSource for FfmpegSource {
     }
 
     fn seek(&mut self, index: usize) -> Result<()> {
-        let n = self.pts.len();
-        check_seek(&self.info.path, index, n)?;
+        check_seek(&self.info.path, index, self.frames)?;
         self.pos = index;
-        self.skip_until = index;
-        if index == n {
-            self.pending.clear();
-            self.pending_err = None;
-            self.ended = true;
+        if index >= self.pts.len() {
+            // At the end, or in the frames lost after the last packet: nothing to decode.
+            self.out.reset(index);
+            self.end();
             return Ok(());
         }
         let target = self.pts[index];
@@ -410,7 +386,6 @@ impl FrameSource for FfmpegSource {
             .find(|&&k| k <= target)
             .copied()
             .unwrap_or(self.pts[0]);
-        let first = self.pts.partition_point(|&p| p < key);
-        self.seek_to_pts(key, first)
+        self.seek_to_pts(key, index)
     }
 }

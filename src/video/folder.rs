@@ -1,12 +1,15 @@
 //! A folder of PNG/JPEG frames, in natural name order (`f2.png` before `f10.png`), or one still.
 //!
 //! Every file's header is read when the folder opens, so a frame of another size is reported
-//! up front, by name. Folders carry no timing: the frame rate is the caller's (default 25).
+//! up front, by name. A file that cannot be read is a damaged frame: reported when it is reached,
+//! and the frames after it go on. Folders carry no timing: the frame rate is the caller's
+//! (default 25).
 
 use std::path::{Path, PathBuf};
 
 use super::{
-    check_dimensions, check_seek, natural_cmp, video_err, Backend, Frame, FrameSource, VideoInfo,
+    check_dimensions, check_seek, damaged, natural_cmp, video_err, Backend, Frame, FrameSource,
+    VideoInfo,
 };
 use crate::error::{Error, Result};
 
@@ -61,26 +64,27 @@ impl ImageFolderSource {
         }
         let mut size = None;
         let mut formats = Vec::new();
+        let mut first_unreadable = None;
         for f in &files {
-            let reader = image::ImageReader::open(f)
-                .map_err(|e| Error::io(f, e))?
-                .with_guessed_format()
-                .map_err(|e| Error::io(f, e))?;
-            let format = reader.format();
-            let dims = reader
-                .into_dimensions()
-                .map_err(|e| video_err(f, format!("not a readable image: {e}")))?;
-            check_dimensions(f, dims.0, dims.1)?;
+            // An unreadable frame is reported when it is reached; only a folder of nothing but
+            // unreadable files (or an unreadable still) cannot open.
+            let (format, dims) = match read_header(f) {
+                Ok(h) => h,
+                Err(e) => {
+                    first_unreadable.get_or_insert(e);
+                    continue;
+                }
+            };
             match size {
-                None => size = Some(dims),
-                Some(s) if s != dims => {
+                None => size = Some((dims, f)),
+                Some((s, first)) if s != dims => {
                     return Err(video_err(
                         f,
                         format!(
                             "frame is {}x{} but {} is {}x{}: all frames must have one size",
                             dims.0,
                             dims.1,
-                            files[0].display(),
+                            first.display(),
                             s.0,
                             s.1
                         ),
@@ -95,7 +99,9 @@ impl ImageFolderSource {
                 }
             }
         }
-        let (w, h) = size.expect("at least one file");
+        let Some(((w, h), _)) = size else {
+            return Err(first_unreadable.expect("every file was unreadable"));
+        };
         Ok(ImageFolderSource {
             info: VideoInfo {
                 path: path.to_path_buf(),
@@ -110,6 +116,30 @@ impl ImageFolderSource {
             files,
             pos: 0,
         })
+    }
+
+    fn decode(&self, index: usize) -> Result<image::RgbImage> {
+        let f = &self.files[index];
+        let img = image::ImageReader::open(f)
+            .map_err(|e| Error::io(f, e))?
+            .with_guessed_format()
+            .map_err(|e| Error::io(f, e))?
+            .decode()
+            .map_err(|e| video_err(f, format!("not a readable image: {e}")))?;
+        let rgb = img.into_rgb8();
+        if rgb.dimensions() != (self.info.width, self.info.height) {
+            return Err(video_err(
+                f,
+                format!(
+                    "the frame is {}x{}, not {}x{} (the file changed?)",
+                    rgb.width(),
+                    rgb.height(),
+                    self.info.width,
+                    self.info.height
+                ),
+            ));
+        }
+        Ok(rgb)
     }
 
     /// The frame files in playback order.
@@ -132,37 +162,20 @@ impl FrameSource for ImageFolderSource {
     }
 
     fn next_frame(&mut self) -> Result<Option<Frame>> {
-        let Some(f) = self.files.get(self.pos) else {
-            return Ok(None);
-        };
         let index = self.pos;
-        // A bad file ends the stream like damage anywhere else (seek past it to go on).
-        self.pos = self.files.len();
-        let img = image::ImageReader::open(f)
-            .map_err(|e| Error::io(f, e))?
-            .with_guessed_format()
-            .map_err(|e| Error::io(f, e))?
-            .decode()
-            .map_err(|e| video_err(f, format!("frame {index} cannot be decoded: {e}")))?;
-        let rgb = img.into_rgb8();
-        if rgb.dimensions() != (self.info.width, self.info.height) {
-            return Err(video_err(
-                f,
-                format!(
-                    "frame {index} is {}x{}, not {}x{} (the file changed?)",
-                    rgb.width(),
-                    rgb.height(),
-                    self.info.width,
-                    self.info.height
-                ),
-            ));
+        if index >= self.files.len() {
+            return Ok(None);
         }
-        self.pos = index + 1;
-        Ok(Some(Frame {
-            index,
-            timestamp_s: index as f64 / self.info.fps,
-            rgb,
-        }))
+        self.pos += 1;
+        match self.decode(index) {
+            Ok(rgb) => Ok(Some(Frame {
+                index,
+                timestamp_s: index as f64 / self.info.fps,
+                rgb,
+            })),
+            // The message names the file; the frame is reported lost and the next one follows.
+            Err(e) => Err(damaged(&self.files[index], index..index + 1, e.to_string())),
+        }
     }
 
     fn seek(&mut self, index: usize) -> Result<()> {
@@ -171,4 +184,18 @@ impl FrameSource for ImageFolderSource {
         self.pos = index;
         Ok(())
     }
+}
+
+/// A frame file's format and size, read from its header.
+fn read_header(f: &Path) -> Result<(Option<image::ImageFormat>, (u32, u32))> {
+    let reader = image::ImageReader::open(f)
+        .map_err(|e| Error::io(f, e))?
+        .with_guessed_format()
+        .map_err(|e| Error::io(f, e))?;
+    let format = reader.format();
+    let dims = reader
+        .into_dimensions()
+        .map_err(|e| video_err(f, format!("not a readable image: {e}")))?;
+    check_dimensions(f, dims.0, dims.1)?;
+    Ok((format, dims))
 }

@@ -3,6 +3,10 @@
 //! Opening scans the frame headers without decompressing (count and delays); decoding keeps one
 //! canvas. GIF has no keyframes, so seeking decodes from the first frame. The canvas starts
 //! black and "restore to background" clears to black (transparency has no meaning in RGB).
+//!
+//! A frame whose pixels cannot be decoded is lost: the decoder starts again past it and the next
+//! frame is drawn on the canvas as it was before. Damage to the block structure itself hides
+//! how many frames follow, so it ends the stream after the frames before it.
 
 use std::fs::File;
 use std::io::BufReader;
@@ -12,8 +16,8 @@ use gif::{ColorOutput, DecodeOptions, DisposalMethod};
 use image::RgbImage;
 
 use super::{
-    check_dimensions, check_seek, fps_from_timestamps, video_err, Backend, Frame, FrameSource,
-    VideoInfo,
+    check_dimensions, check_seek, damaged, fps_from_timestamps, video_err, Backend, Frame,
+    FrameSource, VideoInfo,
 };
 use crate::error::{Error, Result};
 
@@ -106,19 +110,39 @@ impl GifSource {
         Ok(s)
     }
 
-    fn restart(&mut self) -> Result<()> {
+    /// A new decoder at the first frame.
+    fn reopen(&mut self) -> Result<gif::Decoder<BufReader<File>>> {
         let path = &self.info.path;
         let file = File::open(path).map_err(|e| Error::io(path, e))?;
-        let dec = options(false)
+        options(false)
             .read_info(BufReader::new(file))
-            .map_err(|e| video_err(path, format!("GIF header unreadable: {e}")))?;
-        self.decoder = Some(dec);
+            .map_err(|e| video_err(path, format!("GIF header unreadable: {e}")))
+    }
+
+    fn restart(&mut self) -> Result<()> {
+        self.decoder = Some(self.reopen()?);
         let (w, h) = (self.info.width as usize, self.info.height as usize);
         self.canvas.clear();
         self.canvas.resize(w * h * 3, 0);
         self.dispose = None;
         self.decoded = 0;
         self.failed = false;
+        Ok(())
+    }
+
+    /// Goes on after damaged frame `k`: a new decoder passes over frames 0..=k without
+    /// decoding them, and the canvas stays as it was before frame `k`.
+    fn skip_past(&mut self, k: usize) -> std::result::Result<(), String> {
+        let mut dec = self.reopen().map_err(|e| e.to_string())?;
+        for i in 0..=k {
+            match dec.next_frame_info() {
+                Ok(Some(_)) => {}
+                Ok(None) => return Err(format!("GIF ended at frame {i} while skipping damage")),
+                Err(e) => return Err(format!("GIF frame {i} is unreadable: {e}")),
+            }
+        }
+        self.decoder = Some(dec);
+        self.decoded = k + 1;
         Ok(())
     }
 
@@ -207,18 +231,22 @@ impl FrameSource for GifSource {
             };
         }
         while self.decoded <= self.pos {
-            match self.advance() {
-                Ok(true) => {}
-                Ok(false) => {
-                    self.failed = true;
-                    let msg = format!("GIF ended after {} frames", self.decoded);
-                    return Err(video_err(&self.info.path, msg));
-                }
-                Err(m) => {
-                    self.failed = true;
-                    return Err(video_err(&self.info.path, m));
-                }
-            }
+            let k = self.decoded;
+            let fatal = match self.advance() {
+                Ok(true) => continue,
+                Ok(false) => format!("GIF ended after {k} frames"),
+                Err(m) => match self.skip_past(k) {
+                    // A frame before the one asked for (after a seek) is only left undrawn.
+                    Ok(()) if k < self.pos => continue,
+                    Ok(()) => {
+                        self.pos = k + 1;
+                        return Err(damaged(&self.info.path, k..k + 1, m));
+                    }
+                    Err(skip) => format!("{m}; {skip}"),
+                },
+            };
+            self.failed = true;
+            return Err(video_err(&self.info.path, fatal));
         }
         let index = self.pos;
         self.pos += 1;

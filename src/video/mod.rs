@@ -7,12 +7,18 @@
 //! [`open`] sniffs the file's first bytes, not its extension. Sources stream: one decoded frame
 //! is held at a time (plus the decoder's own reorder buffer), so memory stays flat over a clip.
 //!
-//! Damage policy, the same for every source: the frames before the damage are returned, then one
-//! `Err` describing it, then `Ok(None)`. Declared sizes outside 1..=[`MAX_DIMENSION`] are
-//! rejected before any frame buffer is allocated.
+//! Damage policy, the same for every source: damage is skipped, not fatal. Frames that cannot be
+//! decoded come back as one [`Error::Damaged`] per run of them, naming their display indices and
+//! why, and the stream goes on with the next readable frame (H.264 decoders conceal what they
+//! can, as players do, and lose at most the frames up to the next keyframe). Every index from 0
+//! to the frame count is either returned as a frame or named in a damage report, in display
+//! order; only damage that hides how many frames follow ends a stream early.
+//! Declared sizes outside 1..=[`MAX_DIMENSION`] are rejected before any frame buffer is
+//! allocated.
 
 use std::fs::File;
 use std::io::Read;
+use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
@@ -25,6 +31,7 @@ pub mod y4m;
 
 #[cfg(feature = "ffmpeg")]
 pub mod ffmpeg;
+mod h264;
 
 pub use mp4_writer::Mp4Writer;
 pub use y4m::{Y4mChroma, Y4mWriter};
@@ -46,6 +53,30 @@ impl Frame {
     /// Grey levels as the ASM consumes them.
     pub fn gray(&self) -> crate::gray::GrayImage {
         crate::gray::GrayImage::from_rgb(&self.rgb)
+    }
+}
+
+/// Frames a source could not decode: what [`Error::Damaged`] carries.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Damage {
+    /// Display indices of the lost frames (never empty).
+    pub frames: Range<usize>,
+    /// What was wrong, e.g. "sample 1636 is damaged: H.264 decoder error (bitstream error)".
+    pub reason: String,
+}
+
+impl std::fmt::Display for Damage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let Range { start, end } = self.frames;
+        match end - start {
+            1 => write!(f, "frame {start} cannot be decoded: {}", self.reason),
+            n => write!(
+                f,
+                "frames {start}..{} ({n}) cannot be decoded: {}",
+                end - 1,
+                self.reason
+            ),
+        }
     }
 }
 
@@ -77,18 +108,23 @@ pub struct VideoInfo {
 
 /// A video stream decoded one frame at a time, with random access by frame index.
 ///
-/// After an `Err` from [`next_frame`](Self::next_frame) the stream is over (`Ok(None)`) until a
-/// [`seek`](Self::seek).
+/// [`next_frame`](Self::next_frame) hands out, in display order, each frame or a report of the
+/// frames that could not be decoded ([`Error::Damaged`]); the stream goes on after a report. Any
+/// other `Err` ends the stream (damage that hides how many frames follow, as a GIF's broken
+/// block structure does): `Ok(None)` follows until a [`seek`](Self::seek).
 pub trait FrameSource: Send {
     fn info(&self) -> &VideoInfo;
 
     /// Presentation time of frame `index` in seconds, if known without decoding.
     fn timestamp_s(&self, index: usize) -> Option<f64>;
 
-    /// Display index of the frame the next [`next_frame`](Self::next_frame) returns.
+    /// Display index of the frame the next [`next_frame`](Self::next_frame) returns (or reports
+    /// damaged).
     fn position(&self) -> usize;
 
     /// Decodes the next frame in display order; `Ok(None)` at the end of the stream.
+    /// `Err(Error::Damaged)` names the frames from [`position`](Self::position) on that cannot
+    /// be decoded and moves past them: the next call goes on with the frame after.
     fn next_frame(&mut self) -> Result<Option<Frame>>;
 
     /// Positions the stream so that the next frame returned is frame `index`: decoding restarts
@@ -290,6 +326,98 @@ fn open_other(path: &Path, found: &str) -> Result<Box<dyn FrameSource>> {
     ))
 }
 
+/// What a decoder that may drop pictures has given, in display order: each picture as a frame,
+/// after one report of the frames missing before it. The MP4 and FFmpeg sources share it; they
+/// know each picture's display index from its timestamp, so a drop shifts nothing.
+#[derive(Default)]
+pub(crate) struct Output {
+    /// Display index of the next frame to hand out: every one before it was handed out,
+    /// reported missing, or skipped by a seek.
+    next: usize,
+    items: std::collections::VecDeque<std::result::Result<Frame, Damage>>,
+    /// What went wrong with the input of frames not handed out yet, by display index.
+    complaints: Vec<(usize, String)>,
+}
+
+impl Output {
+    /// Forgets everything; the next frame wanted is `next` (after a seek).
+    pub fn reset(&mut self, next: usize) {
+        *self = Output {
+            next,
+            ..Output::default()
+        };
+    }
+
+    /// The display index of the next frame to hand out.
+    #[cfg(feature = "ffmpeg")]
+    pub fn next(&self) -> usize {
+        self.next
+    }
+
+    /// Whether frame `index` is still to come (earlier ones are dropped: before a seek's target,
+    /// or released after their successors).
+    pub fn wants(&self, index: usize) -> bool {
+        index >= self.next
+    }
+
+    /// Records what was wrong with the input of frame `index`, for the report of the frames it
+    /// costs.
+    pub fn complain(&mut self, index: usize, msg: String) {
+        self.complaints.push((index, msg));
+    }
+
+    /// Takes in a decoded frame.
+    pub fn frame(&mut self, frame: Frame) {
+        if self.wants(frame.index) {
+            self.missing_until(frame.index);
+            self.next = frame.index + 1;
+            self.items.push_back(Ok(frame));
+        }
+    }
+
+    /// Reports the frames from the next one up to `end` as lost, with the complaint about one of
+    /// them (or else the first one before: a reference they needed).
+    pub fn missing_until(&mut self, end: usize) {
+        let start = self.next;
+        if start < end {
+            let reason = self
+                .complaints
+                .iter()
+                .find(|(d, _)| (start..end).contains(d))
+                .or(self.complaints.first())
+                .map(|(_, m)| m.clone())
+                .unwrap_or_else(|| "the decoder gave no picture for them (damaged data)".into());
+            self.items.push_back(Err(Damage {
+                frames: start..end,
+                reason,
+            }));
+            self.next = end;
+        }
+        // Frame `end` itself is being handed out, or is the end.
+        self.complaints.retain(|(d, _)| *d > end);
+    }
+
+    /// The next frame or damage report, as `next_frame` returns it, with the position after it.
+    pub fn pop(&mut self, path: &Path) -> Option<(Result<Option<Frame>>, usize)> {
+        Some(match self.items.pop_front()? {
+            Ok(f) => {
+                let pos = f.index + 1;
+                (Ok(Some(f)), pos)
+            }
+            Err(d) => {
+                let pos = d.frames.end;
+                (
+                    Err(Error::Damaged {
+                        path: path.to_path_buf(),
+                        damage: d,
+                    }),
+                    pos,
+                )
+            }
+        })
+    }
+}
+
 /// Seeking may go to any frame up to `n` (the end): anything past it is an error.
 pub(crate) fn check_seek(path: &Path, index: usize, n: usize) -> Result<()> {
     if index > n {
@@ -299,6 +427,17 @@ pub(crate) fn check_seek(path: &Path, index: usize, n: usize) -> Result<()> {
         ));
     }
     Ok(())
+}
+
+/// The report of `frames` lost to damage.
+pub(crate) fn damaged(path: &Path, frames: Range<usize>, reason: impl Into<String>) -> Error {
+    Error::Damaged {
+        path: path.to_path_buf(),
+        damage: Damage {
+            frames,
+            reason: reason.into(),
+        },
+    }
 }
 
 pub(crate) fn video_err(path: &Path, msg: impl Into<String>) -> Error {
@@ -384,17 +523,30 @@ fn trim_zeros(d: &[u8]) -> &[u8] {
 /// BT.601 YUV -> RGB, one pixel. `full` selects full-range (JPEG) levels instead of 16..235.
 #[inline]
 pub(crate) fn yuv_to_rgb(y: u8, u: u8, v: u8, full: bool) -> [u8; 3] {
-    // 16.16 fixed point; coefficients from the BT.601 matrix.
-    let (c, d, e) = (y as i32, u as i32 - 128, v as i32 - 128);
-    let (r, g, b) = if full {
-        let c = c << 16;
-        (c + 91881 * e, c - 22554 * d - 46802 * e, c + 116130 * d)
+    rgb_with(y, chroma_terms(u, v, full), full)
+}
+
+/// What a chroma pair adds to R, G and B (16.16 fixed point, coefficients from the BT.601
+/// matrix), computed once for the pixels that share it.
+#[inline]
+pub(crate) fn chroma_terms(u: u8, v: u8, full: bool) -> [i32; 3] {
+    let (d, e) = (u as i32 - 128, v as i32 - 128);
+    if full {
+        [91881 * e, -22554 * d - 46802 * e, 116130 * d]
     } else {
-        let c = (c - 16) * 76309;
-        (c + 104597 * e, c - 25675 * d - 53279 * e, c + 132201 * d)
+        [104597 * e, -25675 * d - 53279 * e, 132201 * d]
+    }
+}
+
+/// One pixel from its luma and the [`chroma_terms`] of its chroma.
+#[inline]
+pub(crate) fn rgb_with(y: u8, terms: [i32; 3], full: bool) -> [u8; 3] {
+    let c = if full {
+        (y as i32) << 16
+    } else {
+        (y as i32 - 16) * 76309
     };
-    let px = |x: i32| ((x + 32768) >> 16).clamp(0, 255) as u8;
-    [px(r), px(g), px(b)]
+    terms.map(|t| ((c + t + 32768) >> 16).clamp(0, 255) as u8)
 }
 
 /// BT.601 RGB -> limited-range YUV, one pixel, as f32 (so chroma can be averaged before rounding).

@@ -4,24 +4,24 @@
 //! re_mp4 trusts the counts it reads, so before handing it a file we walk the box tree ourselves:
 //! every box must fit inside its parent and the total sample count must be plausible for the
 //! file's size. Otherwise a few forged bytes could make it build a list of billions of samples.
-//! Its remaining panics and OpenH264's are caught (without the panic message reaching stderr),
-//! and the decoder is dropped after one.
+//! Its remaining panics and OpenH264's are caught (without the panic message reaching stderr);
+//! after one the decoder starts again at the next keyframe.
+//!
+//! Damage: a sample that cannot be read or framed is not fed; the decoder conceals what it can
+//! of a damaged one ([`super::h264`]). Each access unit is tagged with its display index, so the
+//! frames that never come out are known exactly and reported, each run as one
+//! [`Error::Damaged`] with the complaint about the sample that cost them.
 
 use std::cell::Cell;
-use std::collections::VecDeque;
 use std::fs::File;
 use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::panic::{catch_unwind, AssertUnwindSafe};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
-use image::RgbImage;
-use openh264::decoder::{DecodedYUV, Decoder, DecoderConfig, Flush};
-use openh264::formats::YUVSource;
-use openh264::OpenH264API;
-
+use super::h264::{H264Decoder, Picture};
 use super::{
     check_dimensions, check_seek, fps_from_timestamps, video_err, Backend, Frame, FrameSource,
-    VideoInfo,
+    Output, VideoInfo,
 };
 use crate::error::{Error, Result};
 
@@ -57,23 +57,21 @@ pub struct Mp4Source {
     samples: Vec<SampleRef>,
     /// Display order, seconds.
     display_ts: Vec<f64>,
+    /// Display index of each decode-order sample (the tag its access unit carries).
+    display_of: Vec<usize>,
     /// For each decode-order sample, the smallest display index at or after it: what the decoder
     /// outputs first when started there (closed GOPs, as H.264 IDR frames guarantee).
     suffix_min_display: Vec<usize>,
     /// Decode-order indices of sync samples (IDR frames).
     sync: Vec<usize>,
     nal_len_size: usize,
-    /// SPS and PPS from avcC as Annex B, fed before the first sample after each (re)start.
+    /// SPS and PPS from avcC as Annex B, for each new decoder.
     param_sets: Vec<u8>,
 
-    decoder: Option<Decoder>,
-    need_params: bool,
+    decoder: Option<H264Decoder>,
     next_sample: usize,
-    next_out: usize,
-    skip_until: usize,
+    out: Output,
     pos: usize,
-    pending: VecDeque<Frame>,
-    pending_err: Option<Error>,
     ended: bool,
     sample_buf: Vec<u8>,
     packet: Vec<u8>,
@@ -225,174 +223,137 @@ impl Mp4Source {
             file_len,
             samples,
             display_ts,
+            display_of,
             suffix_min_display,
             sync,
             nal_len_size: avcc.length_size_minus_one as usize + 1,
             param_sets,
             decoder: None,
-            need_params: true,
             next_sample: 0,
-            next_out: 0,
-            skip_until: 0,
+            out: Output::default(),
             pos: 0,
-            pending: VecDeque::new(),
-            pending_err: None,
             ended: n == 0,
             sample_buf: Vec::new(),
             packet: Vec::new(),
         })
     }
 
-    fn path(&self) -> PathBuf {
-        self.info.path.clone()
-    }
-
     /// Feeds one sample to the decoder, or drains it at the end of the samples.
     fn step(&mut self) {
         let i = self.next_sample;
         if i >= self.samples.len() {
-            self.finish(None);
+            self.finish();
             return;
         }
-        let s = self.samples[i];
-        let end = s.offset.saturating_add(s.size);
-        if end > self.file_len {
-            let msg = format!(
-                "frame data of sample {i} (bytes {}..{end}) lies past the end of the file \
-                 ({} bytes): the file is truncated",
-                s.offset, self.file_len
-            );
-            self.finish(Some(video_err(&self.path(), msg)));
-            return;
-        }
-        if s.size > MAX_SAMPLE_BYTES {
-            let msg = format!("sample {i} claims {} bytes: damaged index", s.size);
-            self.finish(Some(video_err(&self.path(), msg)));
-            return;
-        }
-        self.sample_buf.resize(s.size as usize, 0);
-        let read = self
-            .file
-            .seek(SeekFrom::Start(s.offset))
-            .and_then(|_| self.file.read_exact(&mut self.sample_buf));
-        if let Err(e) = read {
-            self.finish(Some(Error::io(self.path(), e)));
-            return;
-        }
-        self.packet.clear();
-        if self.need_params {
-            self.packet.extend_from_slice(&self.param_sets);
-        }
-        if let Err(m) = avcc_to_annexb(&self.sample_buf, self.nal_len_size, &mut self.packet) {
-            let msg = format!("sample {i} is damaged: {m}");
-            self.finish(Some(video_err(&self.path(), msg)));
+        self.next_sample += 1;
+        let d = self.display_of[i];
+        // A sample that cannot be fed costs its own frame; the decoder goes on with the next.
+        if let Err(m) = self.read_packet(i) {
+            self.out.complain(d, m);
             return;
         }
         if self.decoder.is_none() {
-            let config = DecoderConfig::new().flush_after_decode(Flush::NoFlush);
-            match Decoder::with_api_config(OpenH264API::from_source(), config) {
-                Ok(d) => self.decoder = Some(d),
-                Err(e) => {
-                    let msg = format!("cannot start the H.264 decoder: {e}");
-                    self.finish(Some(video_err(&self.path(), msg)));
+            match H264Decoder::new(self.param_sets.clone()) {
+                Ok(dec) => self.decoder = Some(dec),
+                Err(m) => {
+                    self.out.complain(d, m);
+                    self.next_sample = self.samples.len();
+                    self.finish();
                     return;
                 }
             }
         }
-        let (w, h) = (self.info.width, self.info.height);
-        let convert = self.next_out >= self.skip_until;
         let dec = self.decoder.as_mut().expect("decoder was just created");
-        let packet = &self.packet;
-        let out = quietly(|| match dec.decode(packet) {
-            Ok(Some(yuv)) => to_rgb(&yuv, w, h, convert).map(Some),
-            Ok(None) => Ok(None),
-            Err(e) => Err(format!("H.264 decoder error: {e}")),
+        let (packet, out, info, ts) = (&self.packet, &mut self.out, &self.info, &self.display_ts);
+        let complaint = quietly(|| {
+            dec.decode(packet, d as u64 + 1, &mut |p| {
+                take_picture(p, info, ts, out)
+            })
         });
-        self.next_sample += 1;
-        match out {
-            Ok(Ok(Some(img))) => {
-                self.need_params = false;
-                self.push(img);
-            }
-            Ok(Ok(None)) => self.need_params = false,
-            Ok(Err(m)) => {
-                let msg = format!("sample {i} is damaged: {m}");
-                self.finish(Some(video_err(&self.path(), msg)));
-            }
+        match complaint {
+            Ok(None) => {}
+            Ok(Some(m)) => self.out.complain(d, format!("sample {i} is damaged: {m}")),
             Err(p) => {
+                // The decoder's state is unknown after a panic: start again at the next keyframe.
                 self.decoder = None;
                 let msg = format!(
                     "sample {i} is damaged (decoder panicked: {})",
                     panic_text(&*p)
                 );
-                self.finish(Some(video_err(&self.path(), msg)));
+                self.out.complain(d, msg);
+                let k = self.sync.partition_point(|&k| k <= i);
+                self.next_sample = self.sync.get(k).copied().unwrap_or(self.samples.len());
             }
         }
     }
 
-    fn push(&mut self, img: Option<RgbImage>) {
-        let index = self.next_out;
-        self.next_out += 1;
-        if index < self.skip_until {
-            return;
+    /// Reads sample `i` into `packet` as Annex B.
+    fn read_packet(&mut self, i: usize) -> std::result::Result<(), String> {
+        let s = self.samples[i];
+        let end = s.offset.saturating_add(s.size);
+        if end > self.file_len {
+            return Err(format!(
+                "frame data of sample {i} (bytes {}..{end}) lies past the end of the file \
+                 ({} bytes): the file is truncated",
+                s.offset, self.file_len
+            ));
         }
-        let timestamp_s = self.timestamp_s(index).unwrap_or_else(|| {
-            // More pictures than samples (e.g. field pairs split oddly): extrapolate.
-            let last = self.display_ts.last().copied().unwrap_or(0.0);
-            last + (index + 1 - self.display_ts.len()) as f64 / self.info.fps
-        });
-        if let Some(rgb) = img {
-            self.pending.push_back(Frame {
-                index,
-                timestamp_s,
-                rgb,
-            });
+        if s.size > MAX_SAMPLE_BYTES {
+            return Err(format!("sample {i} claims {} bytes: damaged index", s.size));
         }
+        self.sample_buf.resize(s.size as usize, 0);
+        self.file
+            .seek(SeekFrom::Start(s.offset))
+            .and_then(|_| self.file.read_exact(&mut self.sample_buf))
+            .map_err(|e| format!("sample {i} cannot be read: {e}"))?;
+        self.packet.clear();
+        avcc_to_annexb(&self.sample_buf, self.nal_len_size, &mut self.packet)
+            .map_err(|m| format!("sample {i} is damaged: {m}"))
     }
 
-    /// Drains the decoder's reorder buffer, then records `err` (or a shortfall) to report after
-    /// the drained frames.
-    fn finish(&mut self, err: Option<Error>) {
+    /// Drains the decoder's reorder buffer, then reports whatever never came out.
+    fn finish(&mut self) {
         if let Some(mut dec) = self.decoder.take() {
-            let (w, h) = (self.info.width, self.info.height);
-            let skip_until = self.skip_until;
-            let first = self.next_out;
-            let out = quietly(|| -> std::result::Result<_, String> {
-                let frames = dec
-                    .flush_remaining()
-                    .map_err(|e| format!("H.264 decoder error while draining: {e}"))?;
-                frames
-                    .iter()
-                    .enumerate()
-                    .map(|(k, yuv)| to_rgb(yuv, w, h, first + k >= skip_until))
-                    .collect::<std::result::Result<Vec<_>, String>>()
+            let (out, info, ts) = (&mut self.out, &self.info, &self.display_ts);
+            let drained = quietly(|| {
+                while let Some(p) = dec.flush() {
+                    take_picture(&p, info, ts, out);
+                }
             });
-            match out {
-                Ok(Ok(imgs)) => imgs.into_iter().for_each(|img| self.push(img)),
-                Ok(Err(m)) if err.is_none() => {
-                    self.pending_err = Some(video_err(&self.path(), m));
-                }
-                Ok(Err(_)) => {}
-                Err(p) if err.is_none() => {
-                    let msg = format!("decoder panicked while draining: {}", panic_text(&*p));
-                    self.pending_err = Some(video_err(&self.path(), msg));
-                }
-                Err(_) => {}
+            if let Err(p) = drained {
+                let msg = format!("decoder panicked while draining: {}", panic_text(&*p));
+                self.out.complain(self.samples.len(), msg);
             }
         }
-        let n = self.samples.len();
-        if err.is_some() {
-            self.pending_err = err;
-        } else if self.pending_err.is_none() && self.next_out < n {
-            let msg = format!(
-                "the stream ended after {} of {n} frames: {} samples gave no picture (damaged data)",
-                self.next_out,
-                n - self.next_out
-            );
-            self.pending_err = Some(video_err(&self.path(), msg));
-        }
+        self.out.missing_until(self.samples.len());
         self.ended = true;
     }
+}
+
+/// Hands a decoded picture to `out` as the frame its tag (display index + 1) names.
+fn take_picture(p: &Picture<'_>, info: &VideoInfo, display_ts: &[f64], out: &mut Output) {
+    let Some(d) = (p.tag as usize)
+        .checked_sub(1)
+        .filter(|&d| d < display_ts.len())
+    else {
+        return; // Not a picture of ours (a tag the decoder made up).
+    };
+    if !out.wants(d) {
+        return;
+    }
+    if (p.width, p.height) != (info.width as usize, info.height as usize) {
+        let msg = format!(
+            "decoded picture {d} is {}x{} but the container declares {}x{}",
+            p.width, p.height, info.width, info.height
+        );
+        out.complain(d, msg);
+        return;
+    }
+    out.frame(Frame {
+        index: d,
+        timestamp_s: display_ts[d],
+        rgb: p.to_rgb(),
+    });
 }
 
 impl FrameSource for Mp4Source {
@@ -410,12 +371,9 @@ impl FrameSource for Mp4Source {
 
     fn next_frame(&mut self) -> Result<Option<Frame>> {
         loop {
-            if let Some(f) = self.pending.pop_front() {
-                self.pos = f.index + 1;
-                return Ok(Some(f));
-            }
-            if let Some(e) = self.pending_err.take() {
-                return Err(e);
+            if let Some((item, pos)) = self.out.pop(&self.info.path) {
+                self.pos = pos;
+                return item;
             }
             if self.ended {
                 return Ok(None);
@@ -428,27 +386,21 @@ impl FrameSource for Mp4Source {
         let n = self.samples.len();
         check_seek(&self.info.path, index, n)?;
         self.decoder = None;
-        self.pending.clear();
-        self.pending_err = None;
+        self.out.reset(index);
         self.pos = index;
-        self.skip_until = index;
-        self.need_params = true;
         if index == n {
             self.ended = true;
             self.next_sample = n;
-            self.next_out = n;
             return Ok(());
         }
         // The last keyframe whose decoding starts at or before the target.
-        let start = self
+        self.next_sample = self
             .sync
             .iter()
             .rev()
             .find(|&&k| self.suffix_min_display[k] <= index)
             .copied()
             .unwrap_or(0);
-        self.next_sample = start;
-        self.next_out = self.suffix_min_display[start];
         self.ended = false;
         Ok(())
     }
@@ -490,26 +442,6 @@ fn avcc_to_annexb(
         return Err("sample holds no NAL unit".into());
     }
     Ok(())
-}
-
-fn to_rgb(
-    yuv: &DecodedYUV<'_>,
-    w: u32,
-    h: u32,
-    convert: bool,
-) -> std::result::Result<Option<RgbImage>, String> {
-    let (dw, dh) = yuv.dimensions();
-    if (dw, dh) != (w as usize, h as usize) {
-        return Err(format!(
-            "decoded picture is {dw}x{dh} but the container declares {w}x{h}"
-        ));
-    }
-    if !convert {
-        return Ok(None);
-    }
-    let mut buf = vec![0u8; dw * dh * 3];
-    yuv.write_rgb8(&mut buf);
-    Ok(RgbImage::from_raw(w, h, buf))
 }
 
 thread_local! {

@@ -2,7 +2,8 @@
 //!
 //! Colour: BT.601, limited range (16..235) unless the header carries `XCOLORRANGE=FULL`, which is
 //! what FFmpeg assumes and writes. The reader indexes every frame header when it opens, so the
-//! frame count is exact, seeking is free and a cut-off last frame is known up front.
+//! frame count is exact, seeking is free and damage is known up front: a frame cut short or
+//! overwritten is lost, and reading resumes at the next `FRAME` header that starts a whole frame.
 
 use std::fs::File;
 use std::io::{BufReader, BufWriter, Read, Seek, SeekFrom, Write};
@@ -11,8 +12,8 @@ use std::path::{Path, PathBuf};
 use image::RgbImage;
 
 use super::{
-    check_dimensions, check_seek, rgb_to_yuv_f32, video_err, yuv_to_rgb, Backend, Frame,
-    FrameSource, VideoInfo,
+    check_dimensions, check_seek, damaged, rgb_to_yuv_f32, video_err, yuv_to_rgb, Backend, Damage,
+    Frame, FrameSource, VideoInfo,
 };
 use crate::error::{Error, Result};
 
@@ -50,13 +51,13 @@ pub enum Y4mChroma {
 pub struct Y4mSource {
     info: VideoInfo,
     reader: BufReader<File>,
-    /// Byte offset of each complete frame's pixel data.
-    offsets: Vec<u64>,
+    /// Byte offset of each frame's pixel data; None for a frame lost to damage.
+    offsets: Vec<Option<u64>>,
+    /// The runs of lost frames, in order.
+    lost: Vec<Damage>,
     frame_bytes: usize,
     layout: Layout,
     full_range: bool,
-    /// Damage after the last complete frame, reported once the frames are read.
-    tail_damage: Option<String>,
     pos: usize,
     /// Where the reader is, so sequential reads need no seek (which drops the buffer).
     at: u64,
@@ -130,40 +131,34 @@ impl Y4mSource {
         let (cw, ch) = layout.chroma_size(w as usize, h as usize);
         let frame_bytes = w as usize * h as usize + 2 * cw * ch;
 
-        // Index the frame headers; stop at the first damage and keep what came before.
+        // Index the frame headers. Damage costs the frames it covers (at least one): a frame
+        // cut short lies between two headers closer than a frame apart.
         let mut offsets = Vec::new();
+        let mut lost = Vec::new();
         let mut at = reader.stream_position().map_err(|e| Error::io(path, e))?;
-        let mut tail_damage = None;
+        let io = |e| Error::io(path, e);
         while at < file_len {
-            let line = read_line(&mut reader, 1024).map_err(|e| Error::io(path, e))?;
-            let Some(line) = line else {
-                tail_damage = Some(format!(
-                    "frame {} header is cut short at byte {file_len}: the file is truncated",
-                    offsets.len()
-                ));
-                break;
+            let why = match whole_frame(&mut reader, at, frame_bytes, file_len).map_err(io)? {
+                Ok(data) => {
+                    offsets.push(Some(data));
+                    at = data + frame_bytes as u64;
+                    continue;
+                }
+                Err(why) => why,
             };
-            if !line.starts_with(b"FRAME") {
-                tail_damage = Some(format!(
-                    "frame {} at byte {at} does not start with FRAME: damaged data",
-                    offsets.len()
-                ));
-                break;
+            let next = next_whole_frame(&mut reader, at + 1, frame_bytes, file_len).map_err(io)?;
+            let end = next.unwrap_or(file_len);
+            let n = ((end - at) as usize).div_ceil(frame_bytes + 6).max(1);
+            let first = offsets.len();
+            offsets.resize(first + n, None);
+            lost.push(Damage {
+                frames: first..first + n,
+                reason: format!("frame {first} at byte {at}: {why}"),
+            });
+            match next {
+                Some(p) => at = p,
+                None => break,
             }
-            let data = at + line.len() as u64 + 1;
-            if data + frame_bytes as u64 > file_len {
-                tail_damage = Some(format!(
-                    "frame {} needs {frame_bytes} bytes from byte {data} but the file ends at \
-                     {file_len}: the file is truncated",
-                    offsets.len()
-                ));
-                break;
-            }
-            offsets.push(data);
-            at = data + frame_bytes as u64;
-            reader
-                .seek(SeekFrom::Start(at))
-                .map_err(|e| Error::io(path, e))?;
         }
         let fps = fps.unwrap_or(25.0);
         let at = reader.stream_position().map_err(|e| Error::io(path, e))?;
@@ -180,10 +175,10 @@ impl Y4mSource {
             },
             reader,
             offsets,
+            lost,
             frame_bytes,
             layout,
             full_range,
-            tail_damage,
             pos: 0,
             at,
             buf: Vec::new(),
@@ -230,25 +225,31 @@ impl FrameSource for Y4mSource {
     }
 
     fn next_frame(&mut self) -> Result<Option<Frame>> {
-        let Some(&off) = self.offsets.get(self.pos) else {
-            return match self.tail_damage.take() {
-                Some(m) => Err(video_err(&self.info.path, m)),
-                None => Ok(None),
-            };
+        let index = self.pos;
+        let Some(&slot) = self.offsets.get(index) else {
+            return Ok(None);
         };
         let path = &self.info.path;
-        if self.at != off {
-            self.reader
-                .seek(SeekFrom::Start(off))
-                .map_err(|e| Error::io(path, e))?;
-        }
-        self.buf.resize(self.frame_bytes, 0);
-        self.reader
-            .read_exact(&mut self.buf)
-            .map_err(|e| Error::io(path, e))?;
-        self.at = off + self.frame_bytes as u64;
-        let index = self.pos;
+        let Some(off) = slot else {
+            let k = self.lost.partition_point(|d| d.frames.end <= index);
+            let d = &self.lost[k];
+            self.pos = d.frames.end;
+            return Err(damaged(path, index..d.frames.end, d.reason.clone()));
+        };
         self.pos += 1;
+        self.buf.resize(self.frame_bytes, 0);
+        let read = if self.at == off {
+            Ok(())
+        } else {
+            self.reader.seek(SeekFrom::Start(off)).map(drop)
+        }
+        .and_then(|_| self.reader.read_exact(&mut self.buf));
+        if let Err(e) = read {
+            // Unknown position after a failed read: seek before the next one.
+            self.at = u64::MAX;
+            return Err(damaged(path, index..index + 1, e.to_string()));
+        }
+        self.at = off + self.frame_bytes as u64;
         Ok(Some(Frame {
             index,
             timestamp_s: index as f64 / self.info.fps,
@@ -262,6 +263,75 @@ impl FrameSource for Y4mSource {
         self.pos = index;
         Ok(())
     }
+}
+
+/// The offset of the pixel data of the frame whose header is at `at`, if a whole frame is there:
+/// a `FRAME` line, `frame_bytes` of data, then the end of the file or the next `FRAME`. Otherwise
+/// what is wrong.
+fn whole_frame(
+    r: &mut BufReader<File>,
+    at: u64,
+    frame_bytes: usize,
+    file_len: u64,
+) -> std::io::Result<std::result::Result<u64, String>> {
+    r.seek(SeekFrom::Start(at))?;
+    let Some(line) = read_line(r, 1024)? else {
+        return Ok(Err(format!(
+            "the frame header is cut short at byte {file_len}: the file is truncated"
+        )));
+    };
+    if !line.starts_with(b"FRAME") {
+        return Ok(Err("no FRAME header: damaged data".into()));
+    }
+    let data = at + line.len() as u64 + 1;
+    let end = data + frame_bytes as u64;
+    if end > file_len {
+        return Ok(Err(format!(
+            "{frame_bytes} bytes of pixels from byte {data}, but the file ends at {file_len}: \
+             the file is truncated"
+        )));
+    }
+    if end < file_len {
+        let mut next = [0u8; 5];
+        r.seek(SeekFrom::Start(end))?;
+        let n = r.read(&mut next)?;
+        if n < 5.min((file_len - end) as usize) || next[..n] != b"FRAME"[..n] {
+            return Ok(Err(format!(
+                "{frame_bytes} bytes of pixels from byte {data}, but no FRAME header follows \
+                 them: the frame is cut short or overwritten"
+            )));
+        }
+    }
+    Ok(Ok(data))
+}
+
+/// The header of the first whole frame at or after `from`, scanning for `FRAME`.
+fn next_whole_frame(
+    r: &mut BufReader<File>,
+    mut from: u64,
+    frame_bytes: usize,
+    file_len: u64,
+) -> std::io::Result<Option<u64>> {
+    let mut chunk = vec![0u8; 1 << 16];
+    while from + 5 <= file_len {
+        r.seek(SeekFrom::Start(from))?;
+        let n = (chunk.len() as u64).min(file_len - from) as usize;
+        r.read_exact(&mut chunk[..n])?;
+        let hits: Vec<u64> = chunk[..n]
+            .windows(5)
+            .enumerate()
+            .filter(|(_, w)| *w == b"FRAME")
+            .map(|(i, _)| from + i as u64)
+            .collect();
+        for p in hits {
+            if whole_frame(r, p, frame_bytes, file_len)?.is_ok() {
+                return Ok(Some(p));
+            }
+        }
+        // The next chunk overlaps this one by a marker's length less one.
+        from += n.saturating_sub(4).max(1) as u64;
+    }
+    Ok(None)
 }
 
 /// Reads up to `max` bytes through a newline; `None` if the input ends or runs past `max` first.

@@ -62,11 +62,66 @@ pub fn mean_abs_diff(a: &RgbImage, b: &RgbImage) -> f64 {
 
 /// Encodes `n` drawn frames with OpenH264 (Constrained Baseline), an IDR every `gop` frames.
 pub fn encode_h264(n: usize, gop: usize) -> H264Track {
-    let mut enc = H264Encoder::new(W, H, 24.0, "test clip").unwrap();
-    for i in 0..n {
-        enc.encode(&draw(i, W, H), i % gop == 0).unwrap();
+    let frames: Vec<RgbImage> = (0..n).map(|i| draw(i, W, H)).collect();
+    encode_frames(&frames, gop)
+}
+
+/// Encodes `frames` with OpenH264 (Constrained Baseline) at 24 fps, an IDR every `gop` frames.
+pub fn encode_frames(frames: &[RgbImage], gop: usize) -> H264Track {
+    let (w, h) = frames[0].dimensions();
+    let mut enc = H264Encoder::new(w, h, 24.0, "test clip").unwrap();
+    for (i, f) in frames.iter().enumerate() {
+        enc.encode(f, i % gop == 0).unwrap();
     }
     enc.finish()
+}
+
+/// Where each sample of `track` lies in `mp4`, muxed from it with the index first (the media
+/// data is the samples back to back).
+pub fn sample_offsets(mp4: &[u8], track: &H264Track) -> Vec<usize> {
+    let mut at = find(mp4, b"mdat").unwrap() + 4;
+    track
+        .samples
+        .iter()
+        .map(|s| {
+            let o = at;
+            at += s.data.len();
+            o
+        })
+        .collect()
+}
+
+/// `frames` as an animated GIF (each frame its own palette, `delay_cs` apart), with the byte
+/// offset where each frame's blocks start.
+pub fn gif_of(frames: &[RgbImage], delay_cs: u16) -> (Vec<u8>, Vec<usize>) {
+    let (w, h) = frames[0].dimensions();
+    let mut enc = gif::Encoder::new(Vec::new(), w as u16, h as u16, &[]).unwrap();
+    let mut starts = Vec::new();
+    for img in frames {
+        starts.push(enc.get_ref().len());
+        let mut f = gif::Frame::from_rgb_speed(w as u16, h as u16, img.as_raw(), 10);
+        f.delay = delay_cs;
+        enc.write_frame(&f).unwrap();
+    }
+    (enc.into_inner().unwrap(), starts)
+}
+
+/// Breaks the pixels of the GIF frame whose blocks start at `at`: its first LZW sub-block is
+/// overwritten with all-ones codes, which no decoder accepts, the block lengths kept (so the
+/// file's structure and every other frame stay intact).
+pub fn break_gif_frame(gif: &mut [u8], mut at: usize) {
+    if gif[at..].starts_with(&[0x21, 0xf9]) {
+        at += 8; // graphic control extension
+    }
+    assert_eq!(gif[at], 0x2c, "an image descriptor");
+    let flags = gif[at + 9];
+    at += 10;
+    if flags & 0x80 != 0 {
+        at += 3 << ((flags & 7) + 1); // local colour table
+    }
+    at += 1; // LZW minimum code size
+    let len = gif[at] as usize;
+    gif[at + 1..at + 1 + len].fill(0xff);
 }
 
 /// Deterministic noise for corruption tests.
