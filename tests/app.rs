@@ -841,3 +841,45 @@ fn closing_the_window_during_an_nrsfm_build_returns_at_once() {
         t.elapsed()
     );
 }
+
+#[test]
+fn a_frame_that_cannot_be_decoded_keeps_its_place_and_says_why() {
+    use facetrace::eval::synth::{Synth, SynthOptions};
+    if !have_gpu() {
+        return;
+    }
+    let dir = std::env::temp_dir().join(format!("facetrace-damaged-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let synth = Synth::new(SynthOptions {
+        frames: 30,
+        size: (320, 240),
+        absent: None,
+        ..SynthOptions::demo()
+    })
+    .unwrap();
+    for i in 0..30 {
+        let p = dir.join(format!("f{i:02}.png"));
+        synth.frame(i).0.rgb.save(&p).unwrap();
+    }
+    std::fs::write(dir.join("f10.png"), b"\x89PNG\r\n\x1a\n but not a picture").unwrap();
+    let Some(mut h) = harness_with(AppOptions {
+        video: Some(dir.clone()),
+        ..AppOptions::default()
+    }) else {
+        return;
+    };
+    step_while(&mut h, 60, "the folder never opened", App::opening);
+    wait_tracked(&mut h, usize::MAX);
+    let c = h.state().clip();
+    assert_eq!(c.frames.len(), 30, "every frame keeps its place");
+    assert_eq!(c.error, None, "damage is not an error that ends the clip");
+    assert_eq!(c.damage_spans(), vec![10..11]);
+    assert!(c.frames[10].damage.as_deref().unwrap().contains("f10.png"));
+    // After the gap the face is found again by detection.
+    assert!(c.frames[11].track.shape.is_some() && c.frames[11].track.detected);
+    seek(&mut h, 10);
+    h.get_by_label("DAMAGED: not decoded");
+    h.get_by_label_contains("1 could not be decoded");
+    assert!(h.state().clip().images.failure(10).is_some());
+    std::fs::remove_dir_all(&dir).ok();
+}

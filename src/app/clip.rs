@@ -24,6 +24,8 @@ pub struct FrameRecord {
     pub times: Times,
     /// The exact answer, for a synthetic clip.
     pub truth: Option<FrameTruth>,
+    /// Why the frame could not be decoded, when it could not (it has no shape and no fit).
+    pub damage: Option<String>,
 }
 
 /// Where a 3D model came from: what the model selector offers.
@@ -164,8 +166,36 @@ impl Clip {
             track: r.track,
             times: r.times,
             truth,
+            damage: None,
         });
         self.images.offer(index, image);
+    }
+
+    /// Takes in a frame the source could not decode: it stays in its place, lost, with why.
+    pub fn push_damaged(&mut self, timestamp_s: f64, reason: String) {
+        let index = self.frames.len();
+        self.fits[0].frames.push(FitOutcome::default());
+        self.images.mark_failed(index, reason.clone());
+        self.frames.push(FrameRecord {
+            index,
+            timestamp_s,
+            track: TrackedFrame::default(),
+            times: Times::default(),
+            truth: None,
+            damage: Some(reason),
+        });
+    }
+
+    /// The runs of frames that could not be decoded.
+    pub fn damage_spans(&self) -> Vec<std::ops::Range<usize>> {
+        let mut spans: Vec<std::ops::Range<usize>> = Vec::new();
+        for f in self.frames.iter().filter(|f| f.damage.is_some()) {
+            match spans.last_mut() {
+                Some(s) if s.end == f.index => s.end += 1,
+                _ => spans.push(f.index..f.index + 1),
+            }
+        }
+        spans
     }
 
     /// The camera of the fits: the tracking's, or one from the frame size before it is known.

@@ -241,6 +241,17 @@ fn serve(input: &Input, wants: &Receiver<Want>, rep: &Reporter<Served, ()>) {
             }
         }
         let served = match src.next_frame() {
+            // The source goes on past a damaged run: each of its frames says why.
+            Err(crate::Error::Damaged { damage, .. }) => {
+                for index in damage.frames.clone() {
+                    rep.item(Served {
+                        index,
+                        image: Err(damage.reason.clone()),
+                    });
+                }
+                next = damage.frames.end;
+                continue;
+            }
             Ok(Some(f)) if f.index < next => continue,
             Ok(Some(f)) => Served {
                 index: f.index,

@@ -583,6 +583,14 @@ impl App {
             } else {
                 ui.label(format!("{frames} frames tracked"));
             }
+            let damaged = c.frames.iter().filter(|f| f.damage.is_some()).count();
+            if damaged > 0 {
+                ui.colored_label(
+                    egui::Color32::from_rgb(240, 160, 60),
+                    format!("{damaged} could not be decoded"),
+                )
+                .on_hover_text("marked on the timeline; each says why when shown");
+            }
             if let Some(job) = &n.job {
                 let (text, progress) = match job {
                     ModelJob::Build { source, task } => (
@@ -666,6 +674,11 @@ fn take_in_tracking(n: &mut Loaded) {
                 let (result, image, truth) = *f;
                 n.clip.push(result, image, truth);
             }
+            Tracked::Damaged {
+                timestamp_s,
+                reason,
+                ..
+            } => n.clip.push_damaged(timestamp_s, reason),
         }
     }
     if let Some(r) = n.tracking.result().filter(|_| !n.clip.tracking_done) {
@@ -770,6 +783,7 @@ impl eframe::App for App {
                 c.total,
                 c.fps,
                 fps_shown,
+                &c.damage_spans(),
                 &mut self.commands,
             );
         });

@@ -94,6 +94,7 @@ pub fn ui(
     total: Option<usize>,
     fps: f64,
     shown_fps: Option<f64>,
+    damage: &[std::ops::Range<usize>],
     out: &mut Commands,
 ) {
     ui.horizontal(|ui| {
@@ -127,8 +128,21 @@ pub fn ui(
             .text("frame")
             .clamping(egui::SliderClamping::Always);
         ui.spacing_mut().slider_width = (ui.available_width() - 420.0).max(80.0);
-        if ui.add_enabled(available > 0, slider).changed() {
+        let response = ui.add_enabled(available > 0, slider);
+        if response.changed() {
             out.push(Command::Seek(f.min(max)));
+        }
+        // Frames that could not be decoded, as red marks under the slider's track.
+        let track = response.rect;
+        let width = ui.spacing().slider_width;
+        for span in damage {
+            let x = |i: usize| track.left() + width * i as f32 / max.max(1) as f32;
+            let mark = egui::Rect::from_min_max(
+                egui::pos2(x(span.start), track.bottom() - 3.0),
+                egui::pos2(x(span.end).max(x(span.start) + 1.0), track.bottom()),
+            );
+            ui.painter()
+                .rect_filled(mark, 0.0, egui::Color32::from_rgb(230, 70, 60));
         }
         let t = play.current as f64 / fps.max(1.0);
         let of = total.map_or_else(|| format!("{available}+"), |t| t.to_string());

@@ -44,6 +44,10 @@ impl VideoPanel {
             if let Some(e) = entry {
                 let t = &e.track;
                 let (text, colour) = match (&t.shape, t.detected) {
+                    (None, _) if e.damage.is_some() => (
+                        "DAMAGED: not decoded".to_string(),
+                        Color32::from_rgb(240, 160, 60),
+                    ),
                     (None, _) => ("LOST: no face".to_string(), Color32::from_rgb(230, 70, 60)),
                     (Some(_), true) => (
                         format!("re-detected (conf {:.2})", t.confidence),

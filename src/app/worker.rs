@@ -52,6 +52,12 @@ pub enum Tracked {
         total: Option<usize>,
     },
     Frame(Box<(FrameResult, Arc<RgbImage>, Option<FrameTruth>)>),
+    /// A frame the source could not decode, and why.
+    Damaged {
+        index: usize,
+        timestamp_s: f64,
+        reason: String,
+    },
 }
 
 /// How tracking ended: `Ok` with the decode error that ended it early, if one did; `Err` when
@@ -72,13 +78,27 @@ pub fn track(input: Input, fits: &FitSet, wake: Wake) -> Task<Tracked, TrackEnd>
             tracker: Tracker::new(AsmModel::default_model(), TrackerOptions::default()),
             fit: Some(stage),
         };
-        let summary = pipeline::run(source.as_mut(), &mut pipeline, None, &mut |frame, r| {
-            let truth = synth.as_ref().map(|s| s.truth(frame.index));
-            rep.item(Tracked::Frame(Box::new((
-                r.clone(),
-                Arc::new(frame.rgb),
-                truth,
-            )))) && !rep.cancelled()
+        let summary = pipeline::run(source.as_mut(), &mut pipeline, None, &mut |item| {
+            let sent = match item {
+                pipeline::Item::Frame(frame, r) => {
+                    let truth = synth.as_ref().map(|s| s.truth(frame.index));
+                    rep.item(Tracked::Frame(Box::new((
+                        r.clone(),
+                        Arc::new(frame.rgb),
+                        truth,
+                    ))))
+                }
+                pipeline::Item::Damaged {
+                    index,
+                    timestamp_s,
+                    reason,
+                } => rep.item(Tracked::Damaged {
+                    index,
+                    timestamp_s,
+                    reason: reason.to_string(),
+                }),
+            };
+            sent && !rep.cancelled()
         })
         .map_err(|e| e.to_string())?;
         Ok(summary.error)

@@ -65,7 +65,7 @@ pub struct StageTimes {
 }
 
 /// What the tracker found on one frame.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct TrackedFrame {
     /// The landmarks (smoothed when smoothing is on); None when no face is tracked.
     pub shape: Option<Shape>,
