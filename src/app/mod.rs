@@ -776,16 +776,7 @@ impl eframe::App for App {
         }
         let fps_shown = self.display_fps().filter(|_| self.play.playing);
         egui::Panel::bottom("timeline").show(ui, |ui| {
-            timeline::ui(
-                ui,
-                &self.play,
-                available,
-                c.total,
-                c.fps,
-                fps_shown,
-                &c.damage_spans(),
-                &mut self.commands,
-            );
+            timeline::ui(ui, &self.play, c, fps_shown, &mut self.commands);
         });
         egui::Panel::bottom("plot")
             .resizable(true)

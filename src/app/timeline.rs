@@ -1,6 +1,7 @@
 //! Play / pause / step / scrub, with the keyboard: space plays or pauses, left and right step,
 //! Home and End jump to the ends.
 
+use super::clip::Clip;
 use super::commands::{Command, Commands};
 use eframe::egui;
 use egui::Key;
@@ -90,13 +91,11 @@ pub fn keys(ctx: &egui::Context, out: &mut Commands) {
 pub fn ui(
     ui: &mut egui::Ui,
     play: &Playback,
-    available: usize,
-    total: Option<usize>,
-    fps: f64,
+    clip: &Clip,
     shown_fps: Option<f64>,
-    damage: &[std::ops::Range<usize>],
     out: &mut Commands,
 ) {
+    let (available, total, fps) = (clip.frames.len(), clip.total, clip.fps);
     ui.horizontal(|ui| {
         if ui
             .button("|<")
@@ -135,7 +134,7 @@ pub fn ui(
         // Frames that could not be decoded, as red marks under the slider's track.
         let track = response.rect;
         let width = ui.spacing().slider_width;
-        for span in damage {
+        for span in clip.damage_spans() {
             let x = |i: usize| track.left() + width * i as f32 / max.max(1) as f32;
             let mark = egui::Rect::from_min_max(
                 egui::pos2(x(span.start), track.bottom() - 3.0),
