@@ -2,7 +2,7 @@
 //! (no ../shared data needed).
 
 use facetrace::face3d::{default_model, FaceModel3d, Shape3};
-use facetrace::nrsfm::{self, synthetic, Measurements, Method, Options};
+use facetrace::nrsfm::{self, synthetic, Measurements, Method, Options, PaperCompletion};
 use facetrace::shape::{Shape, MIRROR, N_POINTS, SKULL_POINTS};
 use facetrace::Error;
 use glam::{Vec2, Vec3};
@@ -643,4 +643,135 @@ fn options_are_checked() {
         nrsfm::factorize_with(&w, 0, Method::Robust, &opts, &mut |_| {}),
         "eye distance",
     );
+}
+
+/// The default model's bases held still on the skull points: the head's turn is then its
+/// skull's, as in a face. (The 300-W bases also turn the whole head a little, which no images
+/// can tell from the head's own turn.)
+fn expression_model() -> FaceModel3d {
+    let mut model = default_model();
+    for b in model.bases.iter_mut() {
+        for &j in &SKULL_POINTS {
+            b[j] = Vec3::ZERO;
+        }
+    }
+    model
+}
+
+fn paper_with(
+    w: &Measurements,
+    m: usize,
+    paper_completion: PaperCompletion,
+) -> facetrace::Result<nrsfm::Reconstruction> {
+    let opts = Options {
+        paper_completion,
+        ..Options::default()
+    };
+    nrsfm::factorize_with(w, m, Method::Paper, &opts, &mut |_| {})
+}
+
+#[test]
+fn paper_method_recovers_video_like_sequences() {
+    // 300 frames of smooth head motion and expressions, σ = 0.5 px. The rotations-first
+    // completion: e3D 0.002 / 0.009 / 0.022 and 0.4° / 0.6° / 0.9° for m = 1 / 5 / 10. The
+    // null-space one scales noise up into a basis in depth from m = 5 on (e3D 0.27, 0.25).
+    let model = expression_model();
+    for m in [1, 5, 10] {
+        let syn = synthetic::smooth_sequence(&model, 300, m, 0.5, 1);
+        let w = Measurements::from_shapes(&syn.shapes).unwrap();
+        let rec = paper_with(&w, m, PaperCompletion::RotationsFirst).unwrap();
+        let s = nrsfm::score(&rec, &syn.truth, &syn.rotations);
+        assert!(s.e3d <= 0.1 && s.rotation_deg <= 3.0, "m = {m}: {s:?}");
+        let d = &rec.diagnostics;
+        assert!(d.notes.is_empty(), "m = {m}: {:?}", d.notes);
+        assert!(d.reprojection_rms_px < 0.75, "m = {m}: {d:?}");
+        let old = paper_with(&w, m, PaperCompletion::NullSpace).unwrap();
+        if m >= 5 {
+            let so = nrsfm::score(&old, &syn.truth, &syn.rotations);
+            assert!(so.e3d > 0.1, "m = {m}, null space: {so:?}");
+            let notes = old.diagnostics.notes.join(" ");
+            assert!(
+                notes.contains("S1's variance") && notes.contains("lies in depth"),
+                "{notes}"
+            );
+        }
+    }
+}
+
+/// The shapes `truth` seen by weak perspective (14 px/cm, σ = 0.5 px) in the head poses
+/// `(yaw, pitch, roll)` in turn.
+fn seen_in_poses(truth: &[Shape3], poses: &[(f64, f64, f64)]) -> Vec<Option<Shape>> {
+    let mut rng = facetrace::ict::Rng::new(9);
+    truth
+        .iter()
+        .enumerate()
+        .map(|(f, t)| {
+            let (yaw, pitch, roll) = poses[f % poses.len()];
+            let r = facetrace::ict::rotation_from_angles(yaw, pitch, roll).as_mat3();
+            let c = t.iter().copied().sum::<Vec3>() / N_POINTS as f32;
+            let mut s = Shape::default();
+            for (o, q) in s.0.iter_mut().zip(t) {
+                let p = r * (*q - c);
+                let noise = Vec2::new(rng.gaussian() as f32, rng.gaussian() as f32);
+                *o = Vec2::new(320.0, 240.0) + 14.0 * Vec2::new(p.x, p.y) + 0.5 * noise;
+            }
+            Some(s)
+        })
+        .collect()
+}
+
+#[test]
+fn too_few_head_poses_for_the_rank_is_a_clear_error() {
+    // Changing expressions seen in a few head poses only, m = 5 (rank 18).
+    let model = expression_model();
+    let poses = [(-20.0, 5.0, 0.0), (0.0, -10.0, 3.0), (25.0, 0.0, -5.0)];
+    // Smooth expressions in three poses: the rotation triple finds them, within a degree or two.
+    let smooth = synthetic::smooth_sequence(&model, 300, 5, 0.0, 2).truth;
+    let w = Measurements::from_shapes(&seen_in_poses(&smooth, &poses)).unwrap();
+    for completion in [PaperCompletion::RotationsFirst, PaperCompletion::NullSpace] {
+        expect_numeric(
+            paper_with(&w, 5, completion),
+            "different head poses (rotations 1° apart), fewer than the rank 3(m+1) = 18",
+        );
+    }
+    // Random expressions in two poses: no triple makes the frames' rows rotations (G-fit
+    // residual near 1; unchecked, the rotations came out 84° off and e3D 0.37).
+    let random = synthetic::sequence(&model, 300, 5, 0.0, 7).truth;
+    let w = Measurements::from_shapes(&seen_in_poses(&random, &poses[..2])).unwrap();
+    expect_numeric(
+        paper_with(&w, 5, PaperCompletion::RotationsFirst),
+        "far from rotations (G-fit residual",
+    );
+}
+
+#[test]
+fn a_flat_face_is_reported() {
+    let mut model = rigid_model();
+    model.mean = model.mean.map(|p| Vec3::new(p.x, p.y, 0.02 * p.z));
+    let syn = synthetic::sequence(&model, 40, 0, 0.0, 11);
+    let w = Measurements::from_shapes(&syn.shapes).unwrap();
+    for method in [Method::Paper, Method::Robust] {
+        let rec = nrsfm::factorize(&w, 0, method, &mut |_| {}).unwrap();
+        let notes = rec.diagnostics.notes.join(" ");
+        assert!(notes.contains("S₀ is flat"), "{method}: {notes}");
+    }
+    // A face is not.
+    let syn = synthetic::sequence(&rigid_model(), 40, 0, 0.0, 11);
+    let w = Measurements::from_shapes(&syn.shapes).unwrap();
+    let rec = nrsfm::factorize(&w, 0, Method::Paper, &mut |_| {}).unwrap();
+    assert!(
+        rec.diagnostics.notes.is_empty(),
+        "{:?}",
+        rec.diagnostics.notes
+    );
+}
+
+#[test]
+fn completions_are_named() {
+    for c in [PaperCompletion::RotationsFirst, PaperCompletion::NullSpace] {
+        assert_eq!(c.name().parse::<PaperCompletion>(), Ok(c));
+    }
+    assert_eq!(PaperCompletion::default(), PaperCompletion::RotationsFirst);
+    let e = "nullspace".parse::<PaperCompletion>().unwrap_err();
+    assert!(e.contains("rotations-first or null-space"), "{e}");
 }

@@ -3,7 +3,7 @@
 
 use anyhow::Context;
 use facetrace::camera::Camera;
-use facetrace::nrsfm::{self, Measurements, Method, Options};
+use facetrace::nrsfm::{self, Measurements, Method, Options, PaperCompletion};
 use facetrace::plot::{LinePlot, Series};
 use facetrace::shape::read_pts;
 use facetrace::track_csv::read_track;
@@ -24,6 +24,11 @@ pub struct Args {
     /// `paper` (SVD + corrective matrix) or `robust` (rigid start + EM-PPCA).
     #[arg(long, default_value = "robust")]
     method: Method,
+    /// Paper's method: how G is completed past its rotation triple, `rotations-first` (the
+    /// coefficient series and the shapes by least squares given the rotations) or `null-space`
+    /// (every triple from a null space; ill-conditioned with noise).
+    #[arg(long, default_value = "rotations-first")]
+    completion: PaperCompletion,
     /// Add each face's mirror image too (left-right flipped, point order mirrored; about the
     /// principal point's column with --perspective).
     #[arg(long)]
@@ -53,6 +58,10 @@ pub struct Args {
     /// Provenance text stored in the model (default: the data and method, in words).
     #[arg(long)]
     provenance: Option<String>,
+    /// Print the spectrum, the residuals, the variances and the notes as one JSON object
+    /// instead of the table.
+    #[arg(long)]
+    json: bool,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
@@ -127,9 +136,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         shapes
     };
     let w = Measurements::from_shapes(&shapes)?;
+    let completion = a.completion_flag();
     let provenance = a.provenance.clone().unwrap_or_else(|| {
         format!(
-            "built by `facetrace build-bases --method {} --bases {}` (non-rigid structure from motion) from {} ({} frames)",
+            "built by `facetrace build-bases --method {}{completion} --bases {}` (non-rigid structure from motion) from {} ({} frames)",
             a.method,
             a.bases,
             source,
@@ -141,6 +151,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         provenance,
         camera,
         skull_anchor: super::fit_common::on_off(&a.skull_anchor, "--skull-anchor")?,
+        paper_completion: a.completion,
         ..Options::default()
     };
     let mut last = String::new();
@@ -161,6 +172,67 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     rec.model.save(&a.out)?;
     let d = &rec.diagnostics;
     let sv = &d.singular_values;
+    if a.json {
+        let out = serde_json::json!({
+            "method": a.method.name(),
+            "completion": (a.method == Method::Paper).then(|| a.completion.name()),
+            "bases": a.bases,
+            "frames": w.num_frames(),
+            "singular_values": sv,
+            "rank": d.rank,
+            "g_fit_residual": d.g_fit_residual,
+            "completion_eigenvalues": d.completion_eigenvalues,
+            "g_condition": d.g_condition,
+            "reprojection_rms_px": d.reprojection_rms_px,
+            "variances": rec.model.variances,
+            "variance_share": d.variance_share,
+            "notes": d.notes,
+            "seconds": start.elapsed().as_secs_f64(),
+        });
+        println!("{out}");
+    } else {
+        report(&a, &w, &rec, start);
+    }
+    let png = a
+        .spectrum_png
+        .clone()
+        .unwrap_or_else(|| a.out.with_extension("spectrum.png"));
+    let mut plot = LinePlot::new(
+        format!("Singular values of W ({} frames)", w.num_frames()),
+        "index",
+        "singular value",
+    );
+    plot.log_y = true;
+    plot.series.push(Series::new(
+        "W",
+        sv.iter()
+            .enumerate()
+            .map(|(i, &s)| ((i + 1) as f64, s))
+            .collect(),
+    ));
+    plot.vlines
+        .push((d.rank as f64, format!("rank {}", d.rank)));
+    plot.save_png(&png)?;
+    if !a.json {
+        println!("spectrum plot: {}", png.display());
+    }
+    Ok(())
+}
+
+impl Args {
+    /// ` --completion C` for the paper's method, else nothing.
+    fn completion_flag(&self) -> String {
+        match self.method {
+            Method::Paper => format!(" --completion {}", self.completion),
+            Method::Robust => String::new(),
+        }
+    }
+}
+
+/// The factorisation's numbers as a table, for `build-bases` without `--json`.
+fn report(a: &Args, w: &Measurements, rec: &nrsfm::Reconstruction, start: std::time::Instant) {
+    let d = &rec.diagnostics;
+    let sv = &d.singular_values;
     let energy: f64 = sv.iter().map(|s| s * s).sum();
     println!(
         "singular values of W ({} x {}), with the cumulative share of energy:",
@@ -178,8 +250,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         println!("  {:2} {:12.4} {:8.5}{mark}", i + 1, s, cum);
     }
     println!(
-        "method {}  bases {}  frames {}",
+        "method {}{}  bases {}  frames {}",
         a.method,
+        a.completion_flag(),
         a.bases,
         w.num_frames()
     );
@@ -187,7 +260,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "G fit (rotation constraint) residual: {:.3e}",
         d.g_fit_residual
     );
-    if !d.completion_eigenvalues.is_empty() {
+    if a.method == Method::Paper {
         println!(
             "G completion eigenvalues (first {} should be ~0, the next not): {}",
             a.bases + 1,
@@ -227,28 +300,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         a.out.display(),
         start.elapsed().as_secs_f64()
     );
-    let png = a
-        .spectrum_png
-        .clone()
-        .unwrap_or_else(|| a.out.with_extension("spectrum.png"));
-    let mut plot = LinePlot::new(
-        format!("Singular values of W ({} frames)", w.num_frames()),
-        "index",
-        "singular value",
-    );
-    plot.log_y = true;
-    plot.series.push(Series::new(
-        "W",
-        sv.iter()
-            .enumerate()
-            .map(|(i, &s)| ((i + 1) as f64, s))
-            .collect(),
-    ));
-    plot.vlines
-        .push((d.rank as f64, format!("rank {}", d.rank)));
-    plot.save_png(&png)?;
-    println!("spectrum plot: {}", png.display());
-    Ok(())
 }
 
 fn file_name(p: &Path) -> String {

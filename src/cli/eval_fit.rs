@@ -109,6 +109,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     let choices = NrsfmChoices {
         mirror: on_off(&args.mirror, "--mirror")?,
         skull_anchor: on_off(&args.skull_anchor, "--skull-anchor")?,
+        ..NrsfmChoices::default()
     };
     let ict_model = IctModel::load(&args.ict)?;
     // A model not built from 3D truth sits in its own axes (a factorisation fixes them only up

@@ -5,7 +5,7 @@
 
 use super::fit_common::on_off;
 use facetrace::ict::{sample_sequence, IctModel, Projection, SequenceConfig};
-use facetrace::nrsfm::{self, Measurements, Method};
+use facetrace::nrsfm::{self, Measurements, Method, PaperCompletion};
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
@@ -19,6 +19,10 @@ pub struct Args {
     /// Methods to run.
     #[arg(long, value_delimiter = ',', default_value = "paper,robust")]
     methods: Vec<Method>,
+    /// Paper's method: how G is completed past its rotation triple (`rotations-first` or
+    /// `null-space`, see build-bases).
+    #[arg(long, default_value = "rotations-first")]
+    completion: PaperCompletion,
     /// Sequence lengths F.
     #[arg(long, value_delimiter = ',', default_value = "300,2000")]
     frames: Vec<usize>,
@@ -142,6 +146,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                         let opts = nrsfm::Options {
                             camera: correct.then_some(seq.camera),
                             skull_anchor: anchor,
+                            paper_completion: a.completion,
                             ..nrsfm::Options::default()
                         };
                         let t = std::time::Instant::now();

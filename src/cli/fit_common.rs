@@ -148,17 +148,20 @@ pub fn summarise(seq: &SequenceFit) -> RunSummary {
     }
 }
 
-/// How [`nrsfm_model`] factorises, beyond its data and m (default: neither, as the paper).
+/// How [`nrsfm_model`] factorises, beyond its data and m (default: the robust method, neither
+/// mirror images nor the anchor, as the paper).
 #[derive(Clone, Copy, Debug, Default)]
 pub struct NrsfmChoices {
+    /// The factorisation (`nrsfm::Method`).
+    pub method: facetrace::nrsfm::Method,
     /// Add every shape's mirror image (see `nrsfm::with_mirror_images`).
     pub mirror: bool,
     /// Anchor the bases on the skull points (`nrsfm::Options::skull_anchor`).
     pub skull_anchor: bool,
 }
 
-/// A model factorised by NRSfM (robust method) from 2D shapes, with `m` bases; corrected for
-/// perspective when the shapes' `camera` is given.
+/// A model factorised by NRSfM (the robust method unless `choices` says otherwise) from 2D
+/// shapes, with `m` bases; corrected for perspective when the shapes' `camera` is given.
 pub fn nrsfm_model(
     shapes: &[Option<facetrace::shape::Shape>],
     m: usize,
@@ -166,8 +169,9 @@ pub fn nrsfm_model(
     camera: Option<Camera>,
     choices: NrsfmChoices,
 ) -> anyhow::Result<FaceModel3d> {
-    use facetrace::nrsfm::{self, Method, Options};
+    use facetrace::nrsfm::{self, Options};
     let NrsfmChoices {
+        method,
         mirror,
         skull_anchor,
     } = choices;
@@ -181,7 +185,7 @@ pub fn nrsfm_model(
     let w = nrsfm::Measurements::from_shapes(shapes)?;
     let opts = Options {
         provenance: format!(
-            "NRSfM (robust{}{}{}) of {what}, {m} bases",
+            "NRSfM ({method}{}{}{}) of {what}, {m} bases",
             if camera.is_some() {
                 ", perspective-corrected"
             } else {
@@ -194,7 +198,7 @@ pub fn nrsfm_model(
         skull_anchor,
         ..Options::default()
     };
-    let rec = nrsfm::factorize_with(&w, m, Method::Robust, &opts, &mut |_| {})
+    let rec = nrsfm::factorize_with(&w, m, method, &opts, &mut |_| {})
         .with_context(|| format!("factorising {what}"))?;
     Ok(rec.model)
 }

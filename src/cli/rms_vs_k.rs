@@ -36,13 +36,16 @@ pub struct Args {
     /// A 3D model file (face3d format); default: the embedded model (`face3d::default_model`).
     #[arg(long)]
     pub bases: Option<PathBuf>,
-    /// Factorise the model (robust NRSfM, max k bases) from this 2D track instead (same
-    /// layouts as --track); pick frames the evaluation does not use with --train-frames.
+    /// Factorise the model (NRSfM by --train-method, max k bases) from this 2D track instead
+    /// (same layouts as --track); pick frames the evaluation does not use with --train-frames.
     #[arg(long)]
     pub train_track: Option<PathBuf>,
     /// Frame range `A:B` (0-based, B exclusive) of --train-track.
     #[arg(long)]
     pub train_frames: Option<String>,
+    /// The factorisation of --train-track: `robust` or `paper`.
+    #[arg(long, default_value = "robust")]
+    pub train_method: facetrace::nrsfm::Method,
     /// Factorise --train-track under weak perspective, as the paper does, instead of
     /// correcting it for perspective with this command's camera (`nrsfm::Options::camera`).
     #[arg(long)]
@@ -233,6 +236,7 @@ fn load_model(args: &Args, m: usize, camera: &Camera) -> anyhow::Result<FaceMode
         }
         let camera = (!args.weak_nrsfm).then_some(*camera);
         let choices = NrsfmChoices {
+            method: args.train_method,
             mirror: args.train_mirror,
             ..NrsfmChoices::default()
         };

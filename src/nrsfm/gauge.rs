@@ -96,8 +96,9 @@ pub(super) fn finish(
     //     turns, so that to first order the frames' shapes in the camera stay where they were.
     //     Basis by basis, so that the first k bases and a rotation reach the same shapes as
     //     before for every k; each is scaled back to unit norm. The paper's method keeps its
-    //     bases as factorised: they are far from real deformations (e3D 0.3–0.7 on ICT), so
-    //     their turns are not small and the first-order hand-over fails.
+    //     bases as factorised, as the paper does (its null-space completion's bases are far
+    //     from real deformations, e3D 0.3–0.7 on ICT, so their turns are not small and the
+    //     first-order hand-over fails).
     let raw_rotations: Vec<DMat3> = if opts.skull_anchor && method == Method::Robust && m > 0 {
         let turns = anchor_on_skull(&mean, &mut bases_flat)?;
         let mut total_sq = 0.0;
@@ -200,6 +201,15 @@ pub(super) fn finish(
         .iter()
         .map(|v| if total > 0.0 { v / total } else { 0.0 })
         .collect();
+    let mean_scale2 = scales.iter().map(|s| s * s).sum::<f64>() / frames.max(1) as f64;
+    diag.notes.extend(degenerate(
+        &mean,
+        &bases,
+        &variances,
+        mean_scale2,
+        &diag.singular_values,
+        frames,
+    ));
     let mut sq = 0.0;
     for f in 0..frames {
         let obs = w.frame(f);
@@ -262,6 +272,85 @@ pub(super) fn finish(
             .collect(),
         diagnostics: diag,
     })
+}
+
+/// A shape whose third extent (singular value of its centred points) is below this share of its
+/// first has rank below 3 in 3D: a face's S₀ has 0.3–0.6, a real basis 0.08 or more.
+const FLAT: f64 = 0.05;
+
+/// How far a basis's variance may exceed the non-rigid motion W holds: seen through the
+/// frames' scales, a basis's variance (cm²) is at most all of W's energy past its first three
+/// singular values, per frame, unless it lies in depth, which the views do not fix. Real bases
+/// reach about 1.5 times that (depth is hidden in frontal views); the paper's null-space
+/// completion on franck's track about 10⁴ times.
+const SPECTRUM_MARGIN: f64 = 10.0;
+
+/// Notes on what no face has: S₀ or a basis of rank below 3 in 3D, and a basis with more
+/// variance than W's spectrum allows. `mean` and `bases` are point-major (cm), `scale2` the
+/// frames' mean squared scale (px²/cm²), `singular_values` those of W.
+fn degenerate(
+    mean: &[f64],
+    bases: &[Vec<f64>],
+    variances: &[f64],
+    scale2: f64,
+    singular_values: &[f64],
+    frames: usize,
+) -> Vec<String> {
+    let mut notes = Vec::new();
+    let flat = |name: &str, s: &[f64], notes: &mut Vec<String>| {
+        let e = extents(s);
+        if e[2] < FLAT * e[0] {
+            let what = if e[1] >= FLAT * e[0] {
+                "flat"
+            } else {
+                "a line"
+            };
+            notes.push(format!(
+                "{name} is {what}: its extents are {:.2}, {:.2} and {:.2} (rank below 3 in 3D)",
+                e[0], e[1], e[2]
+            ));
+        }
+    };
+    flat("S₀", mean, &mut notes);
+    let nonrigid =
+        singular_values.iter().skip(3).map(|s| s * s).sum::<f64>() / frames.max(1) as f64;
+    for (k, (b, v)) in bases.iter().zip(variances).enumerate() {
+        let name = format!("S{}", k + 1);
+        flat(&name, b, &mut notes);
+        let seen = v * scale2;
+        if seen > SPECTRUM_MARGIN * nonrigid {
+            notes.push(format!(
+                "{name}'s variance ({v:.3} cm², {seen:.0} px² per frame through the frames' \
+                 scales) is {:.0} times all the non-rigid motion in W's spectrum ({nonrigid:.0} \
+                 px² per frame): it lies in depth, which the views do not fix",
+                seen / nonrigid.max(f64::MIN_POSITIVE)
+            ));
+        }
+    }
+    notes
+}
+
+/// The singular values of a centred point-major shape (its extents along its principal
+/// axes), largest first.
+fn extents(s: &[f64]) -> [f64; 3] {
+    let mut cov = nalgebra::Matrix3::<f64>::zeros();
+    let n = (s.len() / 3) as f64;
+    let c: DVec3 = s
+        .chunks_exact(3)
+        .map(|p| DVec3::new(p[0], p[1], p[2]))
+        .sum::<DVec3>()
+        / n;
+    for p in s.chunks_exact(3) {
+        let d = nalgebra::Vector3::new(p[0] - c.x, p[1] - c.y, p[2] - c.z);
+        cov += d * d.transpose();
+    }
+    let mut e: Vec<f64> = cov
+        .symmetric_eigenvalues()
+        .iter()
+        .map(|v| v.max(0.0).sqrt())
+        .collect();
+    e.sort_by(|a, b| b.total_cmp(a));
+    [e[0], e[1], e[2]]
 }
 
 /// The eye corners (outer and inner, both eyes) and the mouth corners.

@@ -7,8 +7,9 @@
 //!
 //! Two methods, chosen by [`Method`]:
 //! - [`Method::Paper`]: the paper's closed form ([`paper`]). Rank-3(m+1) SVD, the corrective
-//!   matrix G from the rotation constraints `|i|² = |j|²`, `i·j = 0` by least squares, then
-//!   `B = G⁻¹ B̃`. Its failure modes are reported in [`Diagnostics`].
+//!   matrix G from the rotation constraints `|i|² = |j|²`, `i·j = 0` by least squares (past
+//!   its rotation triple as [`PaperCompletion`] says), then `B = G⁻¹ B̃`. Its failure modes are
+//!   reported in [`Diagnostics`].
 //! - [`Method::Robust`]: a rigid Tomasi–Kanade start, then EM on a probabilistic PCA shape
 //!   model with orthonormal rotations ([`robust`], after Torresani, Hertzmann & Bregler 2008).
 //!
@@ -58,42 +59,70 @@ pub const ROBUST_MAX_BASES: usize = 3 * N_POINTS - 7;
 /// The perspective correction stops when its largest point move falls below this, pixels.
 pub const PERSPECTIVE_TOLERANCE_PX: f64 = 0.05;
 
-/// Which factorisation to run.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+/// Which factorisation to run (robust by default).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
 pub enum Method {
     /// SVD + corrective matrix from the rotation constraints (the paper's method).
     Paper,
     /// Rigid start + EM-PPCA with orthonormal rotations.
+    #[default]
     Robust,
 }
 
-impl Method {
-    pub fn name(self) -> &'static str {
-        match self {
-            Method::Paper => "paper",
-            Method::Robust => "robust",
+/// `name()` (the command line's word), `FromStr` and `Display` for an enum of named variants.
+macro_rules! named {
+    ($ty:ident, $what:literal, $($variant:ident => $name:literal),+) => {
+        impl $ty {
+            pub fn name(self) -> &'static str {
+                match self {
+                    $($ty::$variant => $name,)+
+                }
+            }
         }
-    }
+
+        impl std::str::FromStr for $ty {
+            type Err = String;
+            fn from_str(s: &str) -> std::result::Result<$ty, String> {
+                match s {
+                    $($name => Ok($ty::$variant),)+
+                    other => Err(format!(
+                        "unknown {} {other:?} (expected {})",
+                        $what,
+                        [$($name),+].join(" or ")
+                    )),
+                }
+            }
+        }
+
+        impl std::fmt::Display for $ty {
+            fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                f.write_str(self.name())
+            }
+        }
+    };
 }
 
-impl std::str::FromStr for Method {
-    type Err = String;
-    fn from_str(s: &str) -> std::result::Result<Method, String> {
-        match s {
-            "paper" => Ok(Method::Paper),
-            "robust" => Ok(Method::Robust),
-            other => Err(format!(
-                "unknown method {other:?} (expected paper or robust)"
-            )),
-        }
-    }
+named!(Method, "method", Paper => "paper", Robust => "robust");
+
+/// How the paper's method completes the corrective matrix G past its rotation triple (see
+/// [`paper`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
+pub enum PaperCompletion {
+    /// The frames' rotations from the triple, then the coefficient series and the shapes by
+    /// least squares in W's row space (well posed on real tracks).
+    #[default]
+    RotationsFirst,
+    /// Every other triple from the null space of the block constraints (ill-conditioned with
+    /// noise: the shapes scale noise up; kept to show why).
+    NullSpace,
 }
 
-impl std::fmt::Display for Method {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
+named!(
+    PaperCompletion,
+    "completion",
+    RotationsFirst => "rotations-first",
+    NullSpace => "null-space"
+);
 
 /// A flag another thread raises to stop a factorisation: it is checked at every EM or LM
 /// iteration and between the passes of the perspective correction, and the factorisation then
@@ -161,6 +190,8 @@ pub struct Options {
     /// errors into the pose (the demo clip: 2.74° to 3.64°). The paper's method is never
     /// anchored (see the gauge step).
     pub skull_anchor: bool,
+    /// Paper's method: how G is completed past its rotation triple.
+    pub paper_completion: PaperCompletion,
     /// Mean outer-eye-corner distance (points 36 and 45) the result is scaled to, cm.
     pub eye_distance_cm: f64,
     /// Provenance text for the model; empty for a generic one naming the method and data size.
@@ -183,6 +214,7 @@ impl Default for Options {
             tolerance: 0.02,
             basis_prior: 0.2,
             skull_anchor: false,
+            paper_completion: PaperCompletion::default(),
             eye_distance_cm: 9.0,
             provenance: String::new(),
             camera: None,
@@ -212,8 +244,10 @@ pub struct Diagnostics {
     /// part (0 when every frame's rows are exactly a scaled rotation).
     pub g_fit_residual: f64,
     /// Paper's method: the m + 1 smallest and the next eigenvalue of the system that completes
-    /// G (every column triple of M̃G a multiple of the frame's rotation), divided by the
-    /// largest. The first m + 1 near 0 and the next clearly not: G is well determined.
+    /// G (every column triple of M̃G a multiple of the frame's rotation), relative: divided by
+    /// the largest ([`PaperCompletion::NullSpace`]), or the share of each coefficient series'
+    /// blocks outside W's column space ([`PaperCompletion::RotationsFirst`]). The first m + 1
+    /// near 0 and the next clearly not: G is well determined.
     pub completion_eigenvalues: Vec<f64>,
     /// Paper's method: condition number of G.
     pub g_condition: f64,
