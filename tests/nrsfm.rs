@@ -735,7 +735,7 @@ fn too_few_head_poses_for_the_rank_is_a_clear_error() {
         );
     }
     // Random expressions in two poses: no triple makes the frames' rows rotations (G-fit
-    // residual near 1; unchecked, the rotations came out 84° off and e3D 0.37).
+    // residual near 1; unchecked, such input gave rotations tens of degrees off and no face).
     let random = synthetic::sequence(&model, 300, 5, 0.0, 7).truth;
     let w = Measurements::from_shapes(&seen_in_poses(&random, &poses[..2])).unwrap();
     expect_numeric(
