@@ -74,17 +74,20 @@ pub fn model_from_ict(ict_path: &Path, seed: u64) -> anyhow::Result<(IctModel, F
     Ok((ict, model))
 }
 
-/// How [`nrsfm_model`] factorises, beyond its data and m (default: neither, as the paper).
+/// How [`nrsfm_model`] factorises, beyond its data and m (default: the robust method, neither
+/// mirror images nor the anchor, as the paper).
 #[derive(Clone, Copy, Debug, Default)]
 pub struct NrsfmChoices {
+    /// The factorisation (`bases::Method`).
+    pub method: facetrace::bases::Method,
     /// Add every shape's mirror image (see `bases::with_mirror_images`).
     pub mirror: bool,
     /// Anchor the bases on the skull points (`bases::Options::skull_anchor`).
     pub skull_anchor: bool,
 }
 
-/// A model factorised by NRSfM (robust method) from 2D shapes, with `m` bases; corrected for
-/// perspective when the shapes' `camera` is given.
+/// A model factorised by NRSfM (the robust method unless `choices` says otherwise) from 2D
+/// shapes, with `m` bases; corrected for perspective when the shapes' `camera` is given.
 pub fn nrsfm_model(
     shapes: &[Option<facetrace::shape::Shape>],
     m: usize,
@@ -92,8 +95,9 @@ pub fn nrsfm_model(
     camera: Option<Camera>,
     choices: NrsfmChoices,
 ) -> anyhow::Result<FaceModel3d> {
-    use facetrace::bases::{self, Method, Options};
+    use facetrace::bases::{self, Options};
     let NrsfmChoices {
+        method,
         mirror,
         skull_anchor,
     } = choices;
@@ -107,7 +111,7 @@ pub fn nrsfm_model(
     let w = bases::Measurements::from_shapes(shapes)?;
     let opts = Options {
         provenance: format!(
-            "NRSfM (robust{}{}{}) of {what}, {m} bases",
+            "NRSfM ({method}{}{}{}) of {what}, {m} bases",
             if camera.is_some() {
                 ", perspective-corrected"
             } else {
@@ -120,7 +124,7 @@ pub fn nrsfm_model(
         skull_anchor,
         ..Options::default()
     };
-    let rec = bases::factorize_with(&w, m, Method::Robust, &opts, &mut |_| {})
+    let rec = bases::factorize_with(&w, m, method, &opts, &mut |_| {})
         .with_context(|| format!("factorising {what}"))?;
     Ok(rec.model)
 }
