@@ -1,8 +1,8 @@
 //! Non-rigid structure from motion and the 3D model file, on synthetic data with known truth
 //! (no ../shared data needed).
 
-use facetrace::face3d::{default_model, FaceModel3d, Shape3};
 use facetrace::bases::{self, synthetic, Measurements, Method, Options, PaperCompletion};
+use facetrace::face3d::{default_model, FaceModel3d, Shape3};
 use facetrace::shape::{Shape, MIRROR, N_POINTS, SKULL_POINTS};
 use facetrace::Error;
 use glam::{Vec2, Vec3};
@@ -147,7 +147,8 @@ fn non_rigid_sequence_from_two_known_bases_is_recovered() {
         assert!(rec.model.variances[0] >= rec.model.variances[1]);
     }
     // The per-frame shapes are a linear model: recovered shapes have the truth's e3D.
-    let e = facetrace::eval::metrics::mean_e3d(syn.truth.iter().zip(recovered_shapes(&paper).iter()));
+    let e =
+        facetrace::eval::metrics::mean_e3d(syn.truth.iter().zip(recovered_shapes(&paper).iter()));
     assert!((e - sp.e3d).abs() < 1e-6);
 }
 
@@ -212,12 +213,8 @@ fn speech_like_sequence() -> synthetic::Synthetic {
         let wave =
             |period: f64, phase: f64| (std::f64::consts::TAU * f as f64 / period + phase).sin();
         let yaw = 30.0 * wave(120.0, 0.0);
-        let r = facetrace::eval::ict::rotation_from_angles(
-            yaw,
-            15.0 * wave(90.0, 1.0),
-            8.0 * wave(150.0, 2.0),
-        )
-        .as_mat3();
+        let r = facetrace::pose::rotation_deg(15.0 * wave(90.0, 1.0), yaw, 8.0 * wave(150.0, 2.0))
+            .as_mat3();
         let coeffs: Vec<f32> = waves
             .iter()
             .map(|&(period, phase)| (1.5 * (wave(period, phase) - 0.3)).max(0.0) as f32)
@@ -707,7 +704,7 @@ fn seen_in_poses(truth: &[Shape3], poses: &[(f64, f64, f64)]) -> Vec<Option<Shap
         .enumerate()
         .map(|(f, t)| {
             let (yaw, pitch, roll) = poses[f % poses.len()];
-            let r = facetrace::eval::ict::rotation_from_angles(yaw, pitch, roll).as_mat3();
+            let r = facetrace::pose::rotation_deg(pitch, yaw, roll).as_mat3();
             let c = t.iter().copied().sum::<Vec3>() / N_POINTS as f32;
             let mut s = Shape::default();
             for (o, q) in s.0.iter_mut().zip(t) {

@@ -4,8 +4,9 @@
 //! ([`crate::eval::ict`]) is the evaluation against real 3D faces.
 
 use crate::camera::Camera;
+use crate::eval::ict::Rng;
 use crate::face3d::{FaceModel3d, Shape3};
-use crate::eval::ict::{rotation_from_angles, Rng};
+use crate::pose::rotation_deg;
 use crate::shape::Shape;
 use glam::{Mat3, Vec2, Vec3};
 
@@ -55,7 +56,7 @@ pub fn sequence_seen_by(
         let yaw = 45.0 * (2.0 * rng.uniform() - 1.0);
         let pitch = 25.0 * (2.0 * rng.uniform() - 1.0);
         let roll = 15.0 * (2.0 * rng.uniform() - 1.0);
-        let r = rotation_from_angles(yaw, pitch, roll).as_mat3();
+        let r = rotation_deg(pitch, yaw, roll).as_mat3();
         let scale = 12.0 + 4.0 * rng.uniform() as f32;
         let t = Vec2::new(
             200.0 + 100.0 * rng.uniform() as f32,
@@ -95,9 +96,10 @@ pub fn smooth_sequence(
                     * (std::f64::consts::SQRT_2 * wave(period, phase)) as f32
             })
             .collect();
-        let r = rotation_from_angles(
-            45.0 * wave(120.0, head[0]),
+        // Yaw ±45°, pitch ±25°, roll ±15°.
+        let r = rotation_deg(
             25.0 * wave(90.0, head[1]),
+            45.0 * wave(120.0, head[0]),
             15.0 * wave(150.0, head[2]),
         )
         .as_mat3();

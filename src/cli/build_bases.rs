@@ -2,11 +2,11 @@
 //! `.pts` stills) by non-rigid structure from motion.
 
 use anyhow::Context;
-use facetrace::camera::Camera;
 use facetrace::bases::{self, Measurements, Method, Options, PaperCompletion};
+use facetrace::camera::Camera;
+use facetrace::io::track_csv::read_track;
 use facetrace::pictures::chart::{LinePlot, Series};
 use facetrace::shape::read_pts;
-use facetrace::io::track_csv::read_track;
 use std::path::{Path, PathBuf};
 
 #[derive(clap::Args)]

@@ -4,8 +4,8 @@
 //! the gauge rotation is fitted once per sequence, see `bases::score`).
 
 use super::fit_common::on_off;
-use facetrace::eval::ict::{sample_sequence, IctModel, Projection, SequenceConfig};
 use facetrace::bases::{self, Measurements, Method, PaperCompletion};
+use facetrace::eval::ict::{sample_sequence, IctModel, Projection, SequenceConfig};
 use std::path::PathBuf;
 
 #[derive(clap::Args)]

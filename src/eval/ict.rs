@@ -253,19 +253,6 @@ impl Sequence {
     }
 }
 
-/// `R_z(roll) R_x(pitch) R_y(yaw)`, angles in degrees (the paper's composition).
-pub fn rotation_from_angles(yaw_deg: f64, pitch_deg: f64, roll_deg: f64) -> DMat3 {
-    let (a, b, g) = (
-        pitch_deg.to_radians(),
-        yaw_deg.to_radians(),
-        roll_deg.to_radians(),
-    );
-    let rx = DMat3::from_rotation_x(a);
-    let ry = DMat3::from_rotation_y(b);
-    let rz = DMat3::from_rotation_z(g);
-    rz * rx * ry
-}
-
 /// Projects a model-frame shape: `X = R·S + T` in the camera frame, then `projection`.
 pub fn project(
     camera: &Camera,
@@ -384,7 +371,7 @@ pub fn sample_sequence(model: &IctModel, cfg: &SequenceConfig) -> Result<Sequenc
             cfg.pitch_deg as f64 * pitch[t],
             cfg.roll_deg as f64 * roll[t],
         ];
-        let rotation = rotation_from_angles(angles[0], angles[1], angles[2]).as_mat3();
+        let rotation = crate::pose::rotation_deg(angles[1], angles[0], angles[2]).as_mat3();
         let translation = Vec3::new(
             cfg.translation_cm.x * tx[t] as f32,
             cfg.translation_cm.y * ty[t] as f32,
