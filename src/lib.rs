@@ -25,8 +25,12 @@
 //! let mut source = video::open("clip.mp4")?;
 //! let mut run = pipeline::Pipeline::with_fit(face3d::default_model(), 10);
 //! let mut shapes = Vec::new();
-//! pipeline::run(source.as_mut(), &mut run, None, &mut |_frame, r| {
-//!     shapes.push(r.track.shape);
+//! pipeline::run(source.as_mut(), &mut run, None, &mut |item| {
+//!     // A frame that could not be decoded keeps its place, with no shape.
+//!     shapes.push(match item {
+//!         pipeline::Item::Frame(_, r) => r.track.shape,
+//!         pipeline::Item::Damaged { .. } => None,
+//!     });
 //!     true
 //! })?;
 //! // Build the clip's own bases from its track (robust NRSfM, 20 bases).

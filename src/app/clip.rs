@@ -34,7 +34,8 @@ pub enum ModelSource {
     /// This clip's own bases: robust NRSfM of its track, corrected for perspective with its
     /// camera (the paper's pipeline, §1.2, in the form that holds on real tracks).
     OwnRobust,
-    /// The paper's own NRSfM (§1.2: rank-3(m+1) SVD, corrective G) of this clip's track.
+    /// The paper's own NRSfM (§1.2: rank-3(m+1) SVD, corrective G completed rotations first)
+    /// of this clip's track.
     OwnPaper,
     /// The model shipped in `assets/` (NRSfM of 300-W faces).
     Shipped,
