@@ -68,6 +68,13 @@ fn wait_settled(h: &mut Harness<'_, App>) {
     h.step();
 }
 
+/// A fresh folder of this test's own under the system's temporary folder.
+fn test_dir(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("facetrace-{name}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
 /// Steps the UI while `busy` holds, failing with `what` after `limit_s` seconds.
 fn step_while(h: &mut Harness<'_, App>, limit_s: u64, what: &str, busy: impl Fn(&App) -> bool) {
     let start = Instant::now();
@@ -173,8 +180,7 @@ fn k_slider_changes_the_rms_readout() {
 fn a_bad_file_shows_an_error_and_the_app_keeps_working() {
     let Some(mut h) = harness() else { return };
     wait_tracked(&mut h, 10);
-    let dir = std::env::temp_dir().join(format!("facetrace-app-test-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = test_dir("app-test");
     let bad = dir.join("broken.mp4");
     std::fs::write(&bad, b"this is not a video at all, just some bytes").unwrap();
     h.state_mut().queue(Command::Open(Input::File(bad.clone())));
@@ -365,8 +371,7 @@ fn after_tracking_the_clips_own_bases_are_in_use_and_switching_models_is_instant
     assert_eq!(*h.state().model_source(), ModelSource::OwnRobust);
     assert_eq!(h.state().rms_readout(), Some(own));
     // The exported track says which model it used.
-    let dir = std::env::temp_dir().join(format!("facetrace-model-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = test_dir("model");
     let csv = dir.join("t.csv");
     h.state_mut().queue(Command::ExportTo(
         facetrace::app::export::Export::Track,
@@ -457,8 +462,7 @@ fn exports_write_the_track_the_3d_face_and_the_view() {
     let Some(mut h) = harness() else { return };
     wait_tracked(&mut h, 30);
     seek(&mut h, 20);
-    let dir = std::env::temp_dir().join(format!("facetrace-export-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = test_dir("export");
     for (what, name) in [
         (Export::Track, "track.csv"),
         (Export::Mesh, "face.obj"),
@@ -609,8 +613,7 @@ fn a_basis_slider_changes_the_3d_view() {
 fn every_kind_of_bad_file_shows_an_error_and_the_clip_stays() {
     let Some(mut h) = harness() else { return };
     wait_tracked(&mut h, 10);
-    let dir = std::env::temp_dir().join(format!("facetrace-app-bad-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = test_dir("app-bad");
     let png0 = {
         // A PNG that declares 0 x 0.
         let mut v = Vec::new();
@@ -689,8 +692,7 @@ fn harness_on_clip(
     if !have_gpu() {
         return None;
     }
-    let dir = std::env::temp_dir().join(format!("facetrace-{name}-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = test_dir(name);
     let clip = synth_clip(&dir, name, frames, distinct, size);
     let mut h = harness_with(AppOptions {
         video: Some(clip),
@@ -705,8 +707,7 @@ fn harness_on_clip(
 fn twenty_files_opened_faster_than_they_load_leave_the_last_one_shown() {
     let Some(mut h) = harness() else { return };
     wait_tracked(&mut h, 10);
-    let dir = std::env::temp_dir().join(format!("facetrace-twenty-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = test_dir("twenty");
     let clip = synth_clip(&dir, "clip.mp4", 40, 40, (320, 240));
     let mut last = None;
     for i in 0..20 {
@@ -796,8 +797,7 @@ impl egui::DroppedFile for Dropped {
 fn a_dropped_folder_of_10000_images_is_tracked_while_the_ui_answers() {
     let Some(mut h) = harness() else { return };
     wait_tracked(&mut h, 10);
-    let dir = std::env::temp_dir().join(format!("facetrace-10k-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = test_dir("10k");
     let mut png = Vec::new();
     image::RgbImage::from_pixel(32, 24, image::Rgb([90, 90, 90]))
         .write_to(&mut std::io::Cursor::new(&mut png), image::ImageFormat::Png)
@@ -848,8 +848,7 @@ fn a_frame_that_cannot_be_decoded_keeps_its_place_and_says_why() {
     if !have_gpu() {
         return;
     }
-    let dir = std::env::temp_dir().join(format!("facetrace-damaged-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = test_dir("damaged");
     let synth = Synth::new(SynthOptions {
         frames: 30,
         size: (320, 240),
@@ -873,7 +872,8 @@ fn a_frame_that_cannot_be_decoded_keeps_its_place_and_says_why() {
     let c = h.state().clip();
     assert_eq!(c.frames.len(), 30, "every frame keeps its place");
     assert_eq!(c.error, None, "damage is not an error that ends the clip");
-    assert_eq!(c.damage_spans(), vec![10..11]);
+    assert_eq!(c.damage_spans(), std::slice::from_ref(&(10..11)));
+    assert_eq!(c.damaged(), 1);
     assert!(c.frames[10].damage.as_deref().unwrap().contains("f10.png"));
     // After the gap the face is found again by detection.
     assert!(c.frames[11].track.shape.is_some() && c.frames[11].track.detected);

@@ -124,6 +124,10 @@ pub struct Clip {
     pub tracking_done: bool,
     /// Why tracking stopped early (open or decode error), if it did.
     pub error: Option<String>,
+    /// Frames with a face found (counted as they come: read on every UI frame).
+    tracked: usize,
+    /// The runs of frames that could not be decoded, in order.
+    damage: Vec<std::ops::Range<usize>>,
 }
 
 impl Clip {
@@ -147,6 +151,8 @@ impl Clip {
             images: ImageCache::new(image_budget_bytes),
             tracking_done: false,
             error: None,
+            tracked: 0,
+            damage: Vec::new(),
         }
     }
 
@@ -156,6 +162,7 @@ impl Clip {
             self.camera = r.camera;
         }
         let index = self.frames.len();
+        self.tracked += r.track.shape.is_some() as usize;
         self.fits[0].frames.push(FitOutcome {
             fit: r.fit,
             error: r.fit_error,
@@ -175,6 +182,10 @@ impl Clip {
     /// Takes in a frame the source could not decode: it stays in its place, lost, with why.
     pub fn push_damaged(&mut self, timestamp_s: f64, reason: String) {
         let index = self.frames.len();
+        match self.damage.last_mut() {
+            Some(run) if run.end == index => run.end += 1,
+            _ => self.damage.push(index..index + 1),
+        }
         self.fits[0].frames.push(FitOutcome::default());
         self.images.mark_failed(index, reason.clone());
         self.frames.push(FrameRecord {
@@ -188,15 +199,13 @@ impl Clip {
     }
 
     /// The runs of frames that could not be decoded.
-    pub fn damage_spans(&self) -> Vec<std::ops::Range<usize>> {
-        let mut spans: Vec<std::ops::Range<usize>> = Vec::new();
-        for f in self.frames.iter().filter(|f| f.damage.is_some()) {
-            match spans.last_mut() {
-                Some(s) if s.end == f.index => s.end += 1,
-                _ => spans.push(f.index..f.index + 1),
-            }
-        }
-        spans
+    pub fn damage_spans(&self) -> &[std::ops::Range<usize>] {
+        &self.damage
+    }
+
+    /// Frames that could not be decoded.
+    pub fn damaged(&self) -> usize {
+        self.damage.iter().map(|r| r.len()).sum()
     }
 
     /// The camera of the fits: the tracking's, or one from the frame size before it is known.
@@ -238,10 +247,7 @@ impl Clip {
 
     /// Frames with a face found.
     pub fn tracked(&self) -> usize {
-        self.frames
-            .iter()
-            .filter(|f| f.track.shape.is_some())
-            .count()
+        self.tracked
     }
 
     /// Tracking progress in 0..=1 when the frame count is known.

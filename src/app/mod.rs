@@ -583,7 +583,7 @@ impl App {
             } else {
                 ui.label(format!("{frames} frames tracked"));
             }
-            let damaged = c.frames.iter().filter(|f| f.damage.is_some()).count();
+            let damaged = c.damaged();
             if damaged > 0 {
                 ui.colored_label(
                     egui::Color32::from_rgb(240, 160, 60),

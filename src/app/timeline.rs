@@ -134,8 +134,8 @@ pub fn ui(
         // Frames that could not be decoded, as red marks under the slider's track.
         let track = response.rect;
         let width = ui.spacing().slider_width;
+        let x = |i: usize| track.left() + width * i as f32 / max.max(1) as f32;
         for span in clip.damage_spans() {
-            let x = |i: usize| track.left() + width * i as f32 / max.max(1) as f32;
             let mark = egui::Rect::from_min_max(
                 egui::pos2(x(span.start), track.bottom() - 3.0),
                 egui::pos2(x(span.end).max(x(span.start) + 1.0), track.bottom()),

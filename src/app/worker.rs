@@ -160,13 +160,7 @@ pub fn build_bases(
     let what = source.label();
     Task::spawn("nrsfm", wake, move |rep| {
         let frames = shapes.iter().flatten().count();
-        // Each method's least frames for m bases (bases::factorize_with).
-        let bases = match method {
-            Method::Paper => OWN_BASES
-                .min(bases::PAPER_MAX_BASES)
-                .min((frames / 3).saturating_sub(1)),
-            Method::Robust => OWN_BASES.min(frames.saturating_sub(2)),
-        };
+        let bases = OWN_BASES.min(bases::most_bases(method, frames));
         let options = bases::Options {
             camera: Some(camera),
             cancel: rep.cancel_flag().into(),

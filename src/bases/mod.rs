@@ -303,6 +303,15 @@ pub fn factorize(
     factorize_with(w, bases, method, &Options::default(), progress)
 }
 
+/// The most bases `method` can factorise from `frames` frames: the caps and frame counts
+/// [`factorize_with`] checks, turned around.
+pub fn most_bases(method: Method, frames: usize) -> usize {
+    match method {
+        Method::Paper => PAPER_MAX_BASES.min((frames / 3).saturating_sub(1)),
+        Method::Robust => ROBUST_MAX_BASES.min(frames.saturating_sub(2)),
+    }
+}
+
 /// Builds `bases` deformation bases (m) and the mean shape from W by `method`.
 ///
 /// Errors, before any work: m above the method's cap ([`PAPER_MAX_BASES`],
