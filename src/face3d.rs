@@ -222,6 +222,23 @@ impl FaceModel3d {
         FaceModel3d::from_bytes_named(&bytes, path)
     }
 
+    /// Reads the model file at `path`, or the embedded [`default_model`] without one.
+    pub fn load_or_default(path: Option<&Path>) -> Result<FaceModel3d> {
+        path.map_or_else(|| Ok(default_model()), FaceModel3d::load)
+    }
+
+    /// Checks that a fit may use the first `k` bases.
+    pub fn check_k(&self, k: usize) -> Result<()> {
+        if k > self.num_bases() {
+            return Err(Error::Invalid(format!(
+                "k = {k}: the 3D model has only {} bases ({})",
+                self.num_bases(),
+                self.provenance
+            )));
+        }
+        Ok(())
+    }
+
     /// Consistency that the type cannot express: one variance per basis, all numbers finite,
     /// variances not negative, a mean shape with extent.
     fn validate(&self, name: &Path) -> Result<()> {

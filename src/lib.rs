@@ -33,12 +33,11 @@
 //!     });
 //!     true
 //! })?;
-//! // Build the clip's own bases from its track (robust NRSfM, 20 bases).
-//! let w = bases::Measurements::from_shapes(&shapes)?;
-//! let own = bases::factorize_with(&w, 20, bases::Method::Robust, &Default::default(), &mut |_| {})?;
-//! // Fit every frame with them.
+//! // Build the clip's own bases from its track (robust NRSfM, 20 bases, corrected for
+//! // perspective with the clip's camera), then fit every frame with them.
 //! let camera = facetrace::camera::Camera::from_frame_size(source.size().0, source.size().1);
-//! let fits = fit::sequence(&own.model, &camera, &shapes, 20, &Default::default())?;
+//! let own = bases::Recipe::default().model(&shapes, 20, "clip.mp4's track", Some(camera))?;
+//! let fits = fit::sequence(&own, &camera, &shapes, 20, &Default::default())?;
 //! // Export one frame's face as a mesh.
 //! if let (Some(f), Some(s)) = (&fits.frames[0], &shapes[0]) {
 //!     let frame = source.frame_at(0)?;

@@ -213,6 +213,52 @@ impl RunSummary {
     }
 }
 
+/// Counts and per-stage time sums over a run, fed every [`Item`] the run hands over.
+#[derive(Clone, Debug, Default)]
+pub struct Tally {
+    /// Frames decoded (the per-frame times are over these).
+    pub frames: usize,
+    /// Frames that could not be decoded.
+    pub damaged: usize,
+    pub tracked: usize,
+    /// Face detections: the first frame and every re-detection.
+    pub detections: usize,
+    pub fit_failures: usize,
+    pub times: Times,
+}
+
+impl Tally {
+    pub fn add(&mut self, item: &Item<'_>) {
+        let Item::Frame(_, r) = item else {
+            self.damaged += 1;
+            return;
+        };
+        self.frames += 1;
+        self.tracked += r.track.shape.is_some() as usize;
+        self.detections += r.track.detected as usize;
+        self.fit_failures += r.fit_error.is_some() as usize;
+        self.times.decode_ms += r.times.decode_ms;
+        self.times.detect_ms += r.times.detect_ms;
+        self.times.asm_ms += r.times.asm_ms;
+        self.times.fit_ms += r.times.fit_ms;
+    }
+
+    /// Every frame of the run, decoded or not.
+    pub fn total(&self) -> usize {
+        self.frames + self.damaged
+    }
+
+    /// Frames per second of a stage that took `ms` in all over the decoded frames.
+    pub fn fps(&self, ms: f64) -> f64 {
+        self.frames as f64 / (ms / 1e3).max(1e-9)
+    }
+
+    /// Frames per second of tracking (detection and landmark search), decode excluded.
+    pub fn fps_track(&self) -> f64 {
+        self.fps(self.times.detect_ms + self.times.asm_ms)
+    }
+}
+
 /// Runs the pipeline over `source` from its current position, at most `max_frames` frames
 /// (damaged ones included), handing each frame, or each frame lost to damage, to `on_item`
 /// (which returns false to stop). Damage does not stop the run: the tracker treats the gap as a

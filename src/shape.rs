@@ -259,6 +259,31 @@ pub fn read_pts(path: &Path) -> Result<Shape> {
     parse_pts(&text, path)
 }
 
+/// The `.pts` files of one folder (not its subfolders), sorted; an error when there are none.
+pub fn list_pts(dir: &Path) -> Result<Vec<std::path::PathBuf>> {
+    let mut pts: Vec<_> = std::fs::read_dir(dir)
+        .map_err(|e| Error::io(dir, e))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "pts"))
+        .collect();
+    if pts.is_empty() {
+        return Err(Error::Invalid(format!("{}: no .pts files", dir.display())));
+    }
+    pts.sort();
+    Ok(pts)
+}
+
+/// The shapes of every `.pts` file of these folders ([`list_pts`]), folder by folder.
+pub fn read_pts_dirs(dirs: &[std::path::PathBuf]) -> Result<Vec<Shape>> {
+    let mut shapes = Vec::new();
+    for dir in dirs {
+        for p in list_pts(dir)? {
+            shapes.push(read_pts(&p)?);
+        }
+    }
+    Ok(shapes)
+}
+
 /// Parses the text of a `.pts` file; `path` only names the input in errors.
 pub fn parse_pts(text: &str, path: &Path) -> Result<Shape> {
     let err = |line: usize, msg: String| Error::Pts {

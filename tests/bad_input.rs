@@ -701,7 +701,12 @@ fn the_cli_reports_bad_files_without_panicking() {
         ),
         (vec![s("landmarks"), p(&huge_png)], &huge_png),
         (
-            vec![s("landmarks"), p(&huge_png), s("--model"), p(&bad_model)],
+            vec![
+                s("landmarks"),
+                p(&huge_png),
+                s("--asm-model"),
+                p(&bad_model),
+            ],
             &bad_model,
         ),
         (
@@ -814,8 +819,9 @@ fn damaged_clips_are_tracked_past_the_damage() {
         // detected afresh and fitted cold (its fit does not start from the pose before).
         let mut source = video::open(&clip).unwrap();
         let mut pipeline = Pipeline::with_fit(face3d::default_model(), 10);
-        let (mut order, mut after_gap, mut tracked) = (Vec::new(), false, 0);
+        let (mut order, mut after_gap, mut tally) = (Vec::new(), false, pipeline::Tally::default());
         let summary = pipeline::run(source.as_mut(), &mut pipeline, None, &mut |item| {
+            tally.add(&item);
             match item {
                 Item::Frame(f, r) => {
                     order.push(f.index);
@@ -826,7 +832,6 @@ fn damaged_clips_are_tracked_past_the_damage() {
                             f.index
                         );
                     }
-                    tracked += r.track.shape.is_some() as usize;
                     after_gap = false;
                 }
                 Item::Damaged { index, reason, .. } => {
@@ -849,7 +854,8 @@ fn damaged_clips_are_tracked_past_the_damage() {
         assert!(summary.error.is_none());
         // Every readable frame is tracked: the frames an H.264 decoder conceals after a lost
         // reference are readable too, if a little smeared.
-        assert_eq!(tracked, CLIP - lost.len(), "{name}");
+        assert_eq!(tally.tracked, CLIP - lost.len(), "{name}");
+        assert_eq!(tally.damaged, lost.len(), "{name}");
 
         // The command line: exit 0, a row per frame, the lost ones with success = 0 and why.
         let out = dir.join(format!("{name}.csv"));

@@ -4,7 +4,7 @@
 use facetrace::eval::meanface::{embedded, moved_frame};
 use facetrace::eval::metrics::nme;
 use facetrace::io::track_csv::{parse_track, FitColumns, TrackWriter};
-use facetrace::pipeline::{run, Item, Pipeline};
+use facetrace::pipeline::{run, Item, Pipeline, Tally};
 use glam::Vec2;
 use std::path::Path;
 
@@ -31,7 +31,9 @@ fn clip_is_decoded_tracked_fitted_and_written() {
     let mut pipeline = Pipeline::with_fit(facetrace::face3d::default_model(), k);
     let mut writer = TrackWriter::new(Vec::new(), Some(k)).unwrap();
     let mut results = Vec::new();
+    let mut tally = Tally::default();
     let summary = run(source.as_mut(), &mut pipeline, None, &mut |item| {
+        tally.add(&item);
         let Item::Frame(_, r) = item else {
             panic!("every frame decodes");
         };
@@ -51,6 +53,17 @@ fn clip_is_decoded_tracked_fitted_and_written() {
     .unwrap();
     assert_eq!(summary.frames, 30);
     assert!(summary.error.is_none());
+    assert_eq!(
+        (
+            tally.total(),
+            tally.damaged,
+            tally.tracked,
+            tally.detections
+        ),
+        (30, 0, 30, 1)
+    );
+    assert_eq!(tally.fit_failures, 0);
+    assert!(tally.times.asm_ms > 0.0 && tally.fps_track() > 0.0);
     for (r, truth) in results.iter().zip(&truths) {
         let found = r.track.shape.expect("every frame shows the face");
         assert!(

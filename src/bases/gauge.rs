@@ -15,6 +15,40 @@ use super::rigid::rotation_from_rows;
 /// Nose tip, the point that must face the camera.
 const NOSE_TIP: usize = 30;
 
+/// A factorisation's description while its gauge is fixed: shapes flat and point-major (x, y, z
+/// of each point in turn), the bases the columns of a dim x m matrix.
+struct Description {
+    mean: Vec<f64>,
+    bases: DMatrix<f64>,
+    variances: Vec<f64>,
+    /// Per frame, one coefficient per basis.
+    coeffs: Vec<Vec<f64>>,
+    rotations: Vec<DMat3>,
+    scales: Vec<f64>,
+}
+
+impl Description {
+    fn basis(&self, k: usize) -> &[f64] {
+        let dim = self.bases.nrows();
+        &self.bases.as_slice()[k * dim..(k + 1) * dim]
+    }
+
+    /// Point `j` of frame `f`'s shape, S₀ + Σ pₖ Sₖ.
+    fn point(&self, f: usize, j: usize) -> DVec3 {
+        let mut p = point(&self.mean, j);
+        for (k, &zk) in self.coeffs[f].iter().enumerate() {
+            p += zk * point(self.basis(k), j);
+        }
+        p
+    }
+}
+
+/// Point `j` of a flat point-major shape.
+fn point(s: &[f64], j: usize) -> DVec3 {
+    DVec3::new(s[3 * j], s[3 * j + 1], s[3 * j + 2])
+}
+
+/// Fixes the gauge of `raw`, step by step, and describes the result in `diag`.
 pub(super) fn finish(
     w: &Measurements,
     raw: RawFit,
@@ -22,14 +56,78 @@ pub(super) fn finish(
     opts: &Options,
     mut diag: Diagnostics,
 ) -> Result<Reconstruction> {
+    let mut d = principal_axes(&raw);
+    // The paper's method keeps its bases as factorised, as the paper does (its null-space
+    // completion's bases are far from real deformations, e3D 0.3–0.7 on ICT, so their turns are
+    // not small and the first-order hand-over of the anchor fails).
+    if opts.skull_anchor && method == Method::Robust && !d.variances.is_empty() {
+        let turn_deg = anchor(&mut d)?;
+        diag.notes.push(format!(
+            "skull anchor: the bases' turn of the skull points, {turn_deg:.2}° RMS over the \
+             frames, moved into the frames' rotations"
+        ));
+    }
+    diag.reflected = orient(&mut d)?;
+    metric_scale(&mut d, opts.eye_distance_cm)?;
+    describe(&d, w, &mut diag);
+    let finite = d.mean.iter().all(|x| x.is_finite())
+        && d.bases.iter().all(|x| x.is_finite())
+        && d.coeffs.iter().all(|z| z.iter().all(|x| x.is_finite()))
+        && d.scales.iter().all(|s| s.is_finite())
+        && d.variances.iter().all(|v| v.is_finite());
+    if !finite {
+        return Err(Error::Numeric {
+            stage: "nrsfm",
+            msg: format!("the {method} method produced non-finite numbers"),
+        });
+    }
+    let m = d.variances.len();
+    let provenance = if opts.provenance.is_empty() {
+        format!(
+            "facetrace nrsfm {} method, {} bases, {} frames",
+            method.name(),
+            m,
+            d.rotations.len()
+        )
+    } else {
+        opts.provenance.clone()
+    };
+    let to_shape = |s: &[f64]| -> [Vec3; N_POINTS] {
+        let mut out = [Vec3::ZERO; N_POINTS];
+        for (o, p) in out.iter_mut().zip(s.chunks_exact(3)) {
+            *o = Vec3::new(p[0] as f32, p[1] as f32, p[2] as f32);
+        }
+        out
+    };
+    Ok(Reconstruction {
+        model: FaceModel3d {
+            mean: to_shape(&d.mean),
+            bases: (0..m).map(|k| to_shape(d.basis(k))).collect(),
+            variances: d.variances.iter().map(|&v| v as f32).collect(),
+            provenance,
+        },
+        method,
+        frames: w.frames.clone(),
+        rotations: d.rotations.iter().map(|r| r.as_mat3()).collect(),
+        scales: d.scales.iter().map(|&s| s as f32).collect(),
+        coefficients: d
+            .coeffs
+            .iter()
+            .map(|z| z.iter().map(|&x| x as f32).collect())
+            .collect(),
+        diagnostics: diag,
+    })
+}
+
+/// Step 1: the mean of the per-frame shapes becomes S₀; the bases become the principal axes of
+/// the shapes' spread about it (covariance of the coefficients, plus the EM posterior's),
+/// ordered by variance, of unit norm.
+fn principal_axes(raw: &RawFit) -> Description {
     let frames = raw.rotations.len();
     let m = raw.bases.len();
     let dim = 3 * N_POINTS;
     let flat =
         |s: &[DVec3; N_POINTS]| -> Vec<f64> { s.iter().flat_map(|p| p.to_array()).collect() };
-
-    // 1. The mean of the per-frame shapes becomes S₀; the bases become the principal axes of
-    //    the shapes' spread about it (covariance of the coefficients, plus the EM posterior's).
     let mut zbar = vec![0.0; m];
     for z in &raw.coeffs {
         for (a, b) in zbar.iter_mut().zip(z) {
@@ -63,7 +161,7 @@ pub(super) fn finish(
             v[(i, k)] = x;
         }
     }
-    let (mut bases_flat, mut variances, coeff_map) = if m > 0 {
+    let (bases, variances, coeff_map) = if m > 0 {
         let qr = v.clone().qr();
         let (q, r) = (qr.q(), qr.r());
         let inner = &r * &cov * r.transpose();
@@ -82,7 +180,7 @@ pub(super) fn finish(
     } else {
         (DMatrix::zeros(dim, 0), Vec::new(), DMatrix::zeros(0, 0))
     };
-    let mut coeffs: Vec<Vec<f64>> = raw
+    let coeffs = raw
         .coeffs
         .iter()
         .map(|z| {
@@ -90,188 +188,132 @@ pub(super) fn finish(
             (&coeff_map * dz).iter().copied().collect()
         })
         .collect();
+    Description {
+        mean,
+        bases,
+        variances,
+        coeffs,
+        rotations: raw.rotations.clone(),
+        scales: raw.scales.clone(),
+    }
+}
 
-    // 1b. The skull anchor (`Options::skull_anchor`): each basis loses the turn it gives the
-    //     skull points, and each frame's rotation takes up its coefficients' share of those
-    //     turns, so that to first order the frames' shapes in the camera stay where they were.
-    //     Basis by basis, so that the first k bases and a rotation reach the same shapes as
-    //     before for every k; each is scaled back to unit norm. The paper's method keeps its
-    //     bases as factorised, as the paper does (its null-space completion's bases are far
-    //     from real deformations, e3D 0.3–0.7 on ICT, so their turns are not small and the
-    //     first-order hand-over fails).
-    let raw_rotations: Vec<DMat3> = if opts.skull_anchor && method == Method::Robust && m > 0 {
-        let turns = anchor_on_skull(&mean, &mut bases_flat)?;
-        let mut total_sq = 0.0;
-        let rotations = raw
-            .rotations
-            .iter()
-            .zip(&coeffs)
-            .map(|(r, p)| {
-                let omega: DVec3 = turns.iter().zip(p).map(|(w, p)| *w * *p).sum();
-                total_sq += omega.length_squared();
-                match omega.try_normalize() {
-                    Some(axis) => *r * DMat3::from_axis_angle(axis, omega.length()),
-                    None => *r,
-                }
-            })
-            .collect();
-        for k in 0..m {
-            let norm = bases_flat.column(k).norm();
-            if norm > 0.0 {
-                bases_flat.column_mut(k).unscale_mut(norm);
-                variances[k] *= norm * norm;
-                coeffs.iter_mut().for_each(|p| p[k] *= norm);
-            }
+/// Step 2, the skull anchor ([`Options::skull_anchor`]): each basis loses the turn it gives the
+/// skull points, and each frame's rotation takes up its coefficients' share of those turns, so
+/// that to first order the frames' shapes in the camera stay where they were. Basis by basis,
+/// so that the first k bases and a rotation reach the same shapes as before for every k; each
+/// is scaled back to unit norm. Returns the RMS turn moved into the rotations, degrees.
+fn anchor(d: &mut Description) -> Result<f64> {
+    let turns = anchor_on_skull(&d.mean, &mut d.bases)?;
+    let mut total_sq = 0.0;
+    for (r, p) in d.rotations.iter_mut().zip(&d.coeffs) {
+        let omega: DVec3 = turns.iter().zip(p).map(|(w, p)| *w * *p).sum();
+        total_sq += omega.length_squared();
+        if let Some(axis) = omega.try_normalize() {
+            *r *= DMat3::from_axis_angle(axis, omega.length());
         }
-        diag.notes.push(format!(
-            "skull anchor: the bases' turn of the skull points, {:.2}° RMS over the frames, \
-             moved into the frames' rotations",
-            (total_sq / frames.max(1) as f64).sqrt().to_degrees()
-        ));
-        rotations
-    } else {
-        raw.rotations.clone()
-    };
+    }
+    for k in 0..d.variances.len() {
+        let norm = d.bases.column(k).norm();
+        if norm > 0.0 {
+            d.bases.column_mut(k).unscale_mut(norm);
+            d.variances[k] *= norm * norm;
+            d.coeffs.iter_mut().for_each(|p| p[k] *= norm);
+        }
+    }
+    Ok((total_sq / d.rotations.len().max(1) as f64)
+        .sqrt()
+        .to_degrees())
+}
 
-    // 2. Orientation, the canonical upright frontal frame (see [`face_axes`]).
-    let pt = |s: &[f64], j: usize| DVec3::new(s[3 * j], s[3 * j + 1], s[3 * j + 2]);
-    let (x_axis, y_axis) = face_axes(&mean)?;
+/// Steps 3 and 4: the canonical upright frontal frame (see [`face_axes`]), then the depth
+/// reflection: after turning, the nose tip must be nearer the camera than the face's centroid
+/// (which is the origin). Returns whether the model was reflected.
+fn orient(d: &mut Description) -> Result<bool> {
+    let (x_axis, y_axis) = face_axes(&d.mean)?;
     let c = rotation_from_rows(x_axis, y_axis);
-    // 3. The depth reflection: after turning, the nose tip must be nearer the camera than the
-    //    face's centroid (which is the origin).
-    let reflect = (c * pt(&mean, NOSE_TIP)).z > 0.0;
-    diag.reflected = reflect;
-    let d = if reflect {
+    let reflect = (c * point(&d.mean, NOSE_TIP)).z > 0.0;
+    let flip = if reflect {
         DMat3::from_diagonal(DVec3::new(1.0, 1.0, -1.0))
     } else {
         DMat3::IDENTITY
     };
-    let t = d * c; // model-space change: p' = T p
+    let t = flip * c; // model-space change: p' = T p
     let apply = |s: &mut [f64]| {
         for p in s.chunks_exact_mut(3) {
             let q = t * DVec3::new(p[0], p[1], p[2]);
             p.copy_from_slice(&q.to_array());
         }
     };
-    apply(&mut mean);
-    let mut bases: Vec<Vec<f64>> = (0..m)
-        .map(|k| bases_flat.column(k).iter().copied().collect())
-        .collect();
-    for b in bases.iter_mut() {
-        apply(b);
-    }
+    apply(&mut d.mean);
+    apply(d.bases.as_mut_slice());
     // W_f = s R P S = s (R Tᵀ)(T P S): the camera rows follow with T's inverse (its transpose,
     // as T is orthogonal). The third row is rebuilt so that each stays a proper rotation.
-    let rotations: Vec<DMat3> = raw_rotations
-        .iter()
-        .map(|r| {
-            let rt = *r * t.transpose();
-            rotation_from_rows(rt.row(0), rt.row(1))
-        })
-        .collect();
-
-    // 4. Metric scale: mean outer-eye-corner distance over the frames.
-    let mut eye = 0.0;
-    for z in &coeffs {
-        let mut a = pt(&mean, OUTER_EYE_CORNERS.0);
-        let mut b = pt(&mean, OUTER_EYE_CORNERS.1);
-        for (k, &zk) in z.iter().enumerate() {
-            a += zk * pt(&bases[k], OUTER_EYE_CORNERS.0);
-            b += zk * pt(&bases[k], OUTER_EYE_CORNERS.1);
-        }
-        eye += a.distance(b) / frames as f64;
+    for r in d.rotations.iter_mut() {
+        let rt = *r * t.transpose();
+        *r = rotation_from_rows(rt.row(0), rt.row(1));
     }
+    Ok(reflect)
+}
+
+/// Step 5, metric scale: the mean outer-eye-corner distance over the frames becomes
+/// `eye_distance_cm`.
+fn metric_scale(d: &mut Description, eye_distance_cm: f64) -> Result<()> {
+    let frames = d.rotations.len();
+    let (a, b) = OUTER_EYE_CORNERS;
+    let eye = (0..frames)
+        .map(|f| d.point(f, a).distance(d.point(f, b)) / frames as f64)
+        .sum::<f64>();
     if !(eye.is_finite() && eye > 0.0) {
         return Err(Error::Numeric {
             stage: "nrsfm",
             msg: format!("the reconstructed eye-corner distance is {eye}"),
         });
     }
-    let k = opts.eye_distance_cm / eye;
-    mean.iter_mut().for_each(|x| *x *= k);
-    for z in coeffs.iter_mut() {
+    let k = eye_distance_cm / eye;
+    d.mean.iter_mut().for_each(|x| *x *= k);
+    for z in d.coeffs.iter_mut() {
         z.iter_mut().for_each(|x| *x *= k);
     }
-    let variances: Vec<f64> = variances.iter().map(|v| v * k * k).collect();
-    let scales: Vec<f64> = raw.scales.iter().map(|s| s / k).collect();
+    d.variances.iter_mut().for_each(|v| *v = *v * k * k);
+    d.scales.iter_mut().for_each(|s| *s /= k);
+    Ok(())
+}
 
-    // Diagnostics on the final description.
-    let total: f64 = variances.iter().sum();
-    diag.variance_share = variances
+/// The diagnostics of the final description: each basis's share of the variance, the notes of
+/// [`degenerate`], and the reprojection RMS against W.
+fn describe(d: &Description, w: &Measurements, diag: &mut Diagnostics) {
+    let frames = d.rotations.len();
+    let total: f64 = d.variances.iter().sum();
+    diag.variance_share = d
+        .variances
         .iter()
         .map(|v| if total > 0.0 { v / total } else { 0.0 })
         .collect();
-    let mean_scale2 = scales.iter().map(|s| s * s).sum::<f64>() / frames.max(1) as f64;
+    let mean_scale2 = d.scales.iter().map(|s| s * s).sum::<f64>() / frames.max(1) as f64;
+    let bases: Vec<Vec<f64>> = (0..d.variances.len())
+        .map(|k| d.basis(k).to_vec())
+        .collect();
     diag.notes.extend(degenerate(
-        &mean,
+        &d.mean,
         &bases,
-        &variances,
+        &d.variances,
         mean_scale2,
         &diag.singular_values,
         frames,
     ));
     let mut sq = 0.0;
     for f in 0..frames {
-        let obs = w.frame(f);
-        let r = rotations[f];
+        let r = d.rotations[f];
         let (r1, r2) = (r.row(0), r.row(1));
-        for (j, o) in obs.iter().enumerate() {
-            let mut p = pt(&mean, j);
-            for (kk, &zk) in coeffs[f].iter().enumerate() {
-                p += zk * pt(&bases[kk], j);
-            }
-            let du = o.x - scales[f] * r1.dot(p);
-            let dv = o.y - scales[f] * r2.dot(p);
+        for (j, o) in w.frame(f).iter().enumerate() {
+            let p = d.point(f, j);
+            let du = o.x - d.scales[f] * r1.dot(p);
+            let dv = o.y - d.scales[f] * r2.dot(p);
             sq += du * du + dv * dv;
         }
     }
     diag.reprojection_rms_px = (sq / (frames * N_POINTS) as f64).sqrt();
-
-    let to_shape = |s: &[f64]| -> [Vec3; N_POINTS] {
-        let mut out = [Vec3::ZERO; N_POINTS];
-        for (o, p) in out.iter_mut().zip(s.chunks_exact(3)) {
-            *o = Vec3::new(p[0] as f32, p[1] as f32, p[2] as f32);
-        }
-        out
-    };
-    let finite = mean.iter().all(|x| x.is_finite())
-        && bases.iter().all(|b| b.iter().all(|x| x.is_finite()))
-        && coeffs.iter().all(|z| z.iter().all(|x| x.is_finite()))
-        && scales.iter().all(|s| s.is_finite())
-        && variances.iter().all(|v| v.is_finite());
-    if !finite {
-        return Err(Error::Numeric {
-            stage: "nrsfm",
-            msg: format!("the {method} method produced non-finite numbers"),
-        });
-    }
-    let provenance = if opts.provenance.is_empty() {
-        format!(
-            "facetrace nrsfm {} method, {} bases, {} frames",
-            method.name(),
-            m,
-            frames
-        )
-    } else {
-        opts.provenance.clone()
-    };
-    Ok(Reconstruction {
-        model: FaceModel3d {
-            mean: to_shape(&mean),
-            bases: bases.iter().map(|b| to_shape(b)).collect(),
-            variances: variances.iter().map(|&v| v as f32).collect(),
-            provenance,
-        },
-        method,
-        frames: w.frames.clone(),
-        rotations: rotations.iter().map(|r| r.as_mat3()).collect(),
-        scales: scales.iter().map(|&s| s as f32).collect(),
-        coefficients: coeffs
-            .iter()
-            .map(|z| z.iter().map(|&x| x as f32).collect())
-            .collect(),
-        diagnostics: diag,
-    })
 }
 
 /// A shape whose third extent (singular value of its centred points) is below this share of its

@@ -6,14 +6,14 @@
 //! `W = M B` (2F x 68) with rank at most 3(m + 1).
 //!
 //! Two methods, chosen by [`Method`]:
-//! - [`Method::Paper`]: the paper's closed form ([`paper`]). Rank-3(m+1) SVD, the corrective
+//! - [`Method::Paper`]: the paper's closed form (`bases/paper.rs`). Rank-3(m+1) SVD, the corrective
 //!   matrix G from the rotation constraints `|i|² = |j|²`, `i·j = 0` by least squares (past
 //!   its rotation triple as [`PaperCompletion`] says), then `B = G⁻¹ B̃`. Its failure modes are
 //!   reported in [`Diagnostics`].
 //! - [`Method::Robust`]: a rigid Tomasi–Kanade start, then EM on a probabilistic PCA shape
-//!   model with orthonormal rotations ([`robust`], after Torresani, Hertzmann & Bregler 2008).
+//!   model with orthonormal rotations (`bases/robust.rs`, after Torresani, Hertzmann & Bregler 2008).
 //!
-//! Both end the same way ([`gauge`]): bases ordered by the variance they explain, each of unit
+//! Both end the same way (`bases/gauge.rs`): bases ordered by the variance they explain, each of unit
 //! norm with its coefficient variance kept; S₀ in an upright frontal frame (x = 0 its plane of
 //! left-right symmetry, x toward image right; y down, in the plane of the eye and mouth corners,
 //! which faces the camera; the nose toward −z, resolving the depth reflection); metric scale
@@ -105,7 +105,7 @@ macro_rules! named {
 named!(Method, "method", Paper => "paper", Robust => "robust");
 
 /// How the paper's method completes the corrective matrix G past its rotation triple (see
-/// [`paper`]).
+/// `bases/paper.rs`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Default)]
 pub enum PaperCompletion {
     /// The frames' rotations from the triple, then the coefficient series and the shapes by
@@ -197,7 +197,7 @@ pub struct Options {
     /// Provenance text for the model; empty for a generic one naming the method and data size.
     pub provenance: String,
     /// The camera the measurements were taken with. With one, W is corrected for perspective
-    /// and factorised again, `perspective_passes` times ([`perspective`]); without one (the
+    /// and factorised again, `perspective_passes` times (`bases/perspective.rs`); without one (the
     /// paper), weak perspective is assumed throughout.
     pub camera: Option<Camera>,
     /// The most passes of the perspective correction when `camera` is given; they stop
@@ -475,6 +475,65 @@ pub fn factorize_shapes(
 ) -> Result<Reconstruction> {
     let w = Measurements::from_shapes(shapes)?;
     factorize(&w, bases, method, progress)
+}
+
+/// How a 3D model is made from 2D shapes, beyond the data and m: the method, and what is done
+/// to the data first (default: the robust method, neither mirror images nor the skull anchor,
+/// as the paper).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Recipe {
+    pub method: Method,
+    /// Add every shape's mirror image ([`with_mirror_images`]).
+    pub mirror: bool,
+    /// Anchor the bases on the skull points ([`Options::skull_anchor`]).
+    pub skull_anchor: bool,
+}
+
+impl Recipe {
+    /// The model with `m` bases factorised from `shapes` (lost frames `None`), corrected for
+    /// perspective with `camera` when given (mirrored about its principal point's column);
+    /// `what` names the data in the model's provenance.
+    pub fn model(
+        &self,
+        shapes: &[Option<Shape>],
+        m: usize,
+        what: &str,
+        camera: Option<Camera>,
+    ) -> Result<FaceModel3d> {
+        let mirrored;
+        let shapes = if self.mirror {
+            mirrored = with_mirror_images(shapes, camera.map(|c| c.cx));
+            &mirrored
+        } else {
+            shapes
+        };
+        let w = Measurements::from_shapes(shapes)?;
+        let opts = Options {
+            provenance: format!(
+                "NRSfM ({}{}{}{}) of {what}, {m} bases",
+                self.method,
+                if camera.is_some() {
+                    ", perspective-corrected"
+                } else {
+                    ""
+                },
+                if self.mirror {
+                    ", with mirror images"
+                } else {
+                    ""
+                },
+                if self.skull_anchor {
+                    ", skull-anchored"
+                } else {
+                    ""
+                }
+            ),
+            camera,
+            skull_anchor: self.skull_anchor,
+            ..Options::default()
+        };
+        Ok(factorize_with(&w, m, self.method, &opts, &mut |_| {})?.model)
+    }
 }
 
 /// The factorisation before the gauge is fixed: per-frame motion and a linear shape model.

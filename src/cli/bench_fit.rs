@@ -3,24 +3,22 @@
 //! through the default camera of a 640 x 480 frame, with 0.5 px landmark noise). One thread;
 //! build with `--release`.
 
-use super::fit_common::parse_list;
+use super::args::ModelArgs;
 use facetrace::camera::Camera;
 use facetrace::face3d::FaceModel3d;
 use facetrace::fit::{self, FitOptions, FrameFit};
 use facetrace::pose::Pose;
 use facetrace::shape::Shape;
 use glam::{Vec2, Vec3};
-use std::path::PathBuf;
 use std::time::Instant;
 
 #[derive(clap::Args)]
 pub struct Args {
-    /// A 3D model file (face3d format); default: the embedded model.
-    #[arg(long)]
-    pub bases: Option<PathBuf>,
+    #[command(flatten)]
+    pub model: ModelArgs,
     /// Numbers of bases to time.
-    #[arg(long, default_value = "0,5,10,20")]
-    pub k: String,
+    #[arg(long, value_delimiter = ',', default_value = "0,5,10,20")]
+    pub k: Vec<usize>,
     /// Frames in the sequence.
     #[arg(long, default_value_t = 2000)]
     pub frames: usize,
@@ -36,11 +34,8 @@ pub struct Args {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let ks: Vec<usize> = parse_list(&args.k, "--k")?;
-    let model = match &args.bases {
-        Some(p) => FaceModel3d::load(p)?,
-        None => facetrace::face3d::default_model(),
-    };
+    let ks = &args.k;
+    let model = args.model.load()?;
     let camera = Camera::from_frame_size(640, 480);
     let kmax = ks.iter().copied().max().unwrap_or(0).min(model.num_bases());
     let shapes = synthetic_sequence(&model, &camera, kmax, args.frames.max(2));
@@ -49,7 +44,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ..FitOptions::default()
     };
     let mut rows = Vec::new();
-    for &k in &ks {
+    for &k in ks {
         let mut best = f64::INFINITY;
         let mut iters = 0.0;
         let mut rms = 0.0;

@@ -13,7 +13,7 @@ pub struct Args {
     frames: usize,
     /// Number of bases m (generated and recovered).
     #[arg(long, default_value_t = 20)]
-    bases: usize,
+    m: usize,
     /// Method to time.
     #[arg(long, default_value = "robust")]
     method: Method,
@@ -32,7 +32,7 @@ pub struct Args {
 pub fn run(a: Args) -> anyhow::Result<()> {
     let model = default_model();
     let camera = a.perspective.then(|| Camera::from_frame_size(640, 480));
-    let syn = synthetic::sequence_seen_by(&model, a.frames, a.bases, a.noise, 42, camera.as_ref());
+    let syn = synthetic::sequence_seen_by(&model, a.frames, a.m, a.noise, 42, camera.as_ref());
     let opts = bases::Options {
         camera,
         ..bases::Options::default()
@@ -46,7 +46,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     for _ in 0..a.repeat.max(1) {
         let c = thread_cpu_ms();
         let t = std::time::Instant::now();
-        let rec = bases::factorize_with(&w, a.bases, a.method, &opts, &mut |_| {})?;
+        let rec = bases::factorize_with(&w, a.m, a.method, &opts, &mut |_| {})?;
         times.push(t.elapsed().as_secs_f64() * 1e3);
         if let (Some(c0), Some(c1)) = (c, thread_cpu_ms()) {
             cpu_times.push(c1 - c0);
@@ -72,7 +72,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             ""
         },
         a.frames,
-        a.bases,
+        a.m,
         a.noise,
         times[0],
         times[times.len() / 2],

@@ -1,12 +1,11 @@
 //! `facetrace build-bases`: 3D deformation bases from 2D landmarks (a track CSV or folders of
 //! `.pts` stills) by non-rigid structure from motion.
 
-use anyhow::Context;
 use facetrace::bases::{self, Measurements, Method, Options, PaperCompletion};
 use facetrace::camera::Camera;
 use facetrace::io::track_csv::read_track;
 use facetrace::pictures::chart::{LinePlot, Series};
-use facetrace::shape::read_pts;
+use facetrace::shape::read_pts_dirs;
 use std::path::{Path, PathBuf};
 
 #[derive(clap::Args)]
@@ -20,7 +19,7 @@ pub struct Args {
     pts: Vec<PathBuf>,
     /// Number of deformation bases m.
     #[arg(long, default_value_t = 20)]
-    bases: usize,
+    m: usize,
     /// `paper` (SVD + corrective matrix) or `robust` (rigid start + EM-PPCA).
     #[arg(long, default_value = "robust")]
     method: Method,
@@ -41,8 +40,8 @@ pub struct Args {
     /// Robust method: `on` anchors the bases on the skull points, so that the head's turn is
     /// the turn of those points (for landmarks fixed on the face, not silhouette contours; see
     /// `bases::Options::skull_anchor`); `off`: the bases as factorised, as in the paper.
-    #[arg(long, default_value = "off")]
-    skull_anchor: String,
+    #[arg(long, default_value = "off", value_parser = super::args::switch(), action = clap::ArgAction::Set)]
+    skull_anchor: bool,
     /// Focal length in pixels for --perspective.
     #[arg(long, requires = "perspective")]
     focal: Option<f32>,
@@ -88,23 +87,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             format!("the track {}{mirrored}", file_name(track)),
         )
     } else {
-        let mut shapes = Vec::new();
-        let mut files = 0;
-        for dir in &a.pts {
-            let mut paths: Vec<PathBuf> = std::fs::read_dir(dir)
-                .with_context(|| format!("{}: cannot list the folder", dir.display()))?
-                .filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| p.extension().is_some_and(|x| x == "pts"))
-                .collect();
-            paths.sort();
-            if paths.is_empty() {
-                anyhow::bail!("{}: no .pts files", dir.display());
-            }
-            for p in &paths {
-                shapes.push(Some(read_pts(p)?));
-            }
-            files += paths.len();
-        }
+        let shapes: Vec<_> = read_pts_dirs(&a.pts)?.into_iter().map(Some).collect();
+        let files = shapes.len();
         eprintln!(
             "{} faces from {} folders{}",
             files,
@@ -139,9 +123,9 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let completion = a.completion_flag();
     let provenance = a.provenance.clone().unwrap_or_else(|| {
         format!(
-            "built by `facetrace build-bases --method {}{completion} --bases {}` (non-rigid structure from motion) from {} ({} frames)",
+            "built by `facetrace build-bases --method {}{completion} --m {}` (non-rigid structure from motion) from {} ({} frames)",
             a.method,
-            a.bases,
+            a.m,
             source,
             w.num_frames()
         )
@@ -150,12 +134,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         max_iterations: a.max_iterations,
         provenance,
         camera,
-        skull_anchor: super::fit_common::on_off(&a.skull_anchor, "--skull-anchor")?,
+        skull_anchor: a.skull_anchor,
         paper_completion: a.completion,
         ..Options::default()
     };
     let mut last = String::new();
-    let rec = bases::factorize_with(&w, a.bases, a.method, &opts, &mut |p| {
+    let rec = bases::factorize_with(&w, a.m, a.method, &opts, &mut |p| {
         // One line per stage change; EM iterations overwrite each other.
         let key: String = p
             .stage
@@ -176,7 +160,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let out = serde_json::json!({
             "method": a.method.name(),
             "completion": (a.method == Method::Paper).then(|| a.completion.name()),
-            "bases": a.bases,
+            "m": a.m,
             "frames": w.num_frames(),
             "singular_values": sv,
             "rank": d.rank,
@@ -250,10 +234,10 @@ fn report(a: &Args, w: &Measurements, rec: &bases::Reconstruction, start: std::t
         println!("  {:2} {:12.4} {:8.5}{mark}", i + 1, s, cum);
     }
     println!(
-        "method {}{}  bases {}  frames {}",
+        "method {}{}  bases m = {}  frames {}",
         a.method,
         a.completion_flag(),
-        a.bases,
+        a.m,
         w.num_frames()
     );
     println!(
@@ -263,7 +247,7 @@ fn report(a: &Args, w: &Measurements, rec: &bases::Reconstruction, start: std::t
     if a.method == Method::Paper {
         println!(
             "G completion eigenvalues (first {} should be ~0, the next not): {}",
-            a.bases + 1,
+            a.m + 1,
             d.completion_eigenvalues
                 .iter()
                 .map(|v| format!("{v:.2e}"))

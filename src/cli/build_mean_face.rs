@@ -19,7 +19,7 @@ pub struct Args {
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     let faces = list_faces(&a.dirs)?;
-    let mut bar = super::progress::Progress::new("averaging");
+    let mut bar = super::progress::ProgressBar::new("averaging");
     let (img, shape) =
         facetrace::eval::meanface::build(&faces, a.size, a.radius, &mut |d, t| bar.update(d, t))?;
     img.save(&a.out)

@@ -2,11 +2,12 @@
 //! without the `gui` feature or a display): the whole method (detect, track, fit) on a
 //! synthetic talking head, scored against its exact truth.
 
+use super::args::{FitArgs, TrackerArgs};
 use super::synth::SynthArgs;
-use super::track::{damage_json, Tally, TrackerArgs};
+use super::track::{damage_json, print_tally};
 use facetrace::eval::synth::score::Scorecard;
 use facetrace::eval::synth::{Synth, SynthSource};
-use facetrace::pipeline::{FitStage, Item, Pipeline};
+use facetrace::pipeline::{Item, Pipeline, Tally};
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -17,11 +18,11 @@ pub struct Args {
     /// Basis count of the 3D fit.
     #[arg(long, default_value_t = 10)]
     k: usize,
-    /// Fit with this 3D model (face3d format) instead of the embedded one the head is made
-    /// from, e.g. bases built from this clip's own track. Its axes may differ from the truth's
-    /// by a fixed rotation, which the rotation error then includes.
-    #[arg(long)]
-    bases: Option<PathBuf>,
+    /// The fit (its --bases: e.g. bases built from this clip's own track instead of the
+    /// embedded model the head is made from; their axes may differ from the truth's by a fixed
+    /// rotation, which the rotation error then includes).
+    #[command(flatten)]
+    fit: FitArgs,
     #[command(flatten)]
     tracker: TrackerArgs,
     /// Write every frame with its landmarks drawn (PNG) into this folder.
@@ -54,20 +55,13 @@ fn memory_mb() -> Option<(f64, f64)> {
 pub fn run(a: Args) -> anyhow::Result<()> {
     let start = std::time::Instant::now();
     let synth = Arc::new(Synth::new(a.clip.options())?);
-    let model = match &a.bases {
-        Some(path) => facetrace::face3d::FaceModel3d::load(path)?,
+    let model = match &a.fit.model.bases {
+        Some(_) => a.fit.model.load()?,
         None => synth.model.clone(),
     };
-    if a.k > model.num_bases() {
-        anyhow::bail!(
-            "--k {}: the model has only {} bases",
-            a.k,
-            model.num_bases()
-        );
-    }
     let mut pipeline = Pipeline {
         tracker: a.tracker.tracker()?,
-        fit: Some(FitStage::new(model, a.k, Default::default(), None)),
+        fit: Some(a.fit.stage(model, a.k)?),
     };
     if let Some(d) = &a.out {
         std::fs::create_dir_all(d).map_err(|e| anyhow::anyhow!("{}: {e}", d.display()))?;
@@ -94,7 +88,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut score = Scorecard::default();
     let (mut rms, mut render_ms, mut first_frame_s) = (Vec::new(), 0.0, None);
     let mut rss_samples = Vec::new();
-    let mut bar = super::progress::Progress::new("demo");
+    let mut bar = super::progress::ProgressBar::new("demo");
     // Per-frame rows only when asked for: a long clip would otherwise grow them in memory.
     let mut errors_csv = a.errors.as_ref().map(|_| {
         String::from(
@@ -105,18 +99,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut source = SynthSource::new(synth.clone());
     let mut failure: Option<anyhow::Error> = None;
     let summary = facetrace::pipeline::run(&mut source, &mut pipeline, None, &mut |item| {
-        let (frame, r) = match item {
-            Item::Frame(frame, r) => (frame, r),
-            Item::Damaged { .. } => {
-                tally.damaged += 1;
-                return true;
-            }
+        tally.add(&item);
+        let Item::Frame(frame, r) = item else {
+            return true;
         };
         let t = frame.index;
         let truth = synth.truth(t);
         render_ms += r.times.decode_ms;
         first_frame_s.get_or_insert(start.elapsed().as_secs_f64());
-        tally.add(r);
         score.add(r, &truth);
         if let Some(csv) = errors_csv.as_mut() {
             let e = score.errors.last().copied().unwrap_or_default();
@@ -187,7 +177,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         println!("{j}");
         return Ok(());
     }
-    tally.print();
+    print_tally(&tally);
     println!(
         "landmarks against the truth: NME mean {:.2} %, median {:.2} %, p95 {:.2} %, failures (> 8 %) {:.1} %",
         100.0 * nme.mean,

@@ -2,10 +2,9 @@
 //! never saw) are projected through a known full-perspective camera with Gaussian landmark noise;
 //! each is fitted frame by frame, warm-started, and scored by pose error and e3D per k and λ.
 
-use super::fit_common::{
-    ict_nrsfm_model, ict_pca_model, nrsfm_model, on_off, parse_list, NrsfmChoices,
-};
+use super::args::{switch, ModelArgs};
 use anyhow::{bail, Context};
+use facetrace::bases::Recipe;
 use facetrace::eval::ict::{self, IctModel, Projection, SequenceConfig};
 use facetrace::eval::metrics;
 use facetrace::face3d::FaceModel3d;
@@ -19,14 +18,14 @@ pub struct Args {
     #[arg(long, default_value = "../shared/data/ict68/ict68.json")]
     pub ict: PathBuf,
     /// Numbers of bases to fit.
-    #[arg(long, default_value = "0,5,10,20")]
-    pub k: String,
+    #[arg(long, value_delimiter = ',', default_value = "0,5,10,20")]
+    pub k: Vec<usize>,
     /// Tikhonov weights λ (px²).
-    #[arg(long, default_value = "0,1")]
-    pub lambda: String,
+    #[arg(long, value_delimiter = ',', default_value = "0,1")]
+    pub lambda: Vec<f32>,
     /// Landmark noise levels σ, pixels per coordinate.
-    #[arg(long, default_value = "0,0.5,1,2")]
-    pub sigma: String,
+    #[arg(long, value_delimiter = ',', default_value = "0,0.5,1,2")]
+    pub sigma: Vec<f32>,
     /// Test sequences (people), each a different seed from the training people.
     #[arg(long, default_value_t = 3)]
     pub sequences: usize,
@@ -41,23 +40,23 @@ pub struct Args {
     /// the 3D truth of 20 other ICT people: an oracle-quality reference), `default` (the
     /// embedded model, from 300-W), `file` (the model of --bases). For all but `pca` the
     /// model's fixed axes rotation is calibrated on the first NRSfM training person.
-    #[arg(long, default_value = "own,nrsfm,pca")]
-    pub models: String,
+    #[arg(long, value_delimiter = ',', default_value = "own,nrsfm,pca")]
+    pub models: Vec<String>,
     /// NRSfM for `own` and `nrsfm`: `on` corrects for perspective with the known camera
     /// (`bases::Options::camera`), `off` assumes weak perspective as the paper does.
-    #[arg(long, default_value = "on")]
-    pub correction: String,
+    #[arg(long, default_value = "on", value_parser = switch(), action = clap::ArgAction::Set)]
+    pub correction: bool,
     /// NRSfM for `own` and `nrsfm`: `on` adds every 2D shape's mirror image (mirrored about
     /// the principal point's column), as the shipped model's build does; `off` does not.
-    #[arg(long, default_value = "on")]
-    pub mirror: String,
+    #[arg(long, default_value = "on", value_parser = switch(), action = clap::ArgAction::Set)]
+    pub mirror: bool,
     /// NRSfM for `own` and `nrsfm`: `on` anchors the bases on the skull points
     /// (`bases::Options::skull_anchor`), `off` leaves them as factorised (the paper).
-    #[arg(long, default_value = "off")]
-    pub skull_anchor: String,
-    /// A 3D model file (face3d format) for `--models file`.
-    #[arg(long)]
-    pub bases: Option<PathBuf>,
+    #[arg(long, default_value = "off", value_parser = switch(), action = clap::ArgAction::Set)]
+    pub skull_anchor: bool,
+    /// The model of `--models file`.
+    #[command(flatten)]
+    pub model: ModelArgs,
     /// Print one JSON object instead of the table.
     #[arg(long)]
     pub json: bool,
@@ -100,22 +99,19 @@ enum Source {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let ks: Vec<usize> = parse_list(&args.k, "--k")?;
-    let lambdas: Vec<f32> = parse_list(&args.lambda, "--lambda")?;
-    let sigmas: Vec<f32> = parse_list(&args.sigma, "--sigma")?;
-    let names: Vec<String> = parse_list(&args.models, "--models")?;
-    let correct = on_off(&args.correction, "--correction")?;
-    let choices = NrsfmChoices {
-        mirror: on_off(&args.mirror, "--mirror")?,
-        skull_anchor: on_off(&args.skull_anchor, "--skull-anchor")?,
-        ..NrsfmChoices::default()
+    let (ks, lambdas, sigmas, names) = (&args.k, &args.lambda, &args.sigma, &args.models);
+    let correct = args.correction;
+    let recipe = Recipe {
+        mirror: args.mirror,
+        skull_anchor: args.skull_anchor,
+        ..Recipe::default()
     };
     let ict_model = IctModel::load(&args.ict)?;
     // A model not built from 3D truth sits in its own axes (a factorisation fixes them only up
     // to a rotation). That fixed rotation is estimated from fits to a *training* person (never
     // a test one) whose true rotations are known; the PCA model is in ICT's axes already.
     let mut models: Vec<(String, Source)> = Vec::new();
-    for name in &names {
+    for name in names {
         let m = match name.as_str() {
             "own" => {
                 models.push((name.clone(), Source::Own));
@@ -125,11 +121,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 models.push((name.clone(), Source::OwnTruth));
                 continue;
             }
-            "pca" => ict_pca_model(&ict_model, 20, 100, 24, TRAIN_SEED)?,
-            "nrsfm" => ict_nrsfm_model(&ict_model, 4, 300, 20, NRSFM_SEED, correct, choices)?,
+            "pca" => ict::pca_model(&ict_model, 20, 100, 24, TRAIN_SEED)?,
+            "nrsfm" => ict::nrsfm_model(&ict_model, 4, 300, 20, NRSFM_SEED, correct, recipe)?,
             "default" => facetrace::face3d::default_model(),
             "file" => {
                 let path = args
+                    .model
                     .bases
                     .as_ref()
                     .context("--models file needs --bases FILE")?;
@@ -148,7 +145,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     }
     let mut rows = Vec::new();
     let mut own_axes = Vec::new();
-    for &sigma in &sigmas {
+    for &sigma in sigmas {
         let seqs: Vec<ict::Sequence> = (1..=args.sequences as u64)
             .map(|seed| {
                 ict::sample_sequence(
@@ -174,7 +171,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     .map(|(i, seq)| {
                         let what = format!("test sequence {} (σ {sigma} px)", i + 1);
                         let camera = correct.then_some(seq.camera);
-                        let m = nrsfm_model(&seq.shapes2d(), OWN_BASES, &what, camera, choices)?;
+                        let m = recipe.model(&seq.shapes2d(), OWN_BASES, &what, camera)?;
                         let a = axes_rotation(&ict_model, &m)?;
                         own_axes.push(metrics::rotation_error_deg(&Mat3::IDENTITY, &a));
                         Ok((m, a))
@@ -194,8 +191,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 Source::Shared(m, a) => seqs.iter().map(|_| (&**m, *a)).collect(),
                 Source::Own | Source::OwnTruth => own.iter().map(|(m, a)| (m, *a)).collect(),
             };
-            for &lambda in &lambdas {
-                for &k in &ks {
+            for &lambda in lambdas {
+                for &k in ks {
                     if per_seq.iter().any(|(m, _)| k > m.num_bases()) {
                         continue;
                     }
@@ -262,8 +259,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     format!(
                     "NRSfM (robust{}{}{}) of each test sequence's own 2D track, {OWN_BASES} bases",
                     if correct { ", perspective-corrected" } else { "" },
-                    if choices.mirror { ", with mirror images" } else { "" },
-                    if choices.skull_anchor { ", skull-anchored" } else { "" }
+                    if recipe.mirror { ", with mirror images" } else { "" },
+                    if recipe.skull_anchor { ", skull-anchored" } else { "" }
                 ),
                     OWN_BASES,
                     own_axes.iter().sum::<f32>() / own_axes.len().max(1) as f32,

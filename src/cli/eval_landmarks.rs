@@ -1,6 +1,6 @@
 use facetrace::eval::metrics::{nme, summarise};
 use facetrace::landmarks::asm::train::{list_faces, load_gray};
-use facetrace::landmarks::asm::{AsmModel, SearchOptions};
+use facetrace::landmarks::asm::SearchOptions;
 use facetrace::landmarks::detect::Detector;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -39,9 +39,8 @@ pub struct Args {
     dirs: Vec<PathBuf>,
     #[arg(long, default_value = "default")]
     mode: Mode,
-    /// An ASM model file (default: the embedded one).
-    #[arg(long)]
-    model: Option<PathBuf>,
+    #[command(flatten)]
+    asm: super::args::AsmArgs,
     /// Write the cumulative error curve as a PNG.
     #[arg(long)]
     ced_png: Option<PathBuf>,
@@ -79,10 +78,7 @@ struct Summary {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let model = match &a.model {
-        Some(p) => AsmModel::load(p)?,
-        None => AsmModel::default_model(),
-    };
+    let model = a.asm.load()?;
     let mut opts = a.mode.options();
     opts.search_half = a.search_half.unwrap_or(opts.search_half);
     opts.max_iters_per_level = a.iters.unwrap_or(opts.max_iters_per_level);
@@ -91,7 +87,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut detector = Detector::new();
     let mut errors = Vec::with_capacity(faces.len());
     let (mut t_search, mut t_detect, mut detected) = (0.0, 0.0, 0);
-    let mut bar = super::progress::Progress::new("evaluating");
+    let mut bar = super::progress::ProgressBar::new("evaluating");
     for (i, face) in faces.iter().enumerate() {
         let img = load_gray(&face.image)?;
         let t0 = Instant::now();

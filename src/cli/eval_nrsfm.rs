@@ -3,7 +3,7 @@
 //! reconstructed by each method for each m, and scored by e3D and pose error (DESIGN.md §3;
 //! the gauge rotation is fitted once per sequence, see `bases::score`).
 
-use super::fit_common::on_off;
+use super::args::switch;
 use facetrace::bases::{self, Measurements, Method, PaperCompletion};
 use facetrace::eval::ict::{sample_sequence, IctModel, Projection, SequenceConfig};
 use std::path::PathBuf;
@@ -28,7 +28,7 @@ pub struct Args {
     frames: Vec<usize>,
     /// Numbers of bases m.
     #[arg(long, value_delimiter = ',', default_value = "0,5,10,20")]
-    bases: Vec<usize>,
+    m: Vec<usize>,
     /// Gaussian noise levels, pixels (on a face about 200 px wide).
     #[arg(long, value_delimiter = ',', default_value = "0,0.5,1,2")]
     noise: Vec<f32>,
@@ -37,13 +37,13 @@ pub struct Args {
     projections: Vec<String>,
     /// For perspective sequences: run without (`off`, the paper's weak perspective) and/or with
     /// (`on`) the perspective correction from the known camera.
-    #[arg(long, value_delimiter = ',', default_value = "off,on")]
-    correction: Vec<String>,
+    #[arg(long, value_delimiter = ',', default_value = "off,on", value_parser = switch())]
+    correction: Vec<bool>,
     /// Robust method: anchor the bases on the skull points (`on`, see
     /// `bases::Options::skull_anchor`) and/or leave them as factorised (`off`). The paper's
     /// method is never anchored.
-    #[arg(long, value_delimiter = ',', default_value = "off")]
-    skull_anchor: Vec<String>,
+    #[arg(long, value_delimiter = ',', default_value = "off", value_parser = switch())]
+    skull_anchor: Vec<bool>,
     /// Seed of the first sequence (each grid cell's sequence derives from it).
     #[arg(long, default_value_t = 1)]
     seed: u64,
@@ -53,7 +53,7 @@ pub struct Args {
 struct Row {
     method: String,
     frames: usize,
-    bases: usize,
+    m: usize,
     noise_px: f32,
     projection: String,
     /// Corrected for perspective with the known camera (see `bases::Options::camera`).
@@ -81,16 +81,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             other => anyhow::bail!("unknown projection {other:?} (expected weak or perspective)"),
         });
     }
-    let corrections: Vec<bool> = a
-        .correction
-        .iter()
-        .map(|c| on_off(c, "--correction"))
-        .collect::<anyhow::Result<_>>()?;
-    let anchors: Vec<bool> = a
-        .skull_anchor
-        .iter()
-        .map(|c| on_off(c, "--skull-anchor"))
-        .collect::<anyhow::Result<_>>()?;
+    let (corrections, anchors) = (&a.correction, &a.skull_anchor);
     let mut rows = Vec::new();
     if !a.json {
         println!(
@@ -118,17 +109,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                 let w = Measurements::from_shapes(&seq.shapes2d())?;
                 let corrected: &[bool] = match proj {
                     Projection::Weak => &[false],
-                    Projection::Perspective => &corrections,
+                    Projection::Perspective => corrections,
                 };
                 for &method in &a.methods {
                     // The paper's method is never anchored.
                     let anchors: &[bool] = if method == Method::Paper {
                         &[false]
                     } else {
-                        &anchors
+                        anchors
                     };
                     let mut grid = Vec::new();
-                    for &m in &a.bases {
+                    for &m in &a.m {
                         for &correct in corrected {
                             grid.extend(anchors.iter().map(|&anchor| (m, correct, anchor)));
                         }
@@ -167,7 +158,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                         let row = Row {
                             method: method.name().into(),
                             frames,
-                            bases: m,
+                            m,
                             noise_px: noise,
                             projection,
                             perspective_corrected: correct,

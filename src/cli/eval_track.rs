@@ -1,6 +1,9 @@
-use super::track::{damage_json, warn_damage, Tally, TrackerArgs};
+//! `facetrace eval-track`: tracking rate, agreement with a reference track, jitter and speed.
+
+use super::args::{DecoderArgs, TrackerArgs};
+use super::track::{damage_json, print_tally, warn_damage};
 use facetrace::eval::metrics::{jitter, nme, summarise};
-use facetrace::pipeline::{Item, Pipeline};
+use facetrace::pipeline::{Item, Pipeline, Tally};
 use facetrace::shape::Shape;
 use std::path::PathBuf;
 
@@ -20,7 +23,7 @@ pub struct Args {
     #[command(flatten)]
     tracker: TrackerArgs,
     #[command(flatten)]
-    decoder: super::DecoderArgs,
+    decoder: DecoderArgs,
 }
 
 #[derive(serde::Serialize)]
@@ -57,22 +60,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut raw: Vec<Option<Shape>> = Vec::new();
     let mut smoothed: Vec<Option<Shape>> = Vec::new();
     let mut tally = Tally::default();
-    let mut bar = super::progress::Progress::new("tracking");
+    let mut bar = super::progress::ProgressBar::new("tracking");
     let summary =
         facetrace::pipeline::run(source.as_mut(), &mut pipeline, a.frames, &mut |item| {
             // Row i stays frame i (the reference's layout): a damaged frame is a lost one.
-            match item {
-                Item::Frame(_, r) => {
-                    tally.add(r);
-                    raw.push(r.track.raw);
-                    smoothed.push(r.track.shape);
-                }
-                Item::Damaged { .. } => {
-                    tally.damaged += 1;
-                    raw.push(None);
-                    smoothed.push(None);
-                }
-            }
+            tally.add(&item);
+            let (r, s) = match item {
+                Item::Frame(_, r) => (r.track.raw, r.track.shape),
+                Item::Damaged { .. } => (None, None),
+            };
+            raw.push(r);
+            smoothed.push(s);
             if !a.json {
                 bar.update(tally.total(), total);
             }
@@ -112,7 +110,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         reference_jitter_px: reference
             .as_ref()
             .and_then(|r| jitter(&r[..r.len().min(tally.total())])),
-        fps_track: tally.fps(tally.times.detect_ms + tally.times.asm_ms),
+        fps_track: tally.fps_track(),
         fps_decode: tally.fps(tally.times.decode_ms),
         ms_detect: tally.times.detect_ms / n,
         ms_asm: tally.times.asm_ms / n,
@@ -121,7 +119,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&out)?);
         return Ok(());
     }
-    tally.print();
+    print_tally(&tally);
     let pct = |v: Option<f32>| v.map_or("-".to_string(), |v| format!("{:.2} %", 100.0 * v));
     let px = |v: Option<f32>| v.map_or("-".to_string(), |v| format!("{v:.2} px"));
     println!(

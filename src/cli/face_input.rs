@@ -1,15 +1,15 @@
 //! The one face that `export-mesh` and `render` show: a video frame tracked and fitted, or a
 //! still image (detect, ASM, fit), through the same pipeline as `track`.
 
+use super::args::{AsmArgs, FitArgs};
 use anyhow::{bail, Context};
 use facetrace::camera::Camera;
-use facetrace::face3d::{self, FaceModel3d};
-use facetrace::fit::{FitOptions, FrameFit};
+use facetrace::face3d::FaceModel3d;
+use facetrace::fit::FrameFit;
 use facetrace::io::video::Frame;
-use facetrace::landmarks::asm::AsmModel;
 use facetrace::landmarks::track::{Tracker, TrackerOptions};
 use facetrace::pictures::mesh::{self, FrontalTexture, MeshOptions};
-use facetrace::pipeline::{FitStage, FrameResult, Pipeline};
+use facetrace::pipeline::{FrameResult, Pipeline};
 use facetrace::shape::Shape;
 use image::RgbImage;
 use std::path::PathBuf;
@@ -32,22 +32,14 @@ pub struct FaceInput {
     /// Bases to fit (default: 10, or all the model has if fewer).
     #[arg(long)]
     pub k: Option<usize>,
-    /// The 3D model (default: the embedded one).
-    #[arg(long)]
-    pub bases: Option<PathBuf>,
-    /// Tikhonov weight of the coefficient prior (0: the paper's unregularised fit).
-    #[arg(long, default_value_t = 0.0)]
-    pub lambda: f32,
-    /// Focal length in pixels (default: a 60° horizontal field of view).
-    #[arg(long)]
-    pub focal: Option<f32>,
-    /// An ASM model file (default: the embedded one).
-    #[arg(long)]
-    pub asm_model: Option<PathBuf>,
+    #[command(flatten)]
+    pub fit: FitArgs,
+    #[command(flatten)]
+    pub asm: AsmArgs,
 }
 
 /// A frame with its tracked landmarks and 3D fit.
-pub struct FaceFrame {
+pub struct FittedFace {
     /// "VIDEO frame N" or "IMAGE".
     pub name: String,
     pub rgb: RgbImage,
@@ -63,26 +55,12 @@ impl FaceInput {
     pub fn load_with(
         &self,
         on_frame: &mut dyn FnMut(&Frame, &FrameResult, &Camera),
-    ) -> anyhow::Result<FaceFrame> {
-        let model = match &self.bases {
-            Some(p) => FaceModel3d::load(p)?,
-            None => face3d::default_model(),
-        };
+    ) -> anyhow::Result<FittedFace> {
+        let model = self.fit.model.load()?;
         let k = self.k.unwrap_or(10.min(model.num_bases()));
-        if k > model.num_bases() {
-            bail!("--k {k}: the 3D model has {} bases", model.num_bases());
-        }
-        let asm = match &self.asm_model {
-            Some(p) => AsmModel::load(p)?,
-            None => AsmModel::default_model(),
-        };
-        let opts = FitOptions {
-            lambda: self.lambda,
-            ..FitOptions::default()
-        };
         let mut pipeline = Pipeline {
-            tracker: Tracker::new(asm, TrackerOptions::default()),
-            fit: Some(FitStage::new(model.clone(), k, opts, self.focal)),
+            tracker: Tracker::new(self.asm.load()?, TrackerOptions::default()),
+            fit: Some(self.fit.stage(model.clone(), k)?),
         };
         let (name, frame, result) = if let Some(path) = &self.image {
             let rgb = image::open(path)
@@ -110,7 +88,7 @@ impl FaceInput {
             }
             let start = self.warmup.map_or(0, |w| self.frame.saturating_sub(w));
             source.seek(start)?;
-            let mut bar = super::progress::Progress::new("tracking");
+            let mut bar = super::progress::ProgressBar::new("tracking");
             let total = self.frame + 1 - start;
             let mut last = None;
             for done in 1..=total {
@@ -154,7 +132,7 @@ impl FaceInput {
             fit.pose.translation_cm.y,
             fit.pose.translation_cm.z,
         );
-        Ok(FaceFrame {
+        Ok(FittedFace {
             name,
             rgb: frame.rgb,
             shape,
@@ -172,7 +150,7 @@ impl FaceInput {
         &self,
         frontal_size: Option<u32>,
         opts: &MeshOptions,
-    ) -> anyhow::Result<(FaceFrame, Option<FrontalTexture>)> {
+    ) -> anyhow::Result<(FittedFace, Option<FrontalTexture>)> {
         let mut frontal = frontal_size
             .map(|size| FrontalTexture::new(size, opts))
             .transpose()?;

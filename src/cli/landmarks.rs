@@ -1,4 +1,4 @@
-use facetrace::landmarks::asm::{AsmModel, SearchOptions};
+use facetrace::landmarks::asm::SearchOptions;
 use facetrace::landmarks::detect::Detector;
 use facetrace::shape::write_pts;
 use std::path::PathBuf;
@@ -13,9 +13,8 @@ pub struct Args {
     /// Write the image with the landmarks and contours drawn over it.
     #[arg(long)]
     png: Option<PathBuf>,
-    /// An ASM model file (default: the embedded one).
-    #[arg(long)]
-    model: Option<PathBuf>,
+    #[command(flatten)]
+    asm: super::args::AsmArgs,
     /// `paper`: the paper's edge-weighted search; `default`: facetrace's.
     #[arg(long, default_value = "default")]
     mode: super::eval_landmarks::Mode,
@@ -25,10 +24,7 @@ pub struct Args {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let model = match &a.model {
-        Some(p) => AsmModel::load(p)?,
-        None => AsmModel::default_model(),
-    };
+    let model = a.asm.load()?;
     let rgb = ::image::open(&a.image)
         .map_err(|e| anyhow::anyhow!("{}: {e}", a.image.display()))?
         .to_rgb8();

@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 
+mod args;
 mod bench_fit;
 mod bench_nrsfm;
 #[cfg(feature = "gui")]
@@ -15,7 +16,6 @@ mod eval_nrsfm;
 mod eval_track;
 mod export_mesh;
 mod face_input;
-mod fit_common;
 #[cfg(feature = "gui")]
 mod gui;
 mod landmarks;
@@ -28,29 +28,6 @@ mod synth;
 mod track;
 mod train_asm;
 mod video_info;
-
-/// Which decoder reads a video.
-#[derive(clap::Args, Clone)]
-pub struct DecoderArgs {
-    /// Decode through FFmpeg even where a native decoder exists (to compare the two; FFmpeg
-    /// conceals damage in H.264 B-frames that OpenH264 cannot).
-    #[cfg(feature = "ffmpeg")]
-    #[arg(long)]
-    ffmpeg: bool,
-}
-
-impl DecoderArgs {
-    pub fn open(
-        &self,
-        path: &std::path::Path,
-    ) -> facetrace::Result<Box<dyn facetrace::io::video::FrameSource>> {
-        #[cfg(feature = "ffmpeg")]
-        if self.ffmpeg {
-            return facetrace::io::video::open_ffmpeg(path);
-        }
-        facetrace::io::video::open(path)
-    }
-}
 
 #[derive(Parser)]
 #[command(
@@ -161,5 +138,62 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Render(a) => render::run(a),
         #[cfg(feature = "gui")]
         Command::BenchRender(a) => bench_render::run(a),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Cli;
+    use clap::Parser;
+
+    /// The parse error of a command line, None when it parses.
+    fn error(args: &str) -> Option<String> {
+        Cli::try_parse_from(std::iter::once("facetrace").chain(args.split_whitespace()))
+            .err()
+            .map(|e| e.to_string())
+    }
+
+    #[test]
+    fn every_command_is_well_formed() {
+        // clap's own checks (unique ids and flags...), which release builds otherwise skip.
+        <Cli as clap::CommandFactory>::command().debug_assert();
+    }
+
+    #[test]
+    fn shared_groups_parse_the_same_flags_in_every_command() {
+        for ok in [
+            "track v.mp4 --out t.csv --k 10 --bases m.ftb --lambda 1 --focal 500 --asm-model a.ftasm",
+            "demo --k 5 --bases m.ftb --mode paper --asm-model a.ftasm",
+            "export-mesh v.mp4 --k 5 --bases m.ftb --asm-model a.ftasm --out o.obj",
+            "eval-track v.mp4 --mode paper --no-smooth --asm-model a.ftasm",
+            "landmarks i.png --asm-model a.ftasm",
+            "bench-fit --bases m.ftb --k 0,5,10",
+            "rms-vs-k --track t.csv --k 0,10 --lambda 0,1 --bases m.ftb",
+            "eval-fit --k 5,10 --sigma 0.5 --models own,file --bases m.ftb --mirror off",
+            "eval-nrsfm --ict i.json --m 5,10 --skull-anchor off,on --correction on",
+            "build-bases --track t.csv --m 5 --skull-anchor on --out b.ftb",
+            "bench-nrsfm --m 10",
+        ] {
+            assert_eq!(error(ok), None, "{ok}");
+        }
+    }
+
+    #[test]
+    fn a_count_is_m_and_a_bad_list_or_switch_names_its_flag() {
+        // `--bases` is a model file everywhere; the number of bases NRSfM builds is `--m`.
+        let e = error("build-bases --track t.csv --bases 5 --out b.ftb").unwrap();
+        assert!(e.contains("--bases"), "{e}");
+        for (args, flag) in [
+            (
+                "eval-nrsfm --ict i.json --skull-anchor maybe",
+                "--skull-anchor",
+            ),
+            ("eval-fit --k 5,x", "--k"),
+            ("rms-vs-k --track t.csv --lambda 0,,1", "--lambda"),
+            ("build-bases --track t.csv --m five --out b.ftb", "--m"),
+        ] {
+            let e = error(args).unwrap();
+            assert!(e.contains(flag), "{args}: {e}");
+        }
     }
 }

@@ -3,15 +3,15 @@
 use std::io::{IsTerminal, Write};
 use std::time::{Duration, Instant};
 
-pub struct Progress {
+pub struct ProgressBar {
     label: String,
     start: Instant,
     last: Option<Instant>,
 }
 
-impl Progress {
-    pub fn new(label: &str) -> Progress {
-        Progress {
+impl ProgressBar {
+    pub fn new(label: &str) -> ProgressBar {
+        ProgressBar {
             label: label.to_string(),
             start: Instant::now(),
             last: None,

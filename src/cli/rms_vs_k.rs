@@ -3,11 +3,13 @@
 //! per k), the mean per k, and a held-out error: the fit on 58 points, the error on the 10 left
 //! out ([`facetrace::eval::metrics::HELDOUT_POINTS`]), which tells a better face from mere overfitting.
 
-use super::fit_common::{model_from_ict, nrsfm_model, parse_list, NrsfmChoices};
+use super::args::{ModelArgs, TrackerArgs};
 use anyhow::{bail, Context};
+use facetrace::bases::Recipe;
 use facetrace::camera::Camera;
 use facetrace::face3d::FaceModel3d;
 use facetrace::fit::{self, FitOptions, SequenceFit};
+use facetrace::io::track_csv::{read_frame_track, FrameTrack};
 use facetrace::pictures::chart::{LinePlot, Series};
 use facetrace::pipeline::Item;
 use facetrace::shape::Shape;
@@ -24,19 +26,18 @@ pub struct Args {
     #[arg(long)]
     pub track: Option<PathBuf>,
     #[command(flatten)]
-    pub tracker: super::track::TrackerArgs,
+    pub tracker: TrackerArgs,
     /// Numbers of bases to compare.
-    #[arg(long, default_value = "0,5,10,15,20")]
-    pub k: String,
+    #[arg(long, value_delimiter = ',', default_value = "0,5,10,15,20")]
+    pub k: Vec<usize>,
     /// Only the first N frames.
     #[arg(long)]
     pub frames: Option<usize>,
     /// Tikhonov weights λ (px²), comma-separated; 0 is the paper's fit.
-    #[arg(long, default_value = "0")]
-    pub lambda: String,
-    /// A 3D model file (face3d format); default: the embedded model (`face3d::default_model`).
-    #[arg(long)]
-    pub bases: Option<PathBuf>,
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    pub lambda: Vec<f32>,
+    #[command(flatten)]
+    pub model: ModelArgs,
     /// Factorise the model (NRSfM by --train-method, max k bases) from this 2D track instead
     /// (same layouts as --track); pick frames the evaluation does not use with --train-frames.
     #[arg(long)]
@@ -88,12 +89,6 @@ pub struct Args {
     pub json: bool,
 }
 
-/// A 2D track: per frame an optional shape and its time in seconds.
-pub struct Track {
-    pub shapes: Vec<Option<Shape>>,
-    pub times: Vec<f64>,
-}
-
 /// One (k, λ) run.
 struct Run {
     k: usize,
@@ -104,19 +99,17 @@ struct Run {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let ks: Vec<usize> = parse_list(&args.k, "--k")?;
-    let lambdas: Vec<f32> = parse_list(&args.lambda, "--lambda")?;
+    let (ks, lambdas) = (&args.k, &args.lambda);
     let (mut track, source, size) = match (&args.video, &args.track) {
         (Some(v), _) => {
             let (track, size) = track_video(v, &args.tracker, args.frames)?;
             (track, v.clone(), Some(size))
         }
-        (None, Some(t)) => (read_track(t, args.fps)?, t.clone(), None),
+        (None, Some(t)) => (read_frame_track(t, args.fps)?, t.clone(), None),
         (None, None) => bail!("give a VIDEO or --track CSV"),
     };
     if let Some(n) = args.frames {
-        track.shapes.truncate(n);
-        track.times.truncate(n);
+        track.truncate(n);
     }
     let (Some(w), Some(h)) = (
         args.width.or(size.map(|s| s.0)),
@@ -130,7 +123,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     let m = ks.iter().copied().max().unwrap_or(0);
     let model = load_model(&args, m, &camera)?;
-    let runs = fit_all(&model, &camera, &track.shapes, &ks, &lambdas)?;
+    let runs = fit_all(&model, &camera, &track.shapes, ks, lambdas)?;
     if let Some(path) = &args.out_csv {
         std::fs::write(path, csv(&track, &runs, lambdas.len() > 1))
             .with_context(|| format!("writing {}", path.display()))?;
@@ -214,11 +207,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 /// The model to fit with: a face3d file, an NRSfM factorisation of a training track or of 300-W
 /// `.pts` files, a PCA model of ICT faces, else the embedded default model.
 fn load_model(args: &Args, m: usize, camera: &Camera) -> anyhow::Result<FaceModel3d> {
-    if let Some(p) = &args.bases {
-        return Ok(FaceModel3d::load(p)?);
+    if args.model.bases.is_some() {
+        return Ok(args.model.load()?);
     }
     if let Some(p) = &args.train_track {
-        let mut shapes = read_track(p, args.fps)?.shapes;
+        let mut shapes = read_frame_track(p, args.fps)?.shapes;
         let mut what = p.display().to_string();
         if let Some(range) = &args.train_frames {
             let (a, b) = range
@@ -236,52 +229,35 @@ fn load_model(args: &Args, m: usize, camera: &Camera) -> anyhow::Result<FaceMode
             what = format!("{what} frames {a}..{b}");
         }
         let camera = (!args.weak_nrsfm).then_some(*camera);
-        let choices = NrsfmChoices {
+        let recipe = Recipe {
             method: args.train_method,
             mirror: args.train_mirror,
-            ..NrsfmChoices::default()
+            ..Recipe::default()
         };
-        return nrsfm_model(&shapes, m, &what, camera, choices);
+        return recipe
+            .model(&shapes, m, &what, camera)
+            .with_context(|| format!("factorising {what}"));
     }
     if !args.train_pts.is_empty() {
-        let mut files = Vec::new();
-        for dir in &args.train_pts {
-            collect_pts(dir, &mut files)?;
-        }
-        files.sort();
-        let shapes = files
-            .iter()
-            .map(|f| Ok(Some(facetrace::shape::read_pts(f)?)))
-            .collect::<anyhow::Result<Vec<_>>>()?;
+        let shapes: Vec<_> = facetrace::shape::read_pts_dirs(&args.train_pts)?
+            .into_iter()
+            .map(Some)
+            .collect();
         let dirs: Vec<String> = args
             .train_pts
             .iter()
             .map(|d| d.display().to_string())
             .collect();
-        return nrsfm_model(
-            &shapes,
-            m,
-            &format!("{} .pts faces under {}", shapes.len(), dirs.join(", ")),
-            None,
-            NrsfmChoices::default(),
-        );
+        let what = format!("{} .pts faces in {}", shapes.len(), dirs.join(", "));
+        return Recipe::default()
+            .model(&shapes, m, &what, None)
+            .with_context(|| format!("factorising {what}"));
     }
     if args.ict_pca {
-        return Ok(model_from_ict(&args.ict, 10_000)?.1);
+        let ict = facetrace::eval::ict::IctModel::load(&args.ict)?;
+        return Ok(facetrace::eval::ict::pca_model(&ict, 20, 100, 24, 10_000)?);
     }
     Ok(facetrace::face3d::default_model())
-}
-
-fn collect_pts(dir: &Path, out: &mut Vec<PathBuf>) -> anyhow::Result<()> {
-    for entry in std::fs::read_dir(dir).with_context(|| format!("reading {}", dir.display()))? {
-        let path = entry?.path();
-        if path.is_dir() {
-            collect_pts(&path, out)?;
-        } else if path.extension().is_some_and(|e| e == "pts") {
-            out.push(path);
-        }
-    }
-    Ok(())
 }
 
 /// The per-frame fitting loop over a track for every (λ, k): once on all 68 points, once on the
@@ -340,7 +316,7 @@ fn column_suffix(r: &Run, with_lambda: bool) -> String {
 }
 
 /// `frame,time_s,rms_k0,..,heldout_k0,..`: empty cells where a frame has no fit.
-fn csv(track: &Track, runs: &[Run], with_lambda: bool) -> String {
+fn csv(track: &FrameTrack, runs: &[Run], with_lambda: bool) -> String {
     let mut s = String::from("frame,time_s");
     for r in runs {
         let _ = write!(s, ",rms_{}", column_suffix(r, with_lambda));
@@ -363,7 +339,7 @@ fn csv(track: &Track, runs: &[Run], with_lambda: bool) -> String {
     s
 }
 
-fn figure(track: &Track, runs: &[Run], lambda: f32) -> LinePlot {
+fn figure(track: &FrameTrack, runs: &[Run], lambda: f32) -> LinePlot {
     let series = runs
         .iter()
         .filter(|r| r.lambda == lambda)
@@ -393,9 +369,9 @@ fn figure(track: &Track, runs: &[Run], lambda: f32) -> LinePlot {
 /// Tracks the first `frames` frames of a video; returns the track and the frame size.
 fn track_video(
     path: &Path,
-    tracker: &super::track::TrackerArgs,
+    tracker: &TrackerArgs,
     frames: Option<usize>,
-) -> anyhow::Result<(Track, (u32, u32))> {
+) -> anyhow::Result<(FrameTrack, (u32, u32))> {
     let mut source = facetrace::io::video::open(path)?;
     let size = source.size();
     let total = frames.or(source.frame_count()).unwrap_or(0);
@@ -403,19 +379,15 @@ fn track_video(
         tracker: tracker.tracker()?,
         fit: None,
     };
-    let mut track = Track {
-        shapes: Vec::new(),
-        times: Vec::new(),
-    };
-    let mut bar = super::progress::Progress::new("tracking");
+    let mut track = FrameTrack::default();
+    let mut bar = super::progress::ProgressBar::new("tracking");
     let summary = facetrace::pipeline::run(source.as_mut(), &mut pipeline, frames, &mut |item| {
         // A frame that could not be decoded is a lost one, in its place.
         let (shape, t) = match item {
             Item::Frame(_, r) => (r.track.shape, r.timestamp_s),
             Item::Damaged { timestamp_s, .. } => (None, timestamp_s),
         };
-        track.shapes.push(shape);
-        track.times.push(t);
+        track.push(shape, t);
         bar.update(track.shapes.len(), total);
         true
     })?;
@@ -424,41 +396,4 @@ fn track_video(
     }
     super::track::warn_damage(path, &summary.damage);
     Ok((track, size))
-}
-
-/// Reads a 2D track CSV in either of the two layouts (see [`Args::track`]) with the shared
-/// reader ([`facetrace::io::track_csv::read_track`]) and lays it out by frame number: frames
-/// missing from the file, and rows with `success` 0, become `None`; the times come from
-/// `timestamp` when present, else from the frame number and `fps`.
-pub fn read_track(path: &Path, fps: f64) -> anyhow::Result<Track> {
-    let file = facetrace::io::track_csv::read_track(path)?;
-    let frames = file
-        .rows
-        .iter()
-        .map(|r| r.frame as usize + 1)
-        .max()
-        .unwrap_or(0);
-    // The layout is sized by the largest frame number: one forged number must not make it
-    // absurd. Lost frames may be missing (dlib's dialect), but not whole hours of them.
-    let limit = 16 * file.rows.len() + 100_000;
-    if frames > limit {
-        anyhow::bail!(
-            "{}: frame number {} in a track of {} rows: the frame numbers are not those of one video",
-            path.display(),
-            frames - 1,
-            file.rows.len()
-        );
-    }
-    let mut track = Track {
-        shapes: vec![None; frames],
-        times: (0..frames).map(|f| f as f64 / fps).collect(),
-    };
-    for row in file.rows {
-        let f = row.frame as usize;
-        track.shapes[f] = row.shape;
-        if let Some(t) = row.timestamp {
-            track.times[f] = t;
-        }
-    }
-    Ok(track)
 }

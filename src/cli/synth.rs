@@ -159,7 +159,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             100.0 * e.carried
         );
     }
-    let mut bar = super::progress::Progress::new("rendering");
+    let mut bar = super::progress::ProgressBar::new("rendering");
     let n = synth.options.frames;
     for t in 0..n {
         let (frame, truth) = synth.frame(t);

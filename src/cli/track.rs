@@ -1,62 +1,10 @@
-use facetrace::face3d::FaceModel3d;
-use facetrace::fit::FitOptions;
+//! `facetrace track`: the landmarks (and with --k the 3D fit) of every frame of a video, as CSV.
+
+use super::args::{DecoderArgs, FitArgs, TrackerArgs};
 use facetrace::io::track_csv::{FitColumns, TrackWriter};
 use facetrace::io::video::Damage;
-use facetrace::landmarks::asm::AsmModel;
-use facetrace::landmarks::track::{OneEuroParams, Tracker, TrackerOptions};
-use facetrace::pipeline::{FitStage, FrameResult, Item, Pipeline, Times};
+use facetrace::pipeline::{Item, Pipeline, Tally};
 use std::path::PathBuf;
-
-/// How to track, shared by `track`, `eval-track` and `rms-vs-k`.
-#[derive(clap::Args, Clone)]
-pub struct TrackerArgs {
-    /// `default`: the regression cascade restarted from the previous frame, smoothed;
-    /// `paper`: the paper's profile search from the previous frame's shape, unsmoothed.
-    #[arg(long, default_value = "default")]
-    pub mode: TrackMode,
-    /// Turn the One-Euro smoothing off (default mode only).
-    #[arg(long)]
-    pub no_smooth: bool,
-    /// One-Euro smoothing: the cutoff at rest, Hz.
-    #[arg(long, default_value_t = OneEuroParams::default().min_cutoff)]
-    pub smooth_cutoff: f32,
-    /// One-Euro smoothing: how fast the cutoff rises with speed, per px/s.
-    #[arg(long, default_value_t = OneEuroParams::default().beta)]
-    pub smooth_beta: f32,
-    /// Check the track with the face detector every N frames.
-    #[arg(long, default_value_t = 5)]
-    pub verify_every: usize,
-    /// An ASM model file (default: the embedded one).
-    #[arg(long)]
-    pub asm_model: Option<PathBuf>,
-}
-
-#[derive(Clone, Copy, Debug, clap::ValueEnum)]
-pub enum TrackMode {
-    Default,
-    Paper,
-}
-
-impl TrackerArgs {
-    pub fn tracker(&self) -> anyhow::Result<Tracker> {
-        let model = match &self.asm_model {
-            Some(p) => AsmModel::load(p)?,
-            None => AsmModel::default_model(),
-        };
-        let mut opts = match self.mode {
-            TrackMode::Default => TrackerOptions::default(),
-            TrackMode::Paper => TrackerOptions::paper(),
-        };
-        if self.no_smooth {
-            opts.smoothing = None;
-        } else if let Some(p) = opts.smoothing.as_mut() {
-            p.min_cutoff = self.smooth_cutoff;
-            p.beta = self.smooth_beta;
-        }
-        opts.verify_every = self.verify_every.max(1);
-        Ok(Tracker::new(model, opts))
-    }
-}
 
 #[derive(clap::Args)]
 pub struct Args {
@@ -72,15 +20,8 @@ pub struct Args {
     /// Fit the 3D face with the first K bases and add the pose, 3D and coefficient columns.
     #[arg(long)]
     k: Option<usize>,
-    /// The 3D model (default: the embedded one).
-    #[arg(long)]
-    bases: Option<PathBuf>,
-    /// Tikhonov weight of the coefficient prior (0: the paper's unregularised fit).
-    #[arg(long, default_value_t = 0.0)]
-    lambda: f32,
-    /// Focal length in pixels (default: a 60° horizontal field of view).
-    #[arg(long)]
-    focal: Option<f32>,
+    #[command(flatten)]
+    fit: FitArgs,
     /// Only the first N frames.
     #[arg(long)]
     frames: Option<usize>,
@@ -94,77 +35,42 @@ pub struct Args {
     #[command(flatten)]
     tracker: TrackerArgs,
     #[command(flatten)]
-    decoder: super::DecoderArgs,
+    decoder: DecoderArgs,
 }
 
-/// Sums of per-stage times and counts over a run.
-#[derive(Default)]
-pub struct Tally {
-    /// Frames decoded (the per-frame times are over these).
-    pub frames: usize,
-    /// Frames that could not be decoded.
-    pub damaged: usize,
-    pub tracked: usize,
-    pub detections: usize,
-    pub fit_failures: usize,
-    pub times: Times,
-}
-
-impl Tally {
-    pub fn add(&mut self, r: &FrameResult) {
-        self.frames += 1;
-        self.tracked += r.track.shape.is_some() as usize;
-        self.detections += r.track.detected as usize;
-        self.fit_failures += r.fit_error.is_some() as usize;
-        self.times.decode_ms += r.times.decode_ms;
-        self.times.detect_ms += r.times.detect_ms;
-        self.times.asm_ms += r.times.asm_ms;
-        self.times.fit_ms += r.times.fit_ms;
-    }
-
-    /// Every frame of the run, decoded or not.
-    pub fn total(&self) -> usize {
-        self.frames + self.damaged
-    }
-
-    /// Frames per second of a stage that took `ms` in all.
-    pub fn fps(&self, ms: f64) -> f64 {
-        self.frames as f64 / (ms / 1e3).max(1e-9)
-    }
-
-    pub fn print(&self) {
-        let t = &self.times;
-        let damaged = match self.damaged {
-            0 => String::new(),
-            n => format!(" ({n} could not be decoded)"),
-        };
+/// Prints a run's counts and per-stage times.
+pub fn print_tally(tally: &Tally) {
+    let t = &tally.times;
+    let damaged = match tally.damaged {
+        0 => String::new(),
+        n => format!(" ({n} could not be decoded)"),
+    };
+    println!(
+        "frames {}{damaged}  tracked {} ({:.1} %)  detections {} (first frame and re-detections)",
+        tally.total(),
+        tally.tracked,
+        100.0 * tally.tracked as f64 / tally.total().max(1) as f64,
+        tally.detections
+    );
+    let n = tally.frames.max(1) as f64;
+    let decode = if t.decode_ms > 0.0 {
+        format!(", decode {:.0} fps", tally.fps(t.decode_ms))
+    } else {
+        String::new()
+    };
+    println!(
+        "per frame: decode {:.2} ms, detect {:.2} ms, asm {:.2} ms, fit {:.3} ms; tracking (detect + asm) {:.0} fps{decode}",
+        t.decode_ms / n,
+        t.detect_ms / n,
+        t.asm_ms / n,
+        t.fit_ms / n,
+        tally.fps_track(),
+    );
+    if tally.fit_failures > 0 {
         println!(
-            "frames {}{damaged}  tracked {} ({:.1} %)  detections {} (first frame and re-detections)",
-            self.total(),
-            self.tracked,
-            100.0 * self.tracked as f64 / self.total().max(1) as f64,
-            self.detections
+            "3D fit failed on {} frames (previous pose kept)",
+            tally.fit_failures
         );
-        let n = self.frames.max(1) as f64;
-        let decode = if t.decode_ms > 0.0 {
-            format!(", decode {:.0} fps", self.fps(t.decode_ms))
-        } else {
-            String::new()
-        };
-        println!(
-            "per frame: decode {:.2} ms, detect {:.2} ms, asm {:.2} ms, fit {:.3} ms; tracking (detect + asm) {:.0} fps{decode}",
-            t.decode_ms / n,
-            t.detect_ms / n,
-            t.asm_ms / n,
-            t.fit_ms / n,
-            self.fps(t.detect_ms + t.asm_ms),
-        );
-        if self.fit_failures > 0 {
-            println!(
-                "3D fit failed on {} frames (previous pose kept)",
-                self.fit_failures
-            );
-        }
     }
 }
 
@@ -197,20 +103,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut source = a.decoder.open(&a.video)?;
     let total = a.frames.or(source.frame_count()).unwrap_or(0);
     let fit = match a.k {
-        Some(k) => {
-            let model = match &a.bases {
-                Some(p) => FaceModel3d::load(p)?,
-                None => facetrace::face3d::default_model(),
-            };
-            if k > model.num_bases() {
-                anyhow::bail!("--k {k}: the model has only {} bases", model.num_bases());
-            }
-            let options = FitOptions {
-                lambda: a.lambda,
-                ..FitOptions::default()
-            };
-            Some(FitStage::new(model, k, options, a.focal))
-        }
+        Some(k) => Some(a.fit.stage(a.fit.model.load()?, k)?),
         None => None,
     };
     let mut pipeline = Pipeline {
@@ -224,13 +117,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         std::fs::File::create(&a.out).map_err(|e| anyhow::anyhow!("{}: {e}", a.out.display()))?;
     let mut writer = TrackWriter::with_reason(std::io::BufWriter::new(file), a.k)?;
     let mut tally = Tally::default();
-    let mut bar = super::progress::Progress::new("tracking");
+    let mut bar = super::progress::ProgressBar::new("tracking");
     let mut failure: Option<anyhow::Error> = None;
     let summary =
         facetrace::pipeline::run(source.as_mut(), &mut pipeline, a.frames, &mut |item| {
+            // --strict: the run stops at the damage, which is the error.
+            if a.strict && matches!(item, Item::Damaged { .. }) {
+                return false;
+            }
+            tally.add(&item);
             let written = match item {
                 Item::Frame(_, r) => {
-                    tally.add(r);
                     let fit = r.fit.as_ref().map(FitColumns::from);
                     writer
                         .write(
@@ -250,18 +147,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
                             _ => Ok(()),
                         })
                 }
-                // --strict: the run stops here and the damage is the error.
-                Item::Damaged { .. } if a.strict => return false,
                 Item::Damaged {
                     index,
                     timestamp_s,
                     reason,
-                } => {
-                    tally.damaged += 1;
-                    writer
-                        .write_damaged(index, timestamp_s, reason)
-                        .map_err(|e| anyhow::anyhow!("{}: {e}", a.out.display()))
-                }
+                } => writer
+                    .write_damaged(index, timestamp_s, reason)
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", a.out.display())),
             };
             if !a.json {
                 bar.update(tally.total(), total);
@@ -294,7 +186,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             "detections": tally.detections,
             "frames_damaged": summary.frames_damaged(),
             "damage_spans": damage_json(&summary.damage),
-            "fps_track": tally.fps(tally.times.detect_ms + tally.times.asm_ms),
+            "fps_track": tally.fps_track(),
             "error": summary.error,
         });
         println!("{j}");
@@ -302,7 +194,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         if tally.total() > 0 && total > 0 && tally.total() < total {
             eprintln!();
         }
-        tally.print();
+        print_tally(&tally);
         warn_damage(&a.video, &summary.damage);
         println!("wrote {}", a.out.display());
     }

@@ -49,7 +49,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             ""
         }
     );
-    let mut bar = super::progress::Progress::new("training");
+    let mut bar = super::progress::ProgressBar::new("training");
     let (model, report) = train(&faces, &opts, &provenance, &mut |d, t| bar.update(d, t))?;
     model.save(&a.out)?;
     println!(

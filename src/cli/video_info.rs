@@ -17,7 +17,7 @@ pub struct Args {
     #[arg(long, requires = "frame")]
     png: Option<PathBuf>,
     #[command(flatten)]
-    decoder: super::DecoderArgs,
+    decoder: super::args::DecoderArgs,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {

@@ -218,7 +218,7 @@ impl Default for SequenceConfig {
 
 /// One sampled frame.
 #[derive(Clone, Debug, PartialEq)]
-pub struct Frame {
+pub struct SequenceFrame {
     /// The 2D landmarks, pixels (0-based), noise included.
     pub shape2d: Shape,
     /// The 3D truth in model coordinates (camera-frame axes, cm, ICT origin): the shape before
@@ -237,7 +237,7 @@ pub struct Frame {
 /// A sampled sequence: one person, F frames.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Sequence {
-    pub frames: Vec<Frame>,
+    pub frames: Vec<SequenceFrame>,
     /// The identity weights of the person.
     pub identity: Vec<f32>,
     /// The camera (for the weak projection too: its focal length and principal point).
@@ -281,6 +281,73 @@ pub fn project(
         *o = Vec2::new((fx * p.x / z + cx) as f32, (fy * p.y / z + cy) as f32);
     }
     out
+}
+
+/// A 3D face model by PCA of ICT landmark shapes: `people` sampled people (random identities,
+/// seeds `seed..seed + people`), each making `frames` random expressions, every shape centred
+/// on its centroid; S₀ their mean, S₁..S_m the top principal directions (unit norm over the 204
+/// coordinates), variances the PCA eigenvalues (cm²). Built from 3D truth, so it is an
+/// oracle-quality stand-in for bases factorised from 2D tracks.
+pub fn pca_model(
+    ict: &IctModel,
+    people: usize,
+    frames: usize,
+    m: usize,
+    seed: u64,
+) -> Result<crate::face3d::FaceModel3d> {
+    let mut shapes = Vec::with_capacity(people * frames);
+    for person in 0..people as u64 {
+        let cfg = SequenceConfig {
+            frames,
+            seed: seed + person,
+            projection: Projection::Perspective,
+            ..SequenceConfig::default()
+        };
+        shapes.extend(sample_sequence(ict, &cfg)?.frames.iter().map(|f| f.truth));
+    }
+    Ok(crate::face3d::FaceModel3d::pca(
+        &shapes,
+        m,
+        format!(
+            "PCA of ICT-68 3D landmark truth: {people} people (seeds {seed}..{}), {frames} \
+             random expressions each, {m} bases",
+            seed + people as u64 - 1
+        ),
+    ))
+}
+
+/// An NRSfM model of ICT people a test never sees: `people` sequences (seeds
+/// `seed..seed + people`) of `frames` frames each, projected with full perspective and 0.5 px
+/// noise, stacked into one W (several people in one factorisation, as the paper trains);
+/// corrected for perspective with their camera when `correct`.
+pub fn nrsfm_model(
+    ict: &IctModel,
+    people: usize,
+    frames: usize,
+    m: usize,
+    seed: u64,
+    correct: bool,
+    recipe: crate::bases::Recipe,
+) -> Result<crate::face3d::FaceModel3d> {
+    let mut shapes = Vec::with_capacity(people * frames);
+    let mut camera = None;
+    for person in 0..people as u64 {
+        let cfg = SequenceConfig {
+            frames,
+            seed: seed + person,
+            projection: Projection::Perspective,
+            noise_px: 0.5,
+            ..SequenceConfig::default()
+        };
+        let seq = sample_sequence(ict, &cfg)?;
+        camera = Some(seq.camera);
+        shapes.extend(seq.shapes2d());
+    }
+    let what = format!(
+        "{people} ICT training people (seeds {seed}..{}), {frames} frames each, perspective, 0.5 px noise",
+        seed + people as u64 - 1
+    );
+    recipe.model(&shapes, m, &what, camera.filter(|_| correct))
 }
 
 /// Samples a sequence from the ICT model. Errors only for a config that cannot be met (no
@@ -384,7 +451,7 @@ pub fn sample_sequence(model: &IctModel, cfg: &SequenceConfig) -> Result<Sequenc
                 p.y += cfg.noise_px * rng.gaussian() as f32;
             }
         }
-        out.push(Frame {
+        out.push(SequenceFrame {
             shape2d,
             truth,
             rotation,

@@ -28,25 +28,86 @@ pub struct TrackRow {
 
 /// A whole track file, in file order.
 #[derive(Clone, Debug, PartialEq, Default)]
-pub struct Track {
+pub struct TrackFile {
     pub rows: Vec<TrackRow>,
 }
 
-impl Track {
+impl TrackFile {
     /// The shapes in file order, `None` for lost frames (the input of NRSfM).
     pub fn shapes(&self) -> Vec<Option<Shape>> {
         self.rows.iter().map(|r| r.shape).collect()
     }
+
+    /// The track laid out by frame number: frames missing from the file, and rows with
+    /// `success` 0, become `None`; the times come from `timestamp` where the file has it, else
+    /// from the frame number and `fps`. `path` names the file in errors.
+    pub fn by_frame(&self, path: &Path, fps: f64) -> Result<FrameTrack> {
+        let frames = self
+            .rows
+            .iter()
+            .map(|r| r.frame as usize + 1)
+            .max()
+            .unwrap_or(0);
+        // The layout is sized by the largest frame number: one forged number must not make it
+        // absurd. Lost frames may be missing (dlib's dialect), but not whole hours of them.
+        let limit = 16 * self.rows.len() + 100_000;
+        if frames > limit {
+            return Err(Error::Invalid(format!(
+                "{}: frame number {} in a track of {} rows: the frame numbers are not those of one video",
+                path.display(),
+                frames - 1,
+                self.rows.len()
+            )));
+        }
+        let mut track = FrameTrack {
+            shapes: vec![None; frames],
+            times: (0..frames).map(|f| f as f64 / fps).collect(),
+        };
+        for row in &self.rows {
+            let f = row.frame as usize;
+            track.shapes[f] = row.shape;
+            if let Some(t) = row.timestamp {
+                track.times[f] = t;
+            }
+        }
+        Ok(track)
+    }
+}
+
+/// A 2D track by frame number: per frame an optional shape and its time in seconds.
+#[derive(Clone, Debug, PartialEq, Default)]
+pub struct FrameTrack {
+    pub shapes: Vec<Option<Shape>>,
+    pub times: Vec<f64>,
+}
+
+impl FrameTrack {
+    /// Keeps the first `n` frames.
+    pub fn truncate(&mut self, n: usize) {
+        self.shapes.truncate(n);
+        self.times.truncate(n);
+    }
+
+    /// Appends one frame (`None`: no face).
+    pub fn push(&mut self, shape: Option<Shape>, time_s: f64) {
+        self.shapes.push(shape);
+        self.times.push(time_s);
+    }
 }
 
 /// Reads a track CSV (either dialect, recognised by its header).
-pub fn read_track(path: &Path) -> Result<Track> {
+pub fn read_track(path: &Path) -> Result<TrackFile> {
     let text = std::fs::read_to_string(path).map_err(|e| Error::io(path, e))?;
     parse_track(&text, path)
 }
 
+/// Reads a track CSV laid out by frame number ([`TrackFile::by_frame`]).
+pub fn read_frame_track(path: &Path, fps: f64) -> Result<FrameTrack> {
+    read_track(path)?.by_frame(path, fps)
+}
+
 /// Parses the text of a track CSV; `path` only names the input in errors.
-pub fn parse_track(text: &str, path: &Path) -> Result<Track> {
+pub fn parse_track(text: &str, path: &Path) -> Result<TrackFile> {
     let err = |line: usize, msg: String| Error::Csv {
         path: path.to_path_buf(),
         line,
@@ -176,7 +237,7 @@ pub fn parse_track(text: &str, path: &Path) -> Result<Track> {
             shape,
         });
     }
-    Ok(Track { rows })
+    Ok(TrackFile { rows })
 }
 
 /// The 3D columns of a row, present when the track was fitted with a 3D model.
@@ -374,6 +435,28 @@ mod tests {
         assert_eq!(t.rows[0].shape, Some(a));
         assert_eq!(t.rows[1].shape, None);
         assert_eq!(t.rows[1].timestamp, Some(0.04));
+    }
+
+    #[test]
+    fn by_frame_puts_each_row_at_its_frame_and_refuses_forged_numbers() {
+        let a = Shape::default();
+        let row = |frame, timestamp| TrackRow {
+            frame,
+            timestamp,
+            confidence: None,
+            shape: Some(a),
+        };
+        let file = TrackFile {
+            rows: vec![row(3, None), row(1, Some(0.5))],
+        };
+        let t = file.by_frame(Path::new("t.csv"), 10.0).unwrap();
+        assert_eq!(t.shapes, vec![None, Some(a), None, Some(a)]);
+        assert_eq!(t.times, vec![0.0, 0.5, 0.2, 0.3]);
+        let forged = TrackFile {
+            rows: vec![row(1 << 40, None)],
+        };
+        let e = forged.by_frame(Path::new("t.csv"), 10.0).unwrap_err();
+        assert!(e.to_string().contains("t.csv: frame number"), "{e}");
     }
 
     #[test]

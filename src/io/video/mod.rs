@@ -2,7 +2,7 @@
 //!
 //! Built in (cargo only): MP4/H.264 ([`mp4`]: re_mp4 demux + OpenH264), animated GIF ([`gif`]),
 //! a folder of PNG/JPEG frames or a single still ([`folder`]), and Y4M ([`y4m`], reader and
-//! writer). With the `ffmpeg` feature, everything else the system FFmpeg knows ([`ffmpeg`]).
+//! writer). With the `ffmpeg` feature, everything else the system FFmpeg knows (`io/video/ffmpeg.rs`).
 //!
 //! [`open`] sniffs the file's first bytes, not its extension. Sources stream: one decoded frame
 //! is held at a time (plus the decoder's own reorder buffer), so memory stays flat over a clip.

@@ -8,7 +8,7 @@
 //! after one the decoder starts again at the next keyframe.
 //!
 //! Damage: a sample that cannot be read or framed is not fed; the decoder conceals what it can
-//! of a damaged one ([`super::h264`]). Each access unit is tagged with its display index, so the
+//! of a damaged one (`h264.rs`). Each access unit is tagged with its display index, so the
 //! frames that never come out are known exactly and reported, each run as one
 //! [`Error::Damaged`] with the complaint about the sample that cost them.
 

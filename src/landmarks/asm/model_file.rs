@@ -66,6 +66,11 @@ impl AsmModel {
         AsmModel::from_bytes(&bytes, path)
     }
 
+    /// Reads the model file at `path`, or the embedded [`AsmModel::default_model`] without one.
+    pub fn load_or_default(path: Option<&Path>) -> Result<AsmModel> {
+        path.map_or_else(|| Ok(AsmModel::default_model()), AsmModel::load)
+    }
+
     pub fn save(&self, path: &Path) -> Result<()> {
         std::fs::write(path, self.to_bytes()).map_err(|e| Error::io(path, e))
     }

@@ -23,13 +23,7 @@ pub struct AnnotatedFace {
 pub fn list_faces(dirs: &[PathBuf]) -> Result<Vec<AnnotatedFace>> {
     let mut out = Vec::new();
     for dir in dirs {
-        let entries = std::fs::read_dir(dir).map_err(|e| Error::io(dir, e))?;
-        let mut pts: Vec<PathBuf> = entries
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.extension().is_some_and(|x| x == "pts"))
-            .collect();
-        pts.sort();
-        for p in pts {
+        for p in crate::shape::list_pts(dir)? {
             let image = ["jpg", "jpeg", "png"]
                 .iter()
                 .map(|ext| p.with_extension(ext))

@@ -1,0 +1,139 @@
+//! The argument groups several commands share, declared once: the 3D model (`--bases FILE`),
+//! the per-frame fit's settings, the tracker, the ASM model file and the decoder. A command
+//! flattens the groups it takes, so one flag means one thing everywhere.
+
+use facetrace::face3d::FaceModel3d;
+use facetrace::fit::FitOptions;
+use facetrace::landmarks::asm::AsmModel;
+use facetrace::landmarks::track::{OneEuroParams, Tracker, TrackerOptions};
+use facetrace::pipeline::FitStage;
+use std::path::{Path, PathBuf};
+
+/// The 3D model a command fits with.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct ModelArgs {
+    /// The 3D model (a face3d `.ftb` file, as `build-bases` writes); default: the embedded one.
+    #[arg(long, value_name = "FILE")]
+    pub bases: Option<PathBuf>,
+}
+
+impl ModelArgs {
+    /// The model of `--bases`, else the embedded one.
+    pub fn load(&self) -> facetrace::Result<FaceModel3d> {
+        FaceModel3d::load_or_default(self.bases.as_deref())
+    }
+}
+
+/// The per-frame 3D fit: its model, prior weight and camera.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct FitArgs {
+    #[command(flatten)]
+    pub model: ModelArgs,
+    /// Tikhonov weight of the coefficient prior, px² (0: the paper's unregularised fit).
+    #[arg(long, default_value_t = 0.0)]
+    pub lambda: f32,
+    /// Focal length in pixels (default: a 60° horizontal field of view).
+    #[arg(long)]
+    pub focal: Option<f32>,
+}
+
+impl FitArgs {
+    /// The fit stage with the first `k` bases of `model` (checked).
+    pub fn stage(&self, model: FaceModel3d, k: usize) -> facetrace::Result<FitStage> {
+        model.check_k(k)?;
+        let options = FitOptions {
+            lambda: self.lambda,
+            ..FitOptions::default()
+        };
+        Ok(FitStage::new(model, k, options, self.focal))
+    }
+}
+
+/// The ASM model file of the landmark search.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct AsmArgs {
+    /// An ASM model file (as `train-asm` writes); default: the embedded one.
+    #[arg(long, value_name = "FILE")]
+    pub asm_model: Option<PathBuf>,
+}
+
+impl AsmArgs {
+    pub fn load(&self) -> facetrace::Result<AsmModel> {
+        AsmModel::load_or_default(self.asm_model.as_deref())
+    }
+}
+
+/// How to track through video (`track`, `eval-track`, `demo`, `rms-vs-k`).
+#[derive(clap::Args, Clone, Debug)]
+pub struct TrackerArgs {
+    /// `default`: the regression cascade restarted from the previous frame, smoothed;
+    /// `paper`: the paper's profile search from the previous frame's shape, unsmoothed.
+    #[arg(long, default_value = "default")]
+    pub mode: TrackMode,
+    /// Turn the One-Euro smoothing off (default mode only).
+    #[arg(long)]
+    pub no_smooth: bool,
+    /// One-Euro smoothing: the cutoff at rest, Hz.
+    #[arg(long, default_value_t = OneEuroParams::default().min_cutoff)]
+    pub smooth_cutoff: f32,
+    /// One-Euro smoothing: how fast the cutoff rises with speed, per px/s.
+    #[arg(long, default_value_t = OneEuroParams::default().beta)]
+    pub smooth_beta: f32,
+    /// Check the track with the face detector every N frames.
+    #[arg(long, default_value_t = 5)]
+    pub verify_every: usize,
+    #[command(flatten)]
+    pub asm: AsmArgs,
+}
+
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum TrackMode {
+    Default,
+    Paper,
+}
+
+impl TrackerArgs {
+    pub fn tracker(&self) -> facetrace::Result<Tracker> {
+        let mut opts = match self.mode {
+            TrackMode::Default => TrackerOptions::default(),
+            TrackMode::Paper => TrackerOptions::paper(),
+        };
+        if self.no_smooth {
+            opts.smoothing = None;
+        } else if let Some(p) = opts.smoothing.as_mut() {
+            p.min_cutoff = self.smooth_cutoff;
+            p.beta = self.smooth_beta;
+        }
+        opts.verify_every = self.verify_every.max(1);
+        Ok(Tracker::new(self.asm.load()?, opts))
+    }
+}
+
+/// Which decoder reads a video.
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct DecoderArgs {
+    /// Decode through FFmpeg even where a native decoder exists (to compare the two; FFmpeg
+    /// conceals damage in H.264 B-frames that OpenH264 cannot).
+    #[cfg(feature = "ffmpeg")]
+    #[arg(long)]
+    ffmpeg: bool,
+}
+
+impl DecoderArgs {
+    pub fn open(
+        &self,
+        path: &Path,
+    ) -> facetrace::Result<Box<dyn facetrace::io::video::FrameSource>> {
+        #[cfg(feature = "ffmpeg")]
+        if self.ffmpeg {
+            return facetrace::io::video::open_ffmpeg(path);
+        }
+        facetrace::io::video::open(path)
+    }
+}
+
+/// `on`/`off` (also `yes`/`no`, `true`/`false`, `1`/`0`) for switches that take a value, so a
+/// list of them (`--skull-anchor off,on`) sweeps both.
+pub fn switch() -> clap::builder::BoolishValueParser {
+    clap::builder::BoolishValueParser::new()
+}
