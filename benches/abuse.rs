@@ -202,6 +202,7 @@ fn main() {
 
     let mut w = Watch::new();
     h.state_mut().queue(Command::Open(Input::File(long)));
+    w.step(&mut h, clock);
     w.until(&mut h, clock, 60.0, |a| !a.opening());
     w.until(&mut h, clock, 600.0, |a| a.tracked_frames().0 >= 1000);
     h.state_mut().queue(Command::StopTracking);
@@ -222,6 +223,7 @@ fn main() {
 
     let mut w = Watch::new();
     h.state_mut().queue(Command::Open(Input::File(uhd)));
+    w.step(&mut h, clock);
     w.until(&mut h, clock, 60.0, |a| !a.opening());
     h.state_mut().queue(Command::TogglePlay);
     w.until(&mut h, clock, 600.0, |a| a.tracked_frames().1);
@@ -239,6 +241,7 @@ fn main() {
     h.input_mut()
         .dropped_files
         .push(std::sync::Arc::new(Dropped(folder)));
+    w.step(&mut h, clock);
     w.until(&mut h, clock, 60.0, |a| !a.opening());
     h.state_mut().queue(Command::TogglePlay);
     w.until(&mut h, clock, 1200.0, |a| a.tracked_frames().1);
@@ -253,7 +256,9 @@ fn main() {
     );
 
     let mut w = Watch::new();
-    w.until(&mut h, clock, 60.0, App::model_work);
+    h.state_mut().queue(Command::Open(Input::File(small)));
+    w.step(&mut h, clock);
+    w.until(&mut h, clock, 120.0, App::model_work);
     let t = Instant::now();
     drop(h);
     let closed_ms = t.elapsed().as_secs_f64() * 1e3;
