@@ -99,7 +99,7 @@ enum Source {
 }
 
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let (ks, lambdas, sigmas, names) = (&args.k, &args.lambda, &args.sigma, &args.models);
+    let (ks, lambdas, sigmas) = (&args.k, &args.lambda, &args.sigma);
     let correct = args.correction;
     let recipe = Recipe {
         mirror: args.mirror,
@@ -107,42 +107,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         ..Recipe::default()
     };
     let ict_model = IctModel::load(&args.ict)?;
-    // A model not built from 3D truth sits in its own axes (a factorisation fixes them only up
-    // to a rotation). That fixed rotation is estimated from fits to a *training* person (never
-    // a test one) whose true rotations are known; the PCA model is in ICT's axes already.
-    let mut models: Vec<(String, Source)> = Vec::new();
-    for name in names {
-        let m = match name.as_str() {
-            "own" => {
-                models.push((name.clone(), Source::Own));
-                continue;
-            }
-            "own-truth" => {
-                models.push((name.clone(), Source::OwnTruth));
-                continue;
-            }
-            "pca" => ict::pca_model(&ict_model, 20, 100, 24, TRAIN_SEED)?,
-            "nrsfm" => ict::nrsfm_model(&ict_model, 4, 300, 20, NRSFM_SEED, correct, recipe)?,
-            "default" => facetrace::face3d::default_model(),
-            "file" => {
-                let path = args
-                    .model
-                    .bases
-                    .as_ref()
-                    .context("--models file needs --bases FILE")?;
-                FaceModel3d::load(path)?
-            }
-            other => bail!(
-                "--models: unknown model {other:?} (own, own-truth, nrsfm, pca, default, file)"
-            ),
-        };
-        let align = if name == "pca" {
-            Mat3::IDENTITY
-        } else {
-            axes_rotation(&ict_model, &m)?
-        };
-        models.push((name.clone(), Source::Shared(Box::new(m), align)));
-    }
+    let models = load_models(&args, &ict_model, recipe)?;
     let mut rows = Vec::new();
     let mut own_axes = Vec::new();
     for &sigma in sigmas {
@@ -196,53 +161,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                     if per_seq.iter().any(|(m, _)| k > m.num_bases()) {
                         continue;
                     }
-                    let opts = FitOptions {
-                        lambda,
-                        ..FitOptions::default()
-                    };
-                    let mut pose_errs = Vec::new();
-                    let mut gauge_errs = Vec::new();
-                    let mut e3ds = Vec::new();
-                    let (mut rms, mut us, mut iters, mut failed, mut fitted) =
-                        (0.0, 0.0, 0.0, 0, 0);
-                    for (seq, (model, align)) in seqs.iter().zip(&per_seq) {
-                        let out = fit::sequence(model, &seq.camera, &seq.shapes2d(), k, &opts)?;
-                        let s = out.summary();
-                        rms += s.mean_rms * s.fitted as f64;
-                        us += s.mean_micros * s.fitted as f64;
-                        iters += s.mean_iterations * s.fitted as f64;
-                        failed += s.failed;
-                        fitted += s.fitted;
-                        let mut pairs = Vec::new();
-                        for (frame, f) in seq.frames.iter().zip(&out.frames) {
-                            let Some(f) = f else { continue };
-                            let est = f.pose.rotation() * *align;
-                            pose_errs
-                                .push(metrics::rotation_error_deg(&frame.rotation, &est) as f64);
-                            e3ds.push(metrics::e3d(&frame.truth, &f.landmarks3d) as f64);
-                            pairs.push((f.pose.rotation(), frame.rotation));
-                        }
-                        let q = nearest_offset(&pairs);
-                        gauge_errs.extend(pairs.iter().map(|(est, truth)| {
-                            metrics::rotation_error_deg(truth, &(*est * q)) as f64
-                        }));
-                    }
-                    let n = fitted.max(1) as f64;
-                    rows.push(Row {
-                        model: name.clone(),
-                        sigma,
-                        k,
-                        lambda,
-                        pose_err_deg_mean: mean(&pose_errs),
-                        pose_err_deg_median: median(&mut pose_errs),
-                        pose_err_deg_sequence_gauge: mean(&gauge_errs),
-                        e3d_mean: mean(&e3ds),
-                        rms_px_mean: rms / n,
-                        us_per_frame: us / n,
-                        iterations_mean: iters / n,
-                        frames: fitted,
-                        failed,
-                    });
+                    rows.push(score(name, sigma, k, lambda, &seqs, &per_seq)?);
                 }
             }
         }
@@ -302,6 +221,117 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         );
     }
     println!("test: {test}");
+    print_table(&rows);
+    Ok(())
+}
+
+/// The models of `--models`: a model not built from 3D truth sits in its own axes (a
+/// factorisation fixes them only up to a rotation). That fixed rotation is estimated from fits
+/// to a *training* person (never a test one) whose true rotations are known; the PCA model is
+/// in ICT's axes already.
+fn load_models(
+    args: &Args,
+    ict_model: &IctModel,
+    recipe: Recipe,
+) -> anyhow::Result<Vec<(String, Source)>> {
+    let mut models = Vec::new();
+    for name in &args.models {
+        let m = match name.as_str() {
+            "own" => {
+                models.push((name.clone(), Source::Own));
+                continue;
+            }
+            "own-truth" => {
+                models.push((name.clone(), Source::OwnTruth));
+                continue;
+            }
+            "pca" => ict::pca_model(ict_model, 20, 100, 24, TRAIN_SEED)?,
+            "nrsfm" => {
+                ict::nrsfm_model(ict_model, 4, 300, 20, NRSFM_SEED, args.correction, recipe)?
+            }
+            "default" => facetrace::face3d::default_model(),
+            "file" => {
+                let path = args
+                    .model
+                    .bases
+                    .as_ref()
+                    .context("--models file needs --bases FILE")?;
+                FaceModel3d::load(path)?
+            }
+            other => bail!(
+                "--models: unknown model {other:?} (own, own-truth, nrsfm, pca, default, file)"
+            ),
+        };
+        let align = if name == "pca" {
+            Mat3::IDENTITY
+        } else {
+            axes_rotation(ict_model, &m)?
+        };
+        models.push((name.clone(), Source::Shared(Box::new(m), align)));
+    }
+    Ok(models)
+}
+
+/// One row: every test sequence fitted frame by frame (warm-started) with its model and axes
+/// rotation, k bases and prior weight λ, scored against its truth.
+fn score(
+    name: &str,
+    sigma: f32,
+    k: usize,
+    lambda: f32,
+    seqs: &[ict::Sequence],
+    per_seq: &[(&FaceModel3d, Mat3)],
+) -> anyhow::Result<Row> {
+    let opts = FitOptions {
+        lambda,
+        ..FitOptions::default()
+    };
+    let mut pose_errs = Vec::new();
+    let mut gauge_errs = Vec::new();
+    let mut e3ds = Vec::new();
+    let (mut rms, mut us, mut iters, mut failed, mut fitted) = (0.0, 0.0, 0.0, 0, 0);
+    for (seq, (model, align)) in seqs.iter().zip(per_seq) {
+        let out = fit::sequence(model, &seq.camera, &seq.shapes2d(), k, &opts)?;
+        let s = out.summary();
+        rms += s.mean_rms * s.fitted as f64;
+        us += s.mean_micros * s.fitted as f64;
+        iters += s.mean_iterations * s.fitted as f64;
+        failed += s.failed;
+        fitted += s.fitted;
+        let mut pairs = Vec::new();
+        for (frame, f) in seq.frames.iter().zip(&out.frames) {
+            let Some(f) = f else { continue };
+            let est = f.pose.rotation() * *align;
+            pose_errs.push(metrics::rotation_error_deg(&frame.rotation, &est) as f64);
+            e3ds.push(metrics::e3d(&frame.truth, &f.landmarks3d) as f64);
+            pairs.push((f.pose.rotation(), frame.rotation));
+        }
+        let q = nearest_offset(&pairs);
+        gauge_errs.extend(
+            pairs
+                .iter()
+                .map(|(est, truth)| metrics::rotation_error_deg(truth, &(*est * q)) as f64),
+        );
+    }
+    let n = fitted.max(1) as f64;
+    Ok(Row {
+        model: name.to_string(),
+        sigma,
+        k,
+        lambda,
+        pose_err_deg_mean: mean(&pose_errs),
+        pose_err_deg_median: median(&mut pose_errs),
+        pose_err_deg_sequence_gauge: mean(&gauge_errs),
+        e3d_mean: mean(&e3ds),
+        rms_px_mean: rms / n,
+        us_per_frame: us / n,
+        iterations_mean: iters / n,
+        frames: fitted,
+        failed,
+    })
+}
+
+fn print_table(rows: &[Row]) {
     println!(
         "{:>9} {:>6} {:>4} {:>7} | {:>9} {:>9} {:>9} {:>7} {:>7} {:>8} {:>6} {:>6}",
         "model",
@@ -317,7 +347,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         "iters",
         "fail"
     );
-    for r in &rows {
+    for r in rows {
         println!(
             "{:>9} {:>6.2} {:>4} {:>7.2} | {:>9.3} {:>9.3} {:>9.3} {:>7.4} {:>7.3} {:>8.1} {:>6.2} {:>6}",
             r.model,
@@ -334,7 +364,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             r.failed
         );
     }
-    Ok(())
 }
 
 /// The fixed rotation Q with `R_true ≈ R_est · Q` for a model in its own axes, from the
