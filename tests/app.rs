@@ -231,11 +231,22 @@ fn screenshot() {
 }
 
 #[test]
+fn a_frame_larger_than_a_screen_is_drawn_from_a_smaller_copy() {
+    use facetrace::app::frames::{FrameImage, SHOWN_MAX_PIXELS};
+    let uhd = FrameImage::new(image::RgbImage::new(3840, 2160));
+    assert_eq!(uhd.size(), (3840, 2160));
+    assert_eq!(uhd.shown.dimensions(), (1920, 1080));
+    assert_eq!(uhd.bytes(), (3840 * 2160 + 1920 * 1080) * 3);
+    let hd = FrameImage::new(image::RgbImage::new(1920, 1080));
+    assert!(std::sync::Arc::ptr_eq(&hd.full, &hd.shown));
+    assert_eq!(hd.bytes(), SHOWN_MAX_PIXELS * 3);
+}
+
+#[test]
 fn the_image_cache_keeps_the_frames_nearest_the_playhead() {
-    use facetrace::app::frames::ImageCache;
-    use std::sync::Arc;
-    let img = Arc::new(image::RgbImage::new(4, 4));
-    let bytes = img.as_raw().len();
+    use facetrace::app::frames::{FrameImage, ImageCache};
+    let img = FrameImage::new(image::RgbImage::new(4, 4));
+    let bytes = img.bytes();
     let mut c = ImageCache::new(10 * bytes);
     c.set_playhead(50);
     // Frames 0..100 arrive in order (as tracking delivers them): the ten nearest 50 stay.

@@ -3,7 +3,7 @@
 //! holds its camera), and a window of decoded images around the playhead. Background tasks
 //! send what they make; [`Clip`] takes it in at the start of a UI frame.
 
-use super::frames::ImageCache;
+use super::frames::{FrameImage, ImageCache};
 use super::worker::Input;
 use crate::camera::Camera;
 use crate::eval::synth::FrameTruth;
@@ -11,7 +11,6 @@ use crate::face3d::FaceModel3d;
 use crate::landmarks::track::TrackedFrame;
 use crate::pipeline::{FitOutcome, FrameResult, Times};
 use crate::shape::Shape;
-use image::RgbImage;
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -157,7 +156,7 @@ impl Clip {
     }
 
     /// Takes in one tracked frame with its image and, for a synthetic clip, its truth.
-    pub fn push(&mut self, r: FrameResult, image: Arc<RgbImage>, truth: Option<FrameTruth>) {
+    pub fn push(&mut self, r: FrameResult, image: FrameImage, truth: Option<FrameTruth>) {
         if self.camera.is_none() {
             self.camera = r.camera;
         }

@@ -27,12 +27,51 @@ const FORWARD_DECODE: usize = 64;
 /// within that time is the continuation of the run, not a jump back.
 const IN_FLIGHT: Duration = Duration::from_millis(150);
 
+/// A frame larger than this is drawn from a smaller copy: about a 1920 x 1080 screen.
+pub const SHOWN_MAX_PIXELS: usize = 1920 * 1080;
+
+/// A decoded frame's image, and the copy the window draws: the image itself, or for a frame
+/// larger than [`SHOWN_MAX_PIXELS`] a smaller one made on the decoding thread, so that the UI
+/// thread never converts and uploads a 4K frame. The landmarks stay in the full image's pixels
+/// (the mesh's texture coordinates are normalised, so either copy textures it the same).
+#[derive(Clone, Debug)]
+pub struct FrameImage {
+    pub full: Arc<RgbImage>,
+    pub shown: Arc<RgbImage>,
+}
+
+impl FrameImage {
+    pub fn new(rgb: RgbImage) -> FrameImage {
+        let shown = crate::pictures::sampling::shrink(&rgb, SHOWN_MAX_PIXELS).map(Arc::new);
+        let full = Arc::new(rgb);
+        FrameImage {
+            shown: shown.unwrap_or_else(|| full.clone()),
+            full,
+        }
+    }
+
+    /// The full frame's size, in whose pixels the landmarks are.
+    pub fn size(&self) -> (u32, u32) {
+        self.full.dimensions()
+    }
+
+    /// Bytes held (the smaller copy counted when there is one).
+    pub fn bytes(&self) -> usize {
+        let shown = if Arc::ptr_eq(&self.full, &self.shown) {
+            0
+        } else {
+            self.shown.as_raw().len()
+        };
+        self.full.as_raw().len() + shown
+    }
+}
+
 /// The images kept, nearest the playhead first to stay.
 #[derive(Debug)]
 pub struct ImageCache {
     pub budget_bytes: usize,
     bytes: usize,
-    images: BTreeMap<usize, Arc<RgbImage>>,
+    images: BTreeMap<usize, FrameImage>,
     /// Frames that could not be decoded again, and why.
     failed: BTreeMap<usize, String>,
     playhead: usize,
@@ -49,7 +88,7 @@ impl ImageCache {
         }
     }
 
-    pub fn get(&self, index: usize) -> Option<&Arc<RgbImage>> {
+    pub fn get(&self, index: usize) -> Option<&FrameImage> {
         self.images.get(&index)
     }
 
@@ -79,11 +118,11 @@ impl ImageCache {
 
     /// Keeps `image` as frame `index`'s, then drops the images farthest from the playhead until
     /// the rest fit the budget (`image` itself, when it is the farthest).
-    pub fn offer(&mut self, index: usize, image: Arc<RgbImage>) {
+    pub fn offer(&mut self, index: usize, image: FrameImage) {
         self.failed.remove(&index);
-        self.bytes += image.as_raw().len();
+        self.bytes += image.bytes();
         if let Some(old) = self.images.insert(index, image) {
-            self.bytes -= old.as_raw().len();
+            self.bytes -= old.bytes();
         }
         while self.bytes > self.budget_bytes {
             let ends = [self.images.first_key_value(), self.images.last_key_value()];
@@ -96,7 +135,7 @@ impl ImageCache {
                 break;
             };
             if let Some(img) = self.images.remove(&far) {
-                self.bytes -= img.as_raw().len();
+                self.bytes -= img.bytes();
             }
         }
     }
@@ -132,7 +171,7 @@ const RESEND: Duration = Duration::from_millis(400);
 /// One frame the server decoded, or why it could not.
 struct Served {
     index: usize,
-    image: Result<Arc<RgbImage>, String>,
+    image: Result<FrameImage, String>,
 }
 
 /// Decodes frames ahead of the playhead on a thread of its own.
@@ -255,7 +294,7 @@ fn serve(input: &Input, wants: &Receiver<Want>, rep: &Reporter<Served, ()>) {
             Ok(Some(f)) if f.index < next => continue,
             Ok(Some(f)) => Served {
                 index: f.index,
-                image: Ok(Arc::new(f.rgb)),
+                image: Ok(FrameImage::new(f.rgb)),
             },
             Ok(None) => Served {
                 index: next,

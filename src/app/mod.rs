@@ -475,7 +475,7 @@ impl App {
                 )),
             },
             Export::Mesh => match (&self.view3d.last_mesh, c.images.get(self.play.current)) {
-                (Some(m), Some(img)) => export::write_mesh(m, img, path, &note)
+                (Some(m), Some(img)) => export::write_mesh(m, &img.full, path, &note)
                     .map(|_| format!("wrote {} ({note})", path.display())),
                 _ => Err(crate::Error::Invalid(
                     "no 3D face on the frame shown".into(),
@@ -834,7 +834,8 @@ impl eframe::App for App {
                 let input = match (record, &fit, image) {
                     (Some(r), Some(Ok(f)), Some(image)) => {
                         r.track.shape.as_ref().map(|s| view3d::Face3dInput {
-                            image,
+                            image: &image.shown,
+                            frame_size: image.size(),
                             shape2d: s,
                             fit: f,
                             camera,

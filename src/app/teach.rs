@@ -159,7 +159,7 @@ impl Teach {
             ui.label("no frame yet");
             return;
         };
-        let image = clip.images.get(current);
+        let image = clip.images.get(current).map(|i| &i.full);
         let Some(traces) = self.traces_for((clip_id, current), e, image).cloned() else {
             ui.label("no face on this frame (or its image is being decoded)");
             return;

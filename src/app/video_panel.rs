@@ -27,7 +27,7 @@ impl VideoPanel {
         &mut self,
         ui: &mut egui::Ui,
         entry: Option<&FrameRecord>,
-        image: Option<&std::sync::Arc<image::RgbImage>>,
+        image: Option<&super::frames::FrameImage>,
         failure: Option<&str>,
         clip_id: usize,
         s: &mut Settings,
@@ -71,7 +71,7 @@ impl VideoPanel {
             .as_ref()
             .is_none_or(|(c, i, _)| *c != clip_id || *i != index);
         if let (true, Some(image)) = (stale, image) {
-            let img = color_image(image);
+            let img = color_image(&image.shown);
             match &mut self.texture {
                 Some((c, i, tex)) => {
                     tex.set(img, TextureOptions::LINEAR);
@@ -85,12 +85,10 @@ impl VideoPanel {
                 }
             }
         }
-        let size = image.map_or((self.size.0 as f32, self.size.1 as f32), |i| {
-            (i.width() as f32, i.height() as f32)
-        });
         if let Some(i) = image {
-            self.size = i.dimensions();
+            self.size = i.size();
         }
+        let size = (self.size.0 as f32, self.size.1 as f32);
         let (w, h) = (size.0.max(1.0), size.1.max(1.0));
         let avail = ui.available_size();
         let scale = (avail.x / w).min(avail.y / h).max(0.05);

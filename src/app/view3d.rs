@@ -17,7 +17,10 @@ use egui::{Color32, TextureHandle, TextureOptions};
 
 /// What the 3D view needs of the current frame.
 pub struct Face3dInput<'a> {
+    /// The frame drawn on the face (a smaller copy of a large frame: see `FrameImage`).
     pub image: &'a image::RgbImage,
+    /// The full frame's size, in whose pixels `shape2d` is.
+    pub frame_size: (u32, u32),
     pub shape2d: &'a Shape,
     pub fit: &'a FrameFit,
     /// The clip's camera (the camera view draws through it).
@@ -230,7 +233,7 @@ impl View3d {
         let t0 = std::time::Instant::now();
         let opts = MeshOptions::default();
         let model_shape = shape3(model, input.fit, input.coeff_override);
-        let frame_size = input.image.dimensions();
+        let frame_size = input.frame_size;
         let (shape, view_size) = if s.camera_view {
             let r = input.fit.pose.rotation();
             let t = input.fit.pose.translation_cm;

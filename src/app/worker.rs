@@ -3,6 +3,7 @@
 //! Each sends what it makes; the UI takes it into the [`super::clip::Clip`] it owns.
 
 use super::clip::{FitSet, ModelSource};
+use super::frames::FrameImage;
 use super::task::{Reporter, Task, Wake};
 use crate::bases::{self, Method, Reconstruction};
 use crate::camera::Camera;
@@ -13,7 +14,6 @@ use crate::landmarks::asm::AsmModel;
 use crate::landmarks::track::{Tracker, TrackerOptions};
 use crate::pipeline::{self, FitOutcome, FitStage, FrameResult, Pipeline};
 use crate::shape::Shape;
-use image::RgbImage;
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -51,7 +51,7 @@ pub enum Tracked {
         size: (u32, u32),
         total: Option<usize>,
     },
-    Frame(Box<(FrameResult, Arc<RgbImage>, Option<FrameTruth>)>),
+    Frame(Box<(FrameResult, FrameImage, Option<FrameTruth>)>),
     /// A frame the source could not decode, and why.
     Damaged {
         index: usize,
@@ -84,7 +84,7 @@ pub fn track(input: Input, fits: &FitSet, wake: Wake) -> Task<Tracked, TrackEnd>
                     let truth = synth.as_ref().map(|s| s.truth(frame.index));
                     rep.item(Tracked::Frame(Box::new((
                         r.clone(),
-                        Arc::new(frame.rgb),
+                        FrameImage::new(frame.rgb),
                         truth,
                     ))))
                 }

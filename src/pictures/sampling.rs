@@ -26,6 +26,38 @@ pub fn bilinear(img: &RgbImage, p: Vec2) -> Option<[f32; 3]> {
     }))
 }
 
+/// `img` made smaller by the least whole factor that brings it within `max_pixels` (each pixel
+/// the mean of a factor x factor block; edge pixels that make no whole block are dropped), or
+/// None when it is within already.
+pub fn shrink(img: &RgbImage, max_pixels: usize) -> Option<RgbImage> {
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let factor = (1..).find(|f| (w / f) * (h / f) <= max_pixels.max(1))?;
+    if factor == 1 {
+        return None;
+    }
+    let (sw, sh) = (w / factor, h / factor);
+    let raw = img.as_raw();
+    let mut out = vec![0u8; sw * sh * 3];
+    let mut sums = vec![0u32; sw * 3];
+    let area = (factor * factor) as u32;
+    for (y, row) in out.chunks_exact_mut(sw * 3).enumerate() {
+        sums.fill(0);
+        for line in raw[y * factor * w * 3..].chunks_exact(w * 3).take(factor) {
+            for (sum, block) in sums.chunks_exact_mut(3).zip(line.chunks_exact(factor * 3)) {
+                for px in block.chunks_exact(3) {
+                    sum[0] += px[0] as u32;
+                    sum[1] += px[1] as u32;
+                    sum[2] += px[2] as u32;
+                }
+            }
+        }
+        for (o, s) in row.iter_mut().zip(&sums) {
+            *o = ((s + area / 2) / area) as u8;
+        }
+    }
+    RgbImage::from_raw(sw as u32, sh as u32, out)
+}
+
 /// Calls `f(x, y, barycentrics)` for every pixel centre of a `width` x `height` grid inside
 /// triangle `v` (or up to `slack` outside it in barycentric terms, so that neighbouring
 /// triangles leave no cracks). Degenerate or non-finite triangles visit nothing.
@@ -59,5 +91,22 @@ pub fn scan_triangle(
                 f(x, y, [l0, l1, l2]);
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shrink_averages_whole_blocks_by_the_least_factor() {
+        let img = RgbImage::from_fn(7, 4, |x, y| image::Rgb([(10 * x) as u8, (10 * y) as u8, 7]));
+        assert!(shrink(&img, 28).is_none());
+        // 7 x 4 = 28 pixels over 12: factor 2 gives 3 x 2; column 6 is dropped.
+        let s = shrink(&img, 12).unwrap();
+        assert_eq!(s.dimensions(), (3, 2));
+        // Block (2, 1): x 4..6, y 2..4 -> red (40 + 50) / 2, green (20 + 30) / 2.
+        assert_eq!(s.get_pixel(2, 1).0, [45, 25, 7]);
+        assert_eq!(shrink(&img, 1).unwrap().dimensions(), (1, 1));
     }
 }
