@@ -96,7 +96,7 @@ fn shipped_model_loads_and_round_trips() {
     let model = AsmModel::default_model();
     assert_eq!(model.config.levels, 3);
     assert_eq!(model.profiles.len(), 3);
-    assert!(model.cascade.is_some());
+    assert!(model.cascade.is_some() && model.forest.is_some());
     assert!(model.provenance.contains("300w"), "{}", model.provenance);
     let bytes = model.to_bytes();
     let back = AsmModel::from_bytes(&bytes, Path::new("copy.ftasm")).unwrap();
@@ -124,9 +124,9 @@ fn bad_model_files_are_rejected_with_a_clear_message() {
     extra.extend_from_slice(&[0, 0, 0, 0]);
     check(&extra, "unexpected bytes");
     let mut nan = bytes.clone();
-    // The last stage ends with its bias row (136 f32) and then its 8-bit weights.
-    let weights = facetrace::landmarks::asm::regression::DESCRIPTOR_ROWS * 136;
-    let at = nan.len() - weights - 4 * 136;
+    // The last tree ends with its leaves' scales (f32) and then their 8-bit updates.
+    use facetrace::landmarks::asm::trees::LEAVES;
+    let at = nan.len() - LEAVES * 136 - 4 * LEAVES;
     nan[at..at + 4].copy_from_slice(&f32::NAN.to_le_bytes());
     check(&nan, "non-finite");
 }
@@ -182,5 +182,48 @@ fn search_converges_on_a_moved_mean_face_from_a_displaced_start() {
                 "{name}: NME {before:.3} -> {after:.3}"
             );
         }
+    }
+}
+
+/// The mean face on the shipped 3D head, turned by `yaw_deg` (the synthetic clip's renderer,
+/// no expression), searched from the mean shape in the landmarks' box: the NME per mode.
+/// The bound on the NME at ±40° yaw. Measured with the shipped model: 4.25 % at +40°, 3.37 % at
+/// −40° (with the trees 4.16 %, 3.40 %); the far contour is hidden there, and the truth keeps its
+/// 3D point where the 300-W annotation (and so the model) puts it on the silhouette.
+const BOUND40: f32 = 0.05;
+
+fn turned_mean_face_nme(yaw_deg: f32, opts: &SearchOptions) -> f32 {
+    use facetrace::eval::synth::{Synth, SynthOptions};
+    let synth = Synth::new(SynthOptions {
+        frames: 200,
+        pose_amplitude_deg: [yaw_deg.abs(), 0.0, 0.0],
+        expressions: false,
+        lighting_change: false,
+        ..SynthOptions::default()
+    })
+    .unwrap();
+    // The frame of the 8 s head path turned furthest toward the sign of `yaw_deg`.
+    let yaw = |t: usize| yaw_deg.signum() * synth.truth(t).pose.angles_deg[1];
+    let t = (0..200).max_by(|&a, &b| yaw(a).total_cmp(&yaw(b))).unwrap();
+    let (frame, truth) = synth.frame(t);
+    assert!(yaw(t) > yaw_deg.abs() - 0.5, "frame {t} turned {}°", yaw(t));
+    let want = truth.landmarks.expect("the face is in view");
+    let model = AsmModel::default_model();
+    let (min, max) = want.bbox();
+    let init = model.shape_in_bbox(min, max);
+    nme(&search(&model, &frame.gray(), &init, opts).shape, &want)
+}
+
+#[test]
+fn the_shipped_model_finds_a_face_turned_40_degrees_either_way() {
+    for yaw in [40.0, -40.0] {
+        let cascade = turned_mean_face_nme(yaw, &SearchOptions::default());
+        let trees = turned_mean_face_nme(yaw, &SearchOptions::trees());
+        eprintln!(
+            "yaw {yaw}°: NME {:.2} % (with the trees: {:.2} %)",
+            100.0 * cascade,
+            100.0 * trees
+        );
+        assert!(cascade < BOUND40 && trees < BOUND40, "yaw {yaw}°");
     }
 }

@@ -1051,7 +1051,10 @@ fn projection_and_search_from_degenerate_shapes_stay_finite() {
         }
         for opts in [SearchOptions::default(), SearchOptions::paper()] {
             let r = facetrace::landmarks::asm::search(&model, &img, &s, &opts);
-            let what = format!("{name}, regression {}: {r:?}", opts.regression);
+            let what = format!(
+                "{name}, regression {} trees {}: {r:?}",
+                opts.regression, opts.trees
+            );
             if name == "nan" || name == "huge" {
                 // Nothing to search from: a failed search, confidence 0.
                 assert!(

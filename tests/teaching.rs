@@ -24,7 +24,7 @@ fn the_trace_records_every_step_and_ends_on_the_search_result() {
         assert_eq!(shape_of(&last.after), Some(traced.shape));
         assert_eq!(shape_of(&trace.result), Some(traced.shape));
         assert_eq!(trace.steps.len(), traced.iterations);
-        if opts.regression {
+        if opts.regression || opts.trees {
             assert_eq!(trace.method, "regression");
             assert!(trace.steps.iter().all(|s| s.landmarks.is_empty()));
             continue;

@@ -14,6 +14,8 @@ pub enum Mode {
     Profiles,
     /// facetrace's default: the learned regression cascade.
     Default,
+    /// The cascade, then the ensemble of regression trees.
+    Trees,
 }
 
 impl Mode {
@@ -22,6 +24,7 @@ impl Mode {
             Mode::Paper => SearchOptions::paper(),
             Mode::Profiles => SearchOptions::profiles(),
             Mode::Default => SearchOptions::default(),
+            Mode::Trees => SearchOptions::trees(),
         }
     }
 }

@@ -11,6 +11,7 @@ use std::path::PathBuf;
 #[derive(clap::Args, Clone)]
 pub struct TrackerArgs {
     /// `default`: the regression cascade restarted from the previous frame, smoothed;
+    /// `trees`: the same, the cascade's result refined by the regression trees;
     /// `paper`: the paper's profile search from the previous frame's shape, unsmoothed.
     #[arg(long, default_value = "default")]
     pub mode: TrackMode,
@@ -34,6 +35,7 @@ pub struct TrackerArgs {
 #[derive(Clone, Copy, Debug, clap::ValueEnum)]
 pub enum TrackMode {
     Default,
+    Trees,
     Paper,
 }
 
@@ -45,6 +47,10 @@ impl TrackerArgs {
         };
         let mut opts = match self.mode {
             TrackMode::Default => TrackerOptions::default(),
+            TrackMode::Trees => TrackerOptions {
+                search: facetrace::landmarks::asm::SearchOptions::trees(),
+                ..TrackerOptions::default()
+            },
             TrackMode::Paper => TrackerOptions::paper(),
         };
         if self.no_smooth {

@@ -1,4 +1,5 @@
 use facetrace::landmarks::asm::train::{list_faces, train, TrainOptions};
+use facetrace::landmarks::asm::trees::TreeOptions;
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
@@ -21,6 +22,21 @@ pub struct Args {
     /// RMS radius of the face in the ASM's working frame, level-0 pixels.
     #[arg(long, default_value_t = 50.0)]
     frame_radius: f32,
+    /// Descriptor spacing of each stage of the linear regression cascade, frame pixels.
+    #[arg(long, value_delimiter = ',', default_values_t = TrainOptions::default().regression_spacings)]
+    cascade_spacings: Vec<f32>,
+    /// Training starts per face view for the cascade (the detector's box, then moved copies).
+    #[arg(long, default_value_t = TrainOptions::default().regression_starts)]
+    cascade_starts: usize,
+    /// Stages of the ensemble of regression trees (0: no trees).
+    #[arg(long, default_value_t = TreeOptions::default().stages)]
+    tree_stages: usize,
+    /// Trees per stage.
+    #[arg(long, default_value_t = TreeOptions::default().trees_per_stage)]
+    trees: usize,
+    /// Learning rate of the trees.
+    #[arg(long, default_value_t = TreeOptions::default().shrinkage)]
+    tree_shrinkage: f32,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
@@ -29,6 +45,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut opts = TrainOptions {
         mirror: !a.no_mirror,
         keep_variance: a.keep_variance,
+        regression_spacings: a.cascade_spacings.clone(),
+        regression_starts: a.cascade_starts.max(1),
+        trees: (a.tree_stages > 0).then(|| TreeOptions {
+            stages: a.tree_stages,
+            trees_per_stage: a.trees,
+            shrinkage: a.tree_shrinkage,
+            ..TreeOptions::default()
+        }),
         ..TrainOptions::default()
     };
     opts.config.profile_half = a.profile_half;
@@ -78,20 +102,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             100.0 * cumulative
         );
     }
-    if !report.regression_errors.is_empty() {
-        let e: Vec<String> = report
-            .regression_errors
-            .iter()
-            .map(|v| format!("{v:.2}"))
-            .collect();
-        println!(
-            "regression cascade: mean training error per stage (frame px, radius 50): {}",
-            e.join(" -> ")
-        );
-    }
+    print_stage_errors("regression cascade", &report.regression_errors);
+    print_stage_errors("regression trees", &report.tree_errors);
     println!(
-        "time: {:.1} s reading faces (detection, profiles), {:.1} s training the regression",
-        report.seconds_faces, report.seconds_regression
+        "time: {:.1} s reading faces (detection, profiles), {:.1} s training the regression, {:.1} s the trees",
+        report.seconds_faces, report.seconds_regression, report.seconds_trees
     );
     println!(
         "wrote {} in {:.1} s",
@@ -99,4 +114,16 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         start.elapsed().as_secs_f64()
     );
     Ok(())
+}
+
+/// One learner's mean training error before each stage and after the last.
+fn print_stage_errors(learner: &str, errors: &[f32]) {
+    if errors.is_empty() {
+        return;
+    }
+    let e: Vec<String> = errors.iter().map(|v| format!("{v:.2}")).collect();
+    println!(
+        "{learner}: mean training error per stage (frame px, radius 50): {}",
+        e.join(" -> ")
+    );
 }

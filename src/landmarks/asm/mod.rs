@@ -9,6 +9,7 @@ pub mod search;
 pub mod shape_model;
 pub mod trace;
 pub mod train;
+pub mod trees;
 
 pub use search::{search, search_traced, SearchOptions, SearchResult};
 pub use shape_model::{ShapeModel, Similarity};
@@ -87,6 +88,8 @@ pub struct AsmModel {
     pub placement: BoxPlacement,
     /// The learned refinement (absent in a profiles-only model).
     pub cascade: Option<regression::Cascade>,
+    /// The ensemble of regression trees (absent in older or profiles-only models).
+    pub forest: Option<trees::Forest>,
     /// What the model was trained on, in words.
     pub provenance: String,
 }

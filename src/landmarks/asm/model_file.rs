@@ -1,7 +1,9 @@
 //! The ASM model file: magic `FTASM`, a format version, then the configuration, the shape model,
-//! the box placement and every profile model, all little-endian f32/u32.
+//! the box placement, every profile model, the linear regression cascade and the regression
+//! trees, all little-endian f32/u32 (8-bit integers for the learned weights).
 
 use super::regression::{Cascade, Stage, DESCRIPTOR_ROWS};
+use super::trees::{Forest, Split, Tree, TreeStage, LEAVES, SPLITS};
 use super::{AsmConfig, AsmModel, BoxPlacement, ProfileModel, ShapeModel};
 use crate::error::{Error, Result};
 use crate::io::binio::{Reader, Writer};
@@ -10,7 +12,7 @@ use glam::Vec2;
 use std::path::Path;
 
 const MAGIC: &[u8; 8] = b"FTASM\0\0\0";
-const VERSION: u32 = 2;
+const VERSION: u32 = 3;
 
 impl AsmModel {
     pub fn to_bytes(&self) -> Vec<u8> {
@@ -46,6 +48,30 @@ impl AsmModel {
                     w.f32s(&st.scales);
                     w.f32s(&st.bias);
                     w.i8s(&st.weights);
+                }
+            }
+        }
+        match &self.forest {
+            None => w.u32(0),
+            Some(f) => {
+                w.u32(f.stages.len() as u32);
+                w.f32s(&f.reference.to_flat());
+                for st in &f.stages {
+                    w.u32(st.anchors.len() as u32);
+                    w.u32(st.trees.len() as u32);
+                    for (&a, o) in st.anchors.iter().zip(&st.offsets) {
+                        w.u32(a as u32);
+                        w.f32(o.x);
+                        w.f32(o.y);
+                    }
+                    for t in &st.trees {
+                        for s in &t.splits {
+                            w.u32(s.a as u32 | (s.b as u32) << 16);
+                            w.f32(s.threshold);
+                        }
+                        w.f32s(&t.leaf_scales);
+                        w.i8s(&t.leaves);
+                    }
                 }
             }
         }
@@ -143,9 +169,11 @@ fn parse(bytes: &[u8]) -> std::result::Result<AsmModel, String> {
         }
         Some(Cascade { reference, stages })
     };
+    let forest = parse_forest(&mut r)?;
     r.finish()?;
     Ok(AsmModel {
         cascade,
+        forest,
         config: AsmConfig {
             levels,
             profile_half,
@@ -161,6 +189,59 @@ fn parse(bytes: &[u8]) -> std::result::Result<AsmModel, String> {
         placement,
         provenance,
     })
+}
+
+fn parse_forest(r: &mut Reader<'_>) -> std::result::Result<Option<Forest>, String> {
+    let n_stages = r.count("tree stages", 64, true)?;
+    if n_stages == 0 {
+        return Ok(None);
+    }
+    let reference = Shape::from_flat(&r.f32s(2 * N_POINTS)?);
+    check_extent(&reference, "the tree reference shape")?;
+    let mut stages = Vec::with_capacity(n_stages);
+    for _ in 0..n_stages {
+        let pool = r.count("pool pixels", u16::MAX as u32, false)?;
+        let n_trees = r.count("trees per stage", 10_000, true)?;
+        let mut anchors = Vec::with_capacity(pool);
+        let mut offsets = Vec::with_capacity(pool);
+        for _ in 0..pool {
+            let a = r.u32()?;
+            if a as usize >= N_POINTS {
+                return Err(format!(
+                    "pool pixel anchored to landmark {a} (of {N_POINTS})"
+                ));
+            }
+            anchors.push(a as u8);
+            offsets.push(Vec2::new(r.f32()?, r.f32()?));
+        }
+        let mut trees = Vec::with_capacity(n_trees);
+        for _ in 0..n_trees {
+            let mut splits = Vec::with_capacity(SPLITS);
+            for _ in 0..SPLITS {
+                let ab = r.u32()?;
+                let (a, b) = ((ab & 0xffff) as u16, (ab >> 16) as u16);
+                if a as usize >= pool || b as usize >= pool {
+                    return Err(format!("a split reads pool pixels {a}, {b} of {pool}"));
+                }
+                splits.push(Split {
+                    a,
+                    b,
+                    threshold: r.f32()?,
+                });
+            }
+            trees.push(Tree {
+                splits,
+                leaf_scales: r.f32s(LEAVES)?,
+                leaves: r.i8s(LEAVES * 2 * N_POINTS)?,
+            });
+        }
+        stages.push(TreeStage {
+            anchors,
+            offsets,
+            trees,
+        });
+    }
+    Ok(Some(Forest { reference, stages }))
 }
 
 /// A shape every transform is computed from must have a finite, nonzero size: with all its

@@ -107,6 +107,16 @@ impl Pyramid {
         }
         Pyramid { levels }
     }
+
+    /// The level whose pixels are closest to (not larger than) `px_per_sample` source pixels,
+    /// and its downscaling factor.
+    pub fn level_for(&self, px_per_sample: f32) -> (&GrayImage, f32) {
+        let mut level = 0;
+        while level + 1 < self.levels.len() && (1u32 << (level + 1)) as f32 <= px_per_sample {
+            level += 1;
+        }
+        (&self.levels[level], (1u32 << level) as f32)
+    }
 }
 
 /// The similarity from image pixels to the normalised frame of `shape`.
@@ -124,14 +134,7 @@ pub fn features(
 ) {
     debug_assert_eq!(out.len(), FEATURES);
     let to_image = to_frame.inverse();
-    // Pick the pyramid level whose pixels are closest to (not smaller than) the sample spacing.
-    let px_per_sample = spacing / to_frame.scale();
-    let mut level = 0;
-    while level + 1 < pyr.levels.len() && (1u32 << (level + 1)) as f32 <= px_per_sample {
-        level += 1;
-    }
-    let img = &pyr.levels[level];
-    let f = (1u32 << level) as f32;
+    let (img, f) = pyr.level_for(spacing / to_frame.scale());
     let offset = Vec2::splat(0.5 * (f - 1.0));
     // Frame axes in level pixels: one grid step along frame x and frame y.
     let ax = to_image.a.rotate(Vec2::X) * spacing / f;
@@ -241,24 +244,24 @@ pub fn apply(shape: &mut Shape, to_frame: &Similarity, delta: &[f32; 2 * N_POINT
 impl Cascade {
     /// Runs every stage from `init`; returns the refined shape in image pixels.
     pub fn run(&self, img: &GrayImage, init: &Shape) -> Shape {
-        self.run_with(img, init, &mut |_, _, _| {})
+        self.run_with(&Pyramid::new(img), init, &mut |_, _, _| {})
     }
 
-    /// [`Cascade::run`], calling `on_stage(stage, before, after)` after each stage.
+    /// [`Cascade::run`] on a prepared pyramid, calling `on_stage(stage, before, after)` after
+    /// each stage.
     pub fn run_with(
         &self,
-        img: &GrayImage,
+        pyr: &Pyramid,
         init: &Shape,
         on_stage: &mut dyn FnMut(usize, &Shape, &Shape),
     ) -> Shape {
-        let pyr = Pyramid::new(img);
         let mut shape = *init;
         let mut phi = vec![0.0f32; FEATURES];
         let mut delta = [0.0f32; 2 * N_POINTS];
         for (k, stage) in self.stages.iter().enumerate() {
             let before = shape;
             let to_frame = frame_of(&shape, &self.reference);
-            features(&pyr, &shape, &to_frame, stage.spacing, &mut phi);
+            features(pyr, &shape, &to_frame, stage.spacing, &mut phi);
             predict(stage, &phi, &mut delta);
             apply(&mut shape, &to_frame, &delta);
             on_stage(k, &before, &shape);

@@ -1,6 +1,7 @@
 //! ASM search (paper §1.1): coarse to fine over the pyramid, move each landmark to the best
 //! candidate along its normal, then project onto the shape model; iterate to convergence.
 
+use super::regression::Pyramid;
 use super::trace::{points, LandmarkStep, SearchTrace, TraceStep};
 use super::{profile, AsmModel, FaceFrame};
 use crate::gray::GrayImage;
@@ -21,6 +22,9 @@ pub struct SearchOptions {
     /// Refine with the learned regression cascade instead of the profile search (when the
     /// model has one).
     pub regression: bool,
+    /// Refine with the learned ensemble of regression trees (when the model has one), after
+    /// the linear cascade when both are on.
+    pub trees: bool,
     /// Pyramid levels searched, finest first (at most the model's).
     pub levels: usize,
     /// A level has converged when this fraction of points moved at most half the search range.
@@ -39,6 +43,7 @@ impl SearchOptions {
             converged_fraction: 0.9,
             levels: 3,
             regression: false,
+            trees: false,
         }
     }
 
@@ -57,6 +62,16 @@ impl Default for SearchOptions {
         SearchOptions {
             regression: true,
             ..SearchOptions::profiles()
+        }
+    }
+}
+
+impl SearchOptions {
+    /// The cascade, then the regression trees (Kazemi & Sullivan's method) refining its result.
+    pub fn trees() -> SearchOptions {
+        SearchOptions {
+            trees: true,
+            ..SearchOptions::default()
         }
     }
 }
@@ -82,9 +97,11 @@ pub fn search_traced(
     init: &Shape,
     opts: &SearchOptions,
 ) -> (SearchResult, SearchTrace) {
-    let method = match (&model.cascade, opts.regression, opts.edge_weighted) {
-        (Some(_), true, _) => "regression",
-        (_, _, true) => "paper",
+    let learned =
+        (model.cascade.is_some() && opts.regression) || (model.forest.is_some() && opts.trees);
+    let method = match (learned, opts.edge_weighted) {
+        (true, _) => "regression",
+        (_, true) => "paper",
         _ => "profiles",
     };
     let mut trace = SearchTrace {
@@ -128,32 +145,46 @@ fn run_search(
             clamped: 0,
         };
     }
-    match (&model.cascade, opts.regression) {
-        (Some(cascade), true) => {
-            let shape = cascade.run_with(img, init, &mut |stage, before, after| {
-                if let Some(t) = trace.as_deref_mut() {
-                    let after = points(after);
-                    t.steps.push(TraceStep {
-                        level: stage,
-                        iteration: 0,
-                        before: points(before),
-                        targets: after.clone(),
-                        after,
-                        clamped_modes: Vec::new(),
-                        landmarks: Vec::new(),
-                    });
-                }
+    let cascade = model.cascade.as_ref().filter(|_| opts.regression);
+    let forest = model.forest.as_ref().filter(|_| opts.trees);
+    if cascade.is_none() && forest.is_none() {
+        return profile_search(model, img, init, opts, trace);
+    }
+    let pyr = Pyramid::new(img);
+    let mut record = |stage: usize, before: &Shape, after: &Shape| {
+        if let Some(t) = trace.as_deref_mut() {
+            let after = points(after);
+            t.steps.push(TraceStep {
+                level: stage,
+                iteration: 0,
+                before: points(before),
+                targets: after.clone(),
+                after,
+                clamped_modes: Vec::new(),
+                landmarks: Vec::new(),
             });
-            let proj = model.shape.project(&shape, None, opts.b_limit);
-            SearchResult {
-                shape,
-                profile_cost: profile_cost(model, img, &shape),
-                shape_cost: shape_cost(model, &proj.b),
-                iterations: cascade.stages.len(),
-                clamped: proj.clamped,
-            }
         }
-        _ => profile_search(model, img, init, opts, trace),
+    };
+    let mut shape = *init;
+    let mut iterations = 0;
+    if let Some(c) = cascade {
+        shape = c.run_with(&pyr, &shape, &mut record);
+        iterations += c.stages.len();
+    }
+    if let Some(f) = forest {
+        let first = iterations;
+        shape = f.run_with(&pyr, &shape, &mut |k, before, after| {
+            record(first + k, before, after)
+        });
+        iterations += f.stages.len();
+    }
+    let proj = model.shape.project(&shape, None, opts.b_limit);
+    SearchResult {
+        shape,
+        profile_cost: profile_cost(model, img, &shape),
+        shape_cost: shape_cost(model, &proj.b),
+        iterations,
+        clamped: proj.clamped,
     }
 }
 

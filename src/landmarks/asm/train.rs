@@ -1,6 +1,7 @@
 //! ASM training: Procrustes + PCA shape model, per-level per-landmark profile Gaussians, and the
 //! placement of the mean shape in the detector's boxes.
 
+use super::trees::{self, TreeOptions};
 use super::{
     profile, regression, AsmConfig, AsmModel, BoxPlacement, FaceFrame, ProfileModel, ShapeModel,
 };
@@ -89,6 +90,8 @@ pub struct TrainOptions {
     pub regression_starts: usize,
     /// Ridge penalty of the regression, relative to the mean feature energy.
     pub regression_ridge: f32,
+    /// The ensemble of regression trees, trained to refine the cascade's result; None: none.
+    pub trees: Option<TreeOptions>,
 }
 
 impl Default for TrainOptions {
@@ -98,9 +101,10 @@ impl Default for TrainOptions {
             mirror: true,
             keep_variance: 0.98,
             ridge: 0.05,
-            regression_spacings: vec![6.0, 4.0, 3.0, 2.0],
-            regression_starts: 4,
+            regression_spacings: vec![6.0, 4.0, 3.0, 2.0, 1.5],
+            regression_starts: 8,
             regression_ridge: 0.5,
+            trees: Some(TreeOptions::default()),
         }
     }
 }
@@ -115,9 +119,12 @@ pub struct TrainReport {
     /// Mean landmark error of the regression's training starts before each stage and after the
     /// last, in frame pixels (shape RMS radius 50 px).
     pub regression_errors: Vec<f32>,
+    /// The same for the trees' training starts.
+    pub tree_errors: Vec<f32>,
     /// Seconds spent reading the faces (detection, profiles) and training the regression.
     pub seconds_faces: f64,
     pub seconds_regression: f64,
+    pub seconds_trees: f64,
 }
 
 /// Running sums for one profile Gaussian.
@@ -246,7 +253,7 @@ pub fn train(
                 }
             }
             shapes.push(*shape);
-            if !opts.regression_spacings.is_empty() {
+            if !opts.regression_spacings.is_empty() || opts.trees.is_some() {
                 kept.push((regression::Pyramid::new(&img), *shape, found));
             }
         }
@@ -273,14 +280,48 @@ pub fn train(
         profiles: Vec::new(),
         placement,
         cascade: None,
+        forest: None,
         provenance: provenance.to_string(),
     };
     let seconds_faces = start.elapsed().as_secs_f64();
+    let reference = model.shape.mean.transformed(
+        regression::FRAME_RADIUS / model.shape.mean.rms_radius(),
+        0.0,
+        Vec2::ZERO,
+    );
+    let mut rng = SplitMix(0x5eed_f00d);
+    let mut samples = starts(&model, &kept, opts.regression_starts, &mut rng);
+    let tree_starts = opts
+        .trees
+        .as_ref()
+        .map(|_| held_out_cascade_results(reference, &samples, opts));
     let mut regression_errors = Vec::new();
     if !opts.regression_spacings.is_empty() {
-        let (cascade, errors) = train_regression(&model, &kept, opts, progress);
+        let (cascade, errors) = regression::train(
+            reference,
+            &mut samples,
+            &opts.regression_spacings,
+            opts.regression_ridge,
+            progress,
+        );
         model.cascade = Some(cascade);
         regression_errors = errors;
+    }
+    let seconds_regression = start.elapsed().as_secs_f64() - seconds_faces;
+    let mut tree_errors = Vec::new();
+    if let (Some(tree_opts), Some(currents)) = (&opts.trees, tree_starts) {
+        for (s, c) in samples.iter_mut().zip(currents) {
+            s.current = c;
+        }
+        let (forest, errors) = trees::train(
+            reference,
+            &mut samples,
+            tree_opts,
+            &mut || rng.uniform(),
+            progress,
+        );
+        model.forest = Some(forest);
+        tree_errors = errors;
     }
     model.profiles = stats
         .iter()
@@ -292,23 +333,66 @@ pub fn train(
         detected: radii.len(),
         mode_shares,
         regression_errors,
+        tree_errors,
         seconds_faces,
-        seconds_regression: start.elapsed().as_secs_f64() - seconds_faces,
+        seconds_regression,
+        seconds_trees: start.elapsed().as_secs_f64() - seconds_faces - seconds_regression,
     };
     Ok((model, report))
 }
 
-/// Trains the regression cascade from starts like those the search will meet: the mean shape in
-/// the detector's box (or fitted to the annotation's bounding box where the detector missed),
-/// and copies of it moved by random similarities.
-fn train_regression(
-    model: &AsmModel,
-    views: &[(regression::Pyramid, Shape, Option<FaceBox>)],
+/// Where the trees start: the cascade's results on faces it did not learn from (on the faces it
+/// learned from it ends closer to the truth, with errors of another kind). The faces are split
+/// in two folds (a face and its mirror image in the same one); each fold's starts are refined
+/// by a cascade trained on the other. Without a cascade, the starts themselves.
+fn held_out_cascade_results(
+    reference: Shape,
+    samples: &[regression::Sample],
     opts: &TrainOptions,
-    progress: &mut dyn FnMut(usize, usize),
-) -> (regression::Cascade, Vec<f32>) {
-    let mut rng = SplitMix(0x5eed_f00d);
-    let mut samples = Vec::with_capacity(views.len() * opts.regression_starts);
+) -> Vec<Shape> {
+    let mut out: Vec<Shape> = samples.iter().map(|s| s.current).collect();
+    if opts.regression_spacings.is_empty() {
+        return out;
+    }
+    let views_per_face = if opts.mirror { 2 } else { 1 };
+    let fold = |k: usize| (k / opts.regression_starts.max(1) / views_per_face) % 2;
+    for held_out in 0..2 {
+        let mut learn: Vec<regression::Sample> = samples
+            .iter()
+            .enumerate()
+            .filter(|(k, _)| fold(*k) != held_out)
+            .map(|(_, s)| regression::Sample {
+                pyramid: s.pyramid,
+                truth: s.truth,
+                current: s.current,
+            })
+            .collect();
+        let (cascade, _) = regression::train(
+            reference,
+            &mut learn,
+            &opts.regression_spacings,
+            opts.regression_ridge,
+            &mut |_, _| {},
+        );
+        for (k, s) in samples.iter().enumerate() {
+            if fold(k) == held_out {
+                out[k] = cascade.run_with(s.pyramid, &s.current, &mut |_, _, _| {});
+            }
+        }
+    }
+    out
+}
+
+/// Training starts like those the search will meet, `count` per view: the mean shape in the
+/// detector's box (or fitted to the annotation's bounding box where the detector missed), then
+/// copies of it moved by random similarities.
+fn starts<'a>(
+    model: &AsmModel,
+    views: &'a [(regression::Pyramid, Shape, Option<FaceBox>)],
+    count: usize,
+    rng: &mut SplitMix,
+) -> Vec<regression::Sample<'a>> {
+    let mut samples = Vec::with_capacity(views.len() * count);
     for (pyramid, truth, found) in views {
         let base = match found {
             Some(b) => model.shape_in_box(b),
@@ -317,40 +401,34 @@ fn train_regression(
                 model.shape_in_bbox(min, max)
             }
         };
-        for k in 0..opts.regression_starts {
-            let current = if k == 0 {
-                base
-            } else {
-                let r = base.rms_radius();
-                let c = base.centroid();
-                let scale = (0.06 * rng.normal()).exp();
-                let angle = (6.0f32).to_radians() * rng.normal();
-                let shift = Vec2::new(rng.normal(), rng.normal()) * 0.06 * r;
-                let mut s = base;
-                for p in s.0.iter_mut() {
-                    *p = Vec2::from_angle(angle).rotate(*p - c) * scale + c + shift;
-                }
-                s
-            };
+        for k in 0..count {
             samples.push(regression::Sample {
                 pyramid,
                 truth: *truth,
-                current,
+                current: if k == 0 {
+                    base
+                } else {
+                    jittered(&base, 0.06, rng)
+                },
             });
         }
     }
-    let reference = model.shape.mean.transformed(
-        regression::FRAME_RADIUS / model.shape.mean.rms_radius(),
-        0.0,
-        Vec2::ZERO,
-    );
-    regression::train(
-        reference,
-        &mut samples,
-        &opts.regression_spacings,
-        opts.regression_ridge,
-        progress,
-    )
+    samples
+}
+
+/// `s` moved by a random similarity: shift and log-scale of standard deviation `amount` (of
+/// the shape's RMS radius), turn of 100 · `amount` degrees.
+fn jittered(s: &Shape, amount: f32, rng: &mut SplitMix) -> Shape {
+    let r = s.rms_radius();
+    let c = s.centroid();
+    let scale = (amount * rng.normal()).exp();
+    let angle = (100.0 * amount).to_radians() * rng.normal();
+    let shift = Vec2::new(rng.normal(), rng.normal()) * amount * r;
+    let mut out = *s;
+    for p in out.0.iter_mut() {
+        *p = Vec2::from_angle(angle).rotate(*p - c) * scale + c + shift;
+    }
+    out
 }
 
 /// A small deterministic generator (SplitMix64) so training is reproducible.
