@@ -64,6 +64,10 @@ pub struct Args {
     /// Override the pyramid levels searched.
     #[arg(long)]
     levels: Option<usize>,
+    /// Search each face this many times and time the fastest (the others absorb the noise of
+    /// a busy machine).
+    #[arg(long, default_value_t = 1)]
+    repeats: usize,
     /// Print the summary as one JSON object.
     #[arg(long)]
     json: bool,
@@ -121,13 +125,16 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             Init::Detector => init,
             Init::Truth => face.shape,
         };
-        let t1 = Instant::now();
-        let found = if a.no_search {
-            init
-        } else {
-            facetrace::landmarks::asm::search(&model, &img, &init, &opts).shape
-        };
-        t_search += t1.elapsed().as_secs_f64();
+        let mut found = init;
+        let mut fastest = f64::INFINITY;
+        for _ in 0..a.repeats.max(1) {
+            let t1 = Instant::now();
+            if !a.no_search {
+                found = facetrace::landmarks::asm::search(&model, &img, &init, &opts).shape;
+            }
+            fastest = fastest.min(t1.elapsed().as_secs_f64());
+        }
+        t_search += fastest;
         errors.push(nme(&found, &face.shape));
         if !a.json {
             bar.update(i + 1, faces.len());

@@ -10,8 +10,8 @@ use std::path::PathBuf;
 /// How to track, shared by `track`, `eval-track` and `rms-vs-k`.
 #[derive(clap::Args, Clone)]
 pub struct TrackerArgs {
-    /// `default`: the regression cascade restarted from the previous frame, smoothed;
-    /// `trees`: the same, the cascade's result refined by the regression trees;
+    /// `default`: the regression cascade and trees restarted from the previous frame, smoothed;
+    /// `cascade`: the same with the cascade alone (the default before issue 18);
     /// `paper`: the paper's profile search from the previous frame's shape, unsmoothed.
     #[arg(long, default_value = "default")]
     pub mode: TrackMode,
@@ -35,7 +35,7 @@ pub struct TrackerArgs {
 #[derive(Clone, Copy, Debug, clap::ValueEnum)]
 pub enum TrackMode {
     Default,
-    Trees,
+    Cascade,
     Paper,
 }
 
@@ -47,8 +47,8 @@ impl TrackerArgs {
         };
         let mut opts = match self.mode {
             TrackMode::Default => TrackerOptions::default(),
-            TrackMode::Trees => TrackerOptions {
-                search: facetrace::landmarks::asm::SearchOptions::trees(),
+            TrackMode::Cascade => TrackerOptions {
+                search: facetrace::landmarks::asm::SearchOptions::default(),
                 ..TrackerOptions::default()
             },
             TrackMode::Paper => TrackerOptions::paper(),

@@ -35,7 +35,9 @@ pub struct TrackerOptions {
 impl Default for TrackerOptions {
     fn default() -> Self {
         TrackerOptions {
-            search: SearchOptions::default(),
+            // In video the trees pay (demo clip: rotation error 3.29° against 3.63° with the
+            // cascade alone; franck: 2.21 % NME to dlib's track against 2.32 %), on stills not.
+            search: SearchOptions::trees(),
             verify_every: 5,
             verify_above_cost: 1.9,
             verify_above_shape_cost: 1.3,

@@ -346,13 +346,18 @@ pub fn train(
         stages.push(stage);
         progress(si + 1, spacings.len());
     }
+    errors.push(mean_error(samples, &reference));
+    (Cascade { reference, stages }, errors)
+}
+
+/// The mean landmark error of the samples' estimates, in frame pixels.
+pub fn mean_error(samples: &[Sample], reference: &Shape) -> f32 {
     let mut err = 0.0;
-    for s in samples.iter() {
-        let to_frame = frame_of(&s.current, &reference);
+    for s in samples {
+        let to_frame = frame_of(&s.current, reference);
         err += to_frame
             .apply_shape(&s.current)
             .mean_distance(&to_frame.apply_shape(&s.truth));
     }
-    errors.push(err / n as f32);
-    (Cascade { reference, stages }, errors)
+    err / samples.len().max(1) as f32
 }

@@ -4,9 +4,8 @@
 //! of the current shape (in the frame normalised for its similarity, so the features turn and
 //! scale with the face), and each leaf holds a shape update.
 
-use super::regression::{apply, frame_of, Pyramid, Sample};
+use super::regression::{apply, frame_of, mean_error, Pyramid, Sample};
 use super::shape_model::Similarity;
-use crate::gray::GrayImage;
 use crate::shape::{Shape, N_POINTS};
 use glam::Vec2;
 
@@ -92,12 +91,8 @@ pub struct Forest {
 }
 
 impl Forest {
-    /// Runs every stage from `init`; returns the refined shape in image pixels.
-    pub fn run(&self, img: &GrayImage, init: &Shape) -> Shape {
-        self.run_with(&Pyramid::new(img), init, &mut |_, _, _| {})
-    }
-
-    /// [`Forest::run`] on a prepared pyramid, calling `on_stage(stage, before, after)`.
+    /// Runs every stage from `init` on the image's pyramid, calling `on_stage(stage, before,
+    /// after)`; returns the refined shape in image pixels.
     pub fn run_with(
         &self,
         pyr: &Pyramid,
@@ -235,14 +230,7 @@ pub fn train(
         stages.push(stage);
         progress(si + 1, opts.stages);
     }
-    let mut err = 0.0;
-    for s in samples.iter() {
-        let to_frame = frame_of(&s.current, &reference);
-        err += to_frame
-            .apply_shape(&s.current)
-            .mean_distance(&to_frame.apply_shape(&s.truth));
-    }
-    errors.push(err / n.max(1) as f32);
+    errors.push(mean_error(samples, &reference));
     (Forest { reference, stages }, errors)
 }
 
