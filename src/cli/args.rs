@@ -66,7 +66,8 @@ impl AsmArgs {
 /// How to track through video (`track`, `eval-track`, `demo`, `rms-vs-k`).
 #[derive(clap::Args, Clone, Debug)]
 pub struct TrackerArgs {
-    /// `default`: the regression cascade restarted from the previous frame, smoothed;
+    /// `default`: the regression cascade and trees restarted from the previous frame, smoothed;
+    /// `cascade`: the same with the cascade alone (the default before issue 18);
     /// `paper`: the paper's profile search from the previous frame's shape, unsmoothed.
     #[arg(long, default_value = "default")]
     pub mode: TrackMode,
@@ -89,6 +90,7 @@ pub struct TrackerArgs {
 #[derive(Clone, Copy, Debug, clap::ValueEnum)]
 pub enum TrackMode {
     Default,
+    Cascade,
     Paper,
 }
 
@@ -96,6 +98,10 @@ impl TrackerArgs {
     pub fn tracker(&self) -> facetrace::Result<Tracker> {
         let mut opts = match self.mode {
             TrackMode::Default => TrackerOptions::default(),
+            TrackMode::Cascade => TrackerOptions {
+                search: facetrace::landmarks::asm::SearchOptions::default(),
+                ..TrackerOptions::default()
+            },
             TrackMode::Paper => TrackerOptions::paper(),
         };
         if self.no_smooth {
