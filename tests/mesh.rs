@@ -371,7 +371,7 @@ fn frontal_texture_keeps_what_frontal_frames_saw() {
     let frontal = model.mean.map(|p| p + Vec3::new(0.0, 0.0, 50.0));
     let m = mesh::build(&frontal, &shape2, texture.dimensions(), &opts).unwrap();
     ft.add(&texture, &m).unwrap();
-    let img = ft.image([0, 0, 0]);
+    let img = ft.composite();
     let seen = ft.weights().iter().filter(|&&w| w > 0.0).count();
     assert!(seen > 128 * 128 / 3, "{seen} texels seen");
     // The atlas texel of a landmark holds the frame's colour there (inside the mesh: on the
@@ -398,7 +398,7 @@ fn frontal_texture_keeps_what_frontal_frames_saw() {
     let turned = model.mean.map(|p| pose.apply(p));
     let m2 = mesh::build(&turned, &shape2, texture.dimensions(), &opts).unwrap();
     ft.add(&blue, &m2).unwrap();
-    let after = ft.image([0, 0, 0]);
+    let after = ft.composite();
     let a = ft.landmark_pixel(30);
     let nose = after.get_pixel(a.x.round() as u32, a.y.round() as u32).0;
     assert!(

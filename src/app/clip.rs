@@ -1,6 +1,7 @@
 //! What the app knows of a clip, owned by the UI thread (no lock): every tracked frame, the fits
 //! of each 3D model the clip was fitted with (each [`FitSet`] holds its model and k; the clip
-//! holds its camera), and a window of decoded images around the playhead. Background tasks
+//! holds its camera), the texture gathered over it, and a window of decoded images around the
+//! playhead. Background tasks
 //! send what they make; [`Clip`] takes it in at the start of a UI frame.
 
 use super::frames::ImageCache;
@@ -9,6 +10,7 @@ use crate::camera::Camera;
 use crate::eval::synth::FrameTruth;
 use crate::face3d::FaceModel3d;
 use crate::landmarks::track::TrackedFrame;
+use crate::pictures::texture::TextureImages;
 use crate::pipeline::{FitOutcome, FrameResult, Times};
 use crate::shape::Shape;
 use image::RgbImage;
@@ -124,6 +126,8 @@ pub struct Clip {
     pub tracking_done: bool,
     /// Why tracking stopped early (open or decode error), if it did.
     pub error: Option<String>,
+    /// The texture gathered over the tracked frames (and its neutral face), as last sent.
+    pub texture: Option<Arc<TextureImages>>,
     /// Frames with a face found (counted as they come: read on every UI frame).
     tracked: usize,
     /// The runs of frames that could not be decoded, in order.
@@ -151,6 +155,7 @@ impl Clip {
             images: ImageCache::new(image_budget_bytes),
             tracking_done: false,
             error: None,
+            texture: None,
             tracked: 0,
             damage: Vec::new(),
         }

@@ -1,5 +1,6 @@
 //! What the app writes to disk: the track (the `track` command's CSV columns), the current 3D
-//! face (OBJ + MTL + PNG texture, or PLY with colours) and a PNG of the current 3D view. The
+//! face (OBJ + MTL + PNG texture, or PLY with colours: the texture the 3D view shows) and a
+//! PNG of the current 3D view. The
 //! writers are the core's; this only picks what to hand them.
 
 use super::clip::Clip;
@@ -56,14 +57,15 @@ pub fn write_track(clip: &Clip, path: &Path) -> Result<usize> {
     Ok(clip.frames.len())
 }
 
-/// Writes `mesh` as OBJ (with its MTL and the frame as texture beside it) or, for a `.ply`
-/// path, as PLY with per-vertex colours from the frame; `note` says which 3D model it is.
-pub fn write_mesh(mesh: &Mesh, frame: &image::RgbImage, path: &Path, note: &str) -> Result<()> {
+/// Writes `mesh` as OBJ (with its MTL and `texture`, the image its uvs point into, beside it)
+/// or, for a `.ply` path, as PLY with per-vertex colours from it; `note` says which 3D model
+/// it is.
+pub fn write_mesh(mesh: &Mesh, texture: &image::RgbImage, path: &Path, note: &str) -> Result<()> {
     let ply = path
         .extension()
         .is_some_and(|e| e.eq_ignore_ascii_case("ply"));
     if ply {
-        return mesh::write_ply(path, mesh, &mesh.sample_colors(frame), note);
+        return mesh::write_ply(path, mesh, &mesh.sample_colors(texture), note);
     }
     let dir = path
         .parent()
@@ -72,5 +74,5 @@ pub fn write_mesh(mesh: &Mesh, frame: &image::RgbImage, path: &Path, note: &str)
     let stem = path
         .file_stem()
         .map_or("face".into(), |s| s.to_string_lossy().into_owned());
-    mesh::write_obj(dir, &stem, mesh, frame, note).map(|_| ())
+    mesh::write_obj(dir, &stem, mesh, texture, note).map(|_| ())
 }

@@ -474,7 +474,7 @@ impl App {
                     "no 3D view has been drawn yet".into(),
                 )),
             },
-            Export::Mesh => match (&self.view3d.last_mesh, c.images.get(self.play.current)) {
+            Export::Mesh => match (&self.view3d.last_mesh, &self.view3d.last_texture) {
                 (Some(m), Some(img)) => export::write_mesh(m, img, path, &note)
                     .map(|_| format!("wrote {} ({note})", path.display())),
                 _ => Err(crate::Error::Invalid(
@@ -679,6 +679,7 @@ fn take_in_tracking(n: &mut Loaded) {
                 reason,
                 ..
             } => n.clip.push_damaged(timestamp_s, reason),
+            Tracked::Texture(t) => n.clip.texture = Some(t),
         }
     }
     if let Some(r) = n.tracking.result().filter(|_| !n.clip.tracking_done) {
@@ -840,6 +841,7 @@ impl eframe::App for App {
                             camera,
                             coeff_override: over,
                             key: [clip_id, c.active, r.index],
+                            texture: c.texture.as_deref(),
                         })
                     }
                     _ => None,

@@ -25,6 +25,8 @@ pub struct Settings {
     pub k: usize,
     pub basis: usize,
     pub mode: Mode3d,
+    /// The texture the textured face wears.
+    pub texture: crate::pictures::texture::TextureChoice,
     pub wireframe: bool,
     pub landmarks3d: bool,
     pub camera_view: bool,
@@ -58,6 +60,7 @@ impl Default for Settings {
             k: 10,
             basis: 0,
             mode: Mode3d::Textured,
+            texture: Default::default(),
             wireframe: false,
             landmarks3d: false,
             camera_view: false,

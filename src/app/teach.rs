@@ -1,4 +1,4 @@
-//! Teaching views (issue 10): watch the method think. Three tabs in one window:
+//! Teaching views (issue 10): watch the method think. Four tabs in one window:
 //! - **ASM search**: the core's own trace of the search on the frame shown ([`search_traced`]),
 //!   the paper's configuration beside facetrace's; step through levels and iterations, pick a
 //!   landmark, see its normal, its candidates' costs and its profile against the model's mean.
@@ -6,12 +6,16 @@
 //! - **NRSfM**: the factorisation of this clip's own track (on a thread): the singular values of
 //!   W with the rank cut 3(m + 1), the G-fit residual, the per-frame rotations and coefficients,
 //!   and the 3D mean shape from three sides; paper and robust methods side by side.
+//! - **Texture**: the expression ratio image of the frame shown (the paper's rendering, its
+//!   ref. [16]): the clip's neutral texture, this frame's texture normalised for illumination,
+//!   their ratio, and the clip's texture with this frame's expression.
 
 use super::clip::{Clip, FrameRecord, ModelSource};
 use super::task::{Task, Wake};
 use crate::bases::{self, Method, Reconstruction};
 use crate::landmarks::asm::trace::{shape_of, SearchTrace, TraceStep};
 use crate::landmarks::asm::{search_traced, AsmModel, SearchOptions};
+use crate::pictures::texture;
 use crate::pose::angles_of;
 use crate::shape::{Shape, CONTOURS};
 use eframe::egui;
@@ -24,6 +28,7 @@ pub enum Tab {
     Asm,
     Modes,
     Nrsfm,
+    Texture,
 }
 
 /// An NRSfM run on a thread: its progress and, once done, its result.
@@ -49,6 +54,8 @@ pub struct Teach {
     builds: [Option<Build>; 2],
     /// Builds started so far (tells their bases apart in the model selector).
     build_count: usize,
+    /// (clip, frame, frames gathered) the texture pictures belong to, and the pictures.
+    ratio: Option<([usize; 3], Result<Vec<egui::TextureHandle>, String>)>,
 }
 
 impl Default for Teach {
@@ -69,6 +76,7 @@ impl Default for Teach {
             skull_anchor: false,
             builds: [None, None],
             build_count: 0,
+            ratio: None,
         }
     }
 }
@@ -142,16 +150,84 @@ impl Teach {
                     ui.selectable_value(&mut self.tab, Tab::Asm, "ASM search");
                     ui.selectable_value(&mut self.tab, Tab::Modes, "Shape modes");
                     ui.selectable_value(&mut self.tab, Tab::Nrsfm, "NRSfM");
+                    ui.selectable_value(&mut self.tab, Tab::Texture, "Texture");
                 });
                 ui.separator();
                 match self.tab {
                     Tab::Asm => self.asm_ui(ui, clip, clip_id, current),
                     Tab::Modes => self.modes_ui(ui),
                     Tab::Nrsfm => chosen = self.nrsfm_ui(ui, clip, wake),
+                    Tab::Texture => self.texture_ui(ui, clip, clip_id, current),
                 }
             });
         self.open = open;
         chosen
+    }
+
+    /// The expression ratio image of frame `current`: neutral, current, ratio, result.
+    fn texture_ui(&mut self, ui: &mut egui::Ui, clip: &Clip, clip_id: usize, current: usize) {
+        let Some(images) = &clip.texture else {
+            ui.label("the clip texture is gathered as the clip is tracked: no frame yet");
+            return;
+        };
+        let key = [clip_id, current, images.frames];
+        if self.ratio.as_ref().is_none_or(|(k, _)| *k != key) {
+            let fit = clip.outcome(current).and_then(|o| o.fit.as_ref());
+            let made = match (fit, clip.images.get(current)) {
+                (Some(fit), Some(image)) => {
+                    let camera = clip.camera();
+                    texture::frame_atlas(&images.layout, image, fit, &camera)
+                        .and_then(|seen| {
+                            texture::expression_ratio(&images.clip, &images.neutral, &seen)
+                        })
+                        .map(|r| {
+                            [&images.neutral, &r.current, &r.ratio, &r.textured]
+                                .into_iter()
+                                .enumerate()
+                                .map(|(i, img)| {
+                                    ui.ctx().load_texture(
+                                        format!("teaching texture {i}"),
+                                        super::video_panel::color_image(img),
+                                        egui::TextureOptions::LINEAR,
+                                    )
+                                })
+                                .collect()
+                        })
+                        .map_err(|e| e.to_string())
+                }
+                _ => Err("no 3D fit on this frame (or its image is being decoded)".into()),
+            };
+            self.ratio = Some((key, made));
+        }
+        ui.label(format!(
+            "Liu, Shan & Zhang's expression ratio image over the clip texture ({} frames \
+             gathered): this frame's texture, normalised for the light (a smooth quadratic of \
+             its log ratio to the neutral face divided out), over the clip's neutral face; the \
+             clip's texture times that ratio keeps the frame's creases, eyes and mouth where the \
+             frame sees them, and the clip's texture where it does not.",
+            images.frames
+        ));
+        match &self.ratio {
+            Some((_, Ok(tex))) => {
+                ui.columns(4, |cols| {
+                    let names = [
+                        "neutral (the clip's)",
+                        "current (this frame, light normalised)",
+                        "ratio (grey = 1, log scale)",
+                        "the clip's texture × ratio",
+                    ];
+                    for ((col, t), name) in cols.iter_mut().zip(tex).zip(names) {
+                        col.label(name);
+                        let side = col.available_width().min(260.0);
+                        col.image((t.id(), egui::vec2(side, side)));
+                    }
+                });
+            }
+            Some((_, Err(e))) => {
+                ui.label(e.as_str());
+            }
+            None => {}
+        }
     }
 
     fn asm_ui(&mut self, ui: &mut egui::Ui, clip: &Clip, clip_id: usize, current: usize) {

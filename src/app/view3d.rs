@@ -1,6 +1,8 @@
 //! The 3D face: the fitted (or inspector-edited) shape as a mesh drawn by `crate::pictures::render`
 //! offscreen and shown as a texture. Orbit by dragging, zoom by scrolling, double-click resets;
-//! textured, shaded, wireframe or basis colour-map modes; optionally the video camera's view
+//! textured, shaded, wireframe or basis colour-map modes; the textured face wears this frame's
+//! texture, the clip's gathered texture, or the clip's texture with this frame's expression
+//! (the expression ratio image, `crate::pictures::texture`); optionally the video camera's view
 //! over the frame.
 
 use super::state::{Mode3d, Settings};
@@ -8,6 +10,8 @@ use crate::camera::Camera;
 use crate::face3d::{FaceModel3d, Shape3};
 use crate::fit::FrameFit;
 use crate::pictures::mesh::{self, MeshOptions};
+use crate::pictures::texture::{self, Dressed, TextureChoice, TextureImages};
+use std::borrow::Cow;
 use crate::pictures::render::{
     FaceRenderer, Gpu, GraphicsApi, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT,
 };
@@ -26,6 +30,8 @@ pub struct Face3dInput<'a> {
     pub coeff_override: Option<(usize, f32)>,
     /// Tells clips, fit sets and frames apart for the render cache.
     pub key: [usize; 3],
+    /// The clip's texture, once some frames are gathered.
+    pub texture: Option<&'a TextureImages>,
 }
 
 struct Target {
@@ -42,10 +48,14 @@ pub struct View3d {
     tex_size: (u32, u32),
     last_key: Vec<u64>,
     basis_scalars: Option<(usize, Vec<f32>)>,
+    /// The mesh and its texture for the frame shown, and what they were made for (orbiting
+    /// only moves the camera: the ratio image is not made again).
+    dressed: Option<(Vec<u64>, Dressed<'static>)>,
     /// Time of the last render + read-back, ms.
     pub render_ms: f32,
-    /// The mesh and the picture of the last render (what the exports write).
+    /// The mesh, its texture and the picture of the last render (what the exports write).
     pub last_mesh: Option<crate::pictures::mesh::Mesh>,
+    pub last_texture: Option<image::RgbImage>,
     pub last_image: Option<image::RgbaImage>,
     pub error: Option<String>,
 }
@@ -105,6 +115,17 @@ impl View3d {
             ui.checkbox(&mut s.landmarks3d, "landmarks");
             ui.checkbox(&mut s.camera_view, "camera view");
         });
+        if s.mode == Mode3d::Textured {
+            ui.horizontal_wrapped(|ui| {
+                for (choice, label, hover) in [
+                    (TextureChoice::Frame, "this frame's texture", "the frame itself, through the tracked landmarks"),
+                    (TextureChoice::Clip, "the clip's texture", "gathered over the tracked frames: each texel from the frames that saw it best, the unseen from the mirror side"),
+                    (TextureChoice::Ratio, "with this frame's expression", "the clip's texture times this frame's expression ratio image (the paper's rendering)"),
+                ] {
+                    ui.selectable_value(&mut s.texture, choice, label).on_hover_text(hover);
+                }
+            });
+        }
         let avail = ui.available_size();
         let (rect, response) = ui.allocate_exact_size(avail, egui::Sense::click_and_drag());
         if !s.camera_view {
@@ -203,7 +224,7 @@ impl View3d {
             input.key[0] as u64,
             input.key[1] as u64,
             input.key[2] as u64,
-            s.mode as u64,
+            s.mode as u64 | (s.texture as u64) << 8,
             s.basis as u64,
             s.wireframe as u64,
             s.landmarks3d as u64,
@@ -218,6 +239,7 @@ impl View3d {
                 .map_or(u64::MAX, |(i, v)| ((i as u64) << 32) | v.to_bits() as u64),
             w as u64,
             h as u64,
+            input.texture.map_or(0, |t| t.frames as u64),
         ];
         if key == self.last_key && self.texture.is_some() {
             return Ok(());
@@ -242,14 +264,50 @@ impl View3d {
         } else {
             (model_shape, (w, h))
         };
-        let m = mesh::build(&shape, input.shape2d, frame_size, &opts).map_err(|e| e.to_string())?;
+        let choice = if s.mode == Mode3d::Textured {
+            s.texture
+        } else {
+            TextureChoice::Frame
+        };
+        let dress_key = vec![
+            key[0],
+            key[1],
+            key[2],
+            key[7],
+            key[11],
+            key[12],
+            key[13],
+            choice as u64,
+            input.texture.map_or(0, |t| t.frames as u64),
+        ];
+        if self.dressed.as_ref().is_none_or(|(k, _)| *k != dress_key) {
+            let d = texture::dress(
+                choice,
+                &shape,
+                input.shape2d,
+                input.image,
+                input.fit,
+                &input.camera,
+                input.texture,
+                &opts,
+            )
+            .map_err(|e| e.to_string())?;
+            let owned = Dressed {
+                mesh: d.mesh,
+                texture: Cow::Owned(d.texture.into_owned()),
+                choice: d.choice,
+            };
+            self.dressed = Some((dress_key, owned));
+        }
+        let (_, dressed) = self.dressed.as_ref().expect("made above");
+        let m = &dressed.mesh;
         let view = if s.camera_view {
             View::Camera {
                 camera: input.camera,
                 frame_size,
             }
         } else {
-            match View::orbit_around(&m, s.yaw_deg, s.pitch_deg) {
+            match View::orbit_around(m, s.yaw_deg, s.pitch_deg) {
                 View::Orbit(mut o) => {
                     o.distance_cm *= s.zoom;
                     View::Orbit(o)
@@ -282,8 +340,9 @@ impl View3d {
             mode,
             wireframe: s.wireframe,
             landmarks: s.landmarks3d,
-            background: s.camera_view,
-            ..Scene::new(&m, Some(input.image), view)
+            // The renderer holds one texture: with the atlas bound there is no frame to show.
+            background: s.camera_view && dressed.choice == TextureChoice::Frame,
+            ..Scene::new(m, Some(&dressed.texture), view)
         };
         let (vw, vh) = view_size;
         if target
@@ -305,7 +364,8 @@ impl View3d {
         }
         self.tex_size = (vw, vh);
         self.last_key = key;
-        self.last_mesh = Some(m);
+        self.last_mesh = Some(m.clone());
+        self.last_texture = Some(dressed.texture.clone().into_owned());
         self.last_image = Some(img);
         self.render_ms = t0.elapsed().as_secs_f32() * 1e3;
         Ok(())

@@ -1,4 +1,5 @@
-//! The app's background work, each a [`Task`]: tracking a clip on the library's pipeline,
+//! The app's background work, each a [`Task`]: tracking a clip on the library's pipeline (and
+//! gathering its texture as it goes),
 //! factorising a clip's own bases (NRSfM), and refitting every frame with another model or k.
 //! Each sends what it makes; the UI takes it into the [`super::clip::Clip`] it owns.
 
@@ -11,6 +12,7 @@ use crate::fit::FitOptions;
 use crate::io::video::{self, FrameSource};
 use crate::landmarks::asm::AsmModel;
 use crate::landmarks::track::{Tracker, TrackerOptions};
+use crate::pictures::texture::{ClipTexture, TextureImages, ATLAS_SIZE, IMAGES_EVERY};
 use crate::pipeline::{self, FitOutcome, FitStage, FrameResult, Pipeline};
 use crate::shape::Shape;
 use image::RgbImage;
@@ -58,13 +60,16 @@ pub enum Tracked {
         timestamp_s: f64,
         reason: String,
     },
+    /// The clip texture as gathered so far (every [`IMAGES_EVERY`] tracked frames and at the end).
+    Texture(Arc<TextureImages>),
 }
 
 /// How tracking ended: `Ok` with the decode error that ended it early, if one did; `Err` when
 /// the clip could not be opened.
 pub type TrackEnd = Result<Option<String>, String>;
 
-/// Tracks `input` with the pipeline, fitting every frame with `fits`'s model, k and RMS curves.
+/// Tracks `input` with the pipeline, fitting every frame with `fits`'s model, k and RMS curves,
+/// and gathers the clip texture from the fitted frames.
 pub fn track(input: Input, fits: &FitSet, wake: Wake) -> Task<Tracked, TrackEnd> {
     let stage = fit_stage(fits, None);
     Task::spawn("track", wake, move |rep| {
@@ -78,9 +83,19 @@ pub fn track(input: Input, fits: &FitSet, wake: Wake) -> Task<Tracked, TrackEnd>
             tracker: Tracker::new(AsmModel::default_model(), TrackerOptions::default()),
             fit: Some(stage),
         };
+        let mut texture = ClipTexture::new(ATLAS_SIZE).map_err(|e| e.to_string())?;
+        let mut unsent = 0;
         let summary = pipeline::run(source.as_mut(), &mut pipeline, None, &mut |item| {
             let sent = match item {
                 pipeline::Item::Frame(frame, r) => {
+                    if let (Some(fit), Some(camera)) = (&r.fit, &r.camera) {
+                        // A fit the texture cannot use (behind the camera) only adds nothing.
+                        unsent += texture.add(&frame.rgb, fit, camera).is_ok() as usize;
+                    }
+                    if unsent >= IMAGES_EVERY {
+                        unsent = 0;
+                        rep.item(Tracked::Texture(Arc::new(texture.images())));
+                    }
                     let truth = synth.as_ref().map(|s| s.truth(frame.index));
                     rep.item(Tracked::Frame(Box::new((
                         r.clone(),
@@ -101,6 +116,9 @@ pub fn track(input: Input, fits: &FitSet, wake: Wake) -> Task<Tracked, TrackEnd>
             sent && !rep.cancelled()
         })
         .map_err(|e| e.to_string())?;
+        if unsent > 0 {
+            rep.item(Tracked::Texture(Arc::new(texture.images())));
+        }
         Ok(summary.error)
     })
 }

@@ -5,6 +5,9 @@
 use super::synth::SynthArgs;
 use super::track::{damage_json, Tally, TrackerArgs};
 use facetrace::eval::synth::score::Scorecard;
+use facetrace::eval::synth::texture::{
+    FrameScore, TextureReport, TextureScore, BACKGROUND_YAW_DEG, SCORED_YAW_DEG,
+};
 use facetrace::eval::synth::{Synth, SynthSource};
 use facetrace::pipeline::{FitStage, Item, Pipeline};
 use std::path::PathBuf;
@@ -33,6 +36,11 @@ pub struct Args {
     /// Print the scores as one JSON object instead of text.
     #[arg(long)]
     json: bool,
+    /// Also gather the clip texture and score it against the true texture: its error and each
+    /// turned frame's single-frame texture's, and background on the face (keeps 64 KB per frame
+    /// turned 20° or more, so at most 5,000 frames).
+    #[arg(long)]
+    texture: bool,
 }
 
 /// Mean, median and 95th percentile of a set of errors that are not NME (degrees, cm).
@@ -90,6 +98,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             );
         }
     }
+    if a.texture && o.frames > 5000 {
+        anyhow::bail!("--texture: at most 5,000 frames (asked for {})", o.frames);
+    }
+    let mut texture = a.texture.then(|| TextureScore::new(&synth)).transpose()?;
     let mut tally = Tally::default();
     let mut score = Scorecard::default();
     let (mut rms, mut render_ms, mut first_frame_s) = (Vec::new(), 0.0, None);
@@ -118,6 +130,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         first_frame_s.get_or_insert(start.elapsed().as_secs_f64());
         tally.add(r);
         score.add(r, &truth);
+        if let Some(ts) = texture.as_mut() {
+            if let Err(e) = ts.add(&frame.rgb, r, &truth) {
+                failure = Some(e.into());
+                return false;
+            }
+        }
         if let Some(csv) = errors_csv.as_mut() {
             let e = score.errors.last().copied().unwrap_or_default();
             let opt = |v: Option<f32>| v.map_or(String::new(), |v| format!("{v:.4}"));
@@ -165,6 +183,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let (nme, rot, trans) = (score.nme(), score.rotation(), score.translation());
     let mean_rms = rms.iter().sum::<f32>() / rms.len().max(1) as f32;
     let memory = memory_mb();
+    let texture = texture.map(|t| t.report());
     if a.json {
         let j = serde_json::json!({
             "frames": o.frames,
@@ -183,6 +202,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             "first_frame_s": first_frame_s,
             "rss_mb_samples": rss_samples,
             "peak_rss_mb": memory.map(|m| m.1),
+            "texture": texture.as_ref().map(texture_json),
         });
         println!("{j}");
         return Ok(());
@@ -220,5 +240,55 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     if let Some((rss, peak)) = memory {
         println!("memory: resident {rss:.0} MB, peak {peak:.0} MB");
     }
+    if let Some(t) = &texture {
+        print_texture(t);
+    }
     Ok(())
+}
+
+fn texture_json(t: &TextureReport) -> serde_json::Value {
+    let single: Vec<f32> = t.frames.iter().map(|f| f.single_mae).collect();
+    serde_json::json!({
+        "texels": t.texels,
+        "clip_mae": t.clip_mae,
+        "frames_scored": t.frames.len(),
+        "single_mae_min": single.iter().copied().reduce(f32::min),
+        "single_mae_mean": single.iter().sum::<f32>() / single.len().max(1) as f32,
+        "worst_ratio": t.worst_ratio(),
+        "background_texels": t.frames.iter().map(|f| f.background_texels).sum::<usize>(),
+    })
+}
+
+/// The clip texture's error against the truth beside the single-frame texture's, by |yaw|.
+fn print_texture(t: &TextureReport) {
+    println!(
+        "clip texture against the true texture ({} texels seen in at least one frame): MAE {:.2} grey levels",
+        t.texels, t.clip_mae
+    );
+    let edges = [SCORED_YAW_DEG, 25.0, BACKGROUND_YAW_DEG, 35.0, 90.0];
+    for w in edges.windows(2) {
+        let f: Vec<&FrameScore> = t
+            .frames
+            .iter()
+            .filter(|f| (w[0]..w[1]).contains(&f.yaw_deg.abs()))
+            .collect();
+        if f.is_empty() {
+            continue;
+        }
+        let maes: Vec<f32> = f.iter().map(|f| f.single_mae).collect();
+        let min = maes.iter().copied().fold(f32::INFINITY, f32::min);
+        println!(
+            "  |yaw| {:>2.0}-{:<2.0}°: {:>3} frames, single-frame texture MAE mean {:.2}, min {:.2}; clip / single at most {:.2}; texels closer to the background than to the skin {}",
+            w[0],
+            w[1].min(90.0),
+            f.len(),
+            maes.iter().sum::<f32>() / f.len() as f32,
+            min,
+            t.clip_mae / min.max(1e-6),
+            f.iter().map(|f| f.background_texels).sum::<usize>()
+        );
+    }
+    if let Some(r) = t.worst_ratio() {
+        println!("  worst clip / single-frame error ratio at |yaw| ≥ {SCORED_YAW_DEG:.0}°: {r:.2} (target ≤ 0.5)");
+    }
 }

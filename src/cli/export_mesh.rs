@@ -2,6 +2,7 @@
 
 use super::face_input::{FaceInput, MeshArgs};
 use facetrace::pictures::mesh;
+use facetrace::pictures::texture::{self, TextureChoice};
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
@@ -19,38 +20,43 @@ pub struct Args {
     /// model's pose-free frame.
     #[arg(long)]
     camera_frame: bool,
-    /// Texture the mesh with a SIZE x SIZE frontal texture accumulated over the tracked frames
-    /// (each triangle weighted by how squarely the camera saw it) instead of the frame itself.
-    #[arg(long, value_name = "SIZE")]
-    frontal_texture: Option<u32>,
+    /// The texture: frame (the frame itself, through the tracked landmarks), clip (gathered
+    /// over the tracked frames, each texel from the frames that saw it best, the unseen from
+    /// the mirror side) or ratio (the clip's texture with this frame's expression: the paper's
+    /// expression ratio image).
+    #[arg(long, default_value = "ratio")]
+    texture: TextureChoice,
     #[command(flatten)]
     mesh: MeshArgs,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     let opts = a.mesh.options();
-    let (face, frontal) = a.input.load_frontal(a.frontal_texture, &opts)?;
+    let (face, images) = a.input.load_textured(a.texture)?;
     let shape3 = if a.camera_frame {
         face.fit.landmarks_camera()
     } else {
         face.fit.landmarks3d
     };
-    let mut m = mesh::build(&shape3, &face.shape, face.rgb.dimensions(), &opts)?;
-    let texture = match &frontal {
-        Some(ft) => {
-            m.uvs = ft.uvs().to_vec();
-            ft.image([128, 128, 128])
-        }
-        None => face.rgb.clone(),
-    };
+    let dressed = texture::dress(
+        a.texture,
+        &shape3,
+        &face.shape,
+        &face.rgb,
+        &face.fit,
+        &face.camera,
+        images.as_ref(),
+        &opts,
+    )?;
+    let (m, texture) = (&dressed.mesh, dressed.texture.as_ref());
     let note = format!(
         "3D model: {}, k = {}",
         face.model.provenance,
         face.fit.coeffs.len()
     );
-    let obj = mesh::write_obj(&a.out, &a.stem, &m, &texture, &note)?;
+    let obj = mesh::write_obj(&a.out, &a.stem, m, texture, &note)?;
     let ply = a.out.join(format!("{}.ply", a.stem));
-    mesh::write_ply(&ply, &m, &m.sample_colors(&texture), &note)?;
+    mesh::write_ply(&ply, m, &m.sample_colors(texture), &note)?;
     let pts = a.out.join(format!("{}.pts", a.stem));
     facetrace::shape::write_pts(&pts, &face.shape)?;
     // What reproduces the mesh: the fit, the camera it was fitted under and the model.
@@ -64,7 +70,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         "coeffs": face.fit.coeffs,
         "rms_px": face.fit.rms_px,
         "positions": if a.camera_frame { "camera frame" } else { "model space" },
-        "texture": if frontal.is_some() { "frontal atlas" } else { "frame" },
+        "texture": dressed.choice.name(),
         "model": face.model.provenance,
     });
     std::fs::write(&json, serde_json::to_string_pretty(&record)?)

@@ -8,7 +8,7 @@ use facetrace::fit::{FitOptions, FrameFit};
 use facetrace::io::video::Frame;
 use facetrace::landmarks::asm::AsmModel;
 use facetrace::landmarks::track::{Tracker, TrackerOptions};
-use facetrace::pictures::mesh::{self, FrontalTexture, MeshOptions};
+use facetrace::pictures::texture::{ClipTexture, TextureChoice, TextureImages, ATLAS_SIZE};
 use facetrace::pipeline::{FitStage, FrameResult, Pipeline};
 use facetrace::shape::Shape;
 use image::RgbImage;
@@ -166,35 +166,31 @@ impl FaceInput {
 }
 
 impl FaceInput {
-    /// [`FaceInput::load_with`], and with `frontal_size` a frontal texture of that size accumulated
-    /// over every tracked frame (meshes built with `opts`).
-    pub fn load_frontal(
+    /// [`FaceInput::load_with`], and for `choice` other than the frame's own texture, the clip
+    /// texture gathered over every tracked frame.
+    pub fn load_textured(
         &self,
-        frontal_size: Option<u32>,
-        opts: &MeshOptions,
-    ) -> anyhow::Result<(FaceFrame, Option<FrontalTexture>)> {
-        let mut frontal = frontal_size
-            .map(|size| FrontalTexture::new(size, opts))
+        choice: TextureChoice,
+    ) -> anyhow::Result<(FaceFrame, Option<TextureImages>)> {
+        let mut gathered = (choice != TextureChoice::Frame)
+            .then(|| ClipTexture::new(ATLAS_SIZE))
             .transpose()?;
         let mut add_error = None;
-        let face = self.load_with(&mut |frame, r, _camera| {
-            let (Some(ft), Some(shape), Some(fit)) = (frontal.as_mut(), &r.track.shape, &r.fit)
-            else {
+        let face = self.load_with(&mut |frame, r, camera| {
+            let (Some(t), Some(fit)) = (gathered.as_mut(), &r.fit) else {
                 return;
             };
-            let added = mesh::build(&fit.landmarks_camera(), shape, frame.rgb.dimensions(), opts)
-                .and_then(|m| ft.add(&frame.rgb, &m));
-            if let Err(e) = added {
+            if let Err(e) = t.add(&frame.rgb, fit, camera) {
                 add_error.get_or_insert(e);
             }
         })?;
         if let Some(e) = add_error {
             return Err(e.into());
         }
-        if let Some(ft) = &frontal {
-            println!("frontal texture accumulated over {} frames", ft.frames());
+        if let Some(t) = &gathered {
+            println!("clip texture gathered over {} frames", t.frames());
         }
-        Ok((face, frontal))
+        Ok((face, gathered.map(|t| t.images())))
     }
 }
 

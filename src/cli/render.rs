@@ -3,6 +3,7 @@
 use super::face_input::{FaceInput, MeshArgs};
 use anyhow::Context;
 use facetrace::pictures::mesh;
+use facetrace::pictures::texture::{self, TextureChoice};
 use facetrace::pictures::render::{
     FaceRenderer, Gpu, GraphicsApi, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT,
 };
@@ -50,17 +51,17 @@ pub struct Args {
     /// auto (Vulkan, then GL), vulkan or gl.
     #[arg(long, default_value = "auto")]
     backend: GraphicsApi,
-    /// Texture the face with a SIZE x SIZE frontal texture accumulated over the tracked frames
-    /// instead of the current frame (for orbit views of a turned head).
-    #[arg(long, value_name = "SIZE")]
-    frontal_texture: Option<u32>,
+    /// The texture: frame (the frame itself, through the tracked landmarks), clip (gathered
+    /// over the tracked frames) or ratio (the clip's texture with this frame's expression).
+    #[arg(long, default_value = "ratio")]
+    texture: TextureChoice,
     #[command(flatten)]
     mesh: MeshArgs,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     let opts = a.mesh.options();
-    let (face, frontal) = a.input.load_frontal(a.frontal_texture, &opts)?;
+    let (face, images) = a.input.load_textured(a.texture)?;
     let frame_size = face.rgb.dimensions();
     let (shape3, view, size) = match a.view {
         ViewKind::Orbit => (face.fit.landmarks3d, None, {
@@ -89,15 +90,18 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             )
         }
     };
-    let mut m = mesh::build(&shape3, &face.shape, frame_size, &opts)?;
-    let texture = match &frontal {
-        Some(ft) => {
-            m.uvs = ft.uvs().to_vec();
-            ft.image([128, 128, 128])
-        }
-        None => face.rgb.clone(),
-    };
-    let view = view.unwrap_or_else(|| View::orbit_around(&m, a.yaw, a.pitch));
+    let dressed = texture::dress(
+        a.texture,
+        &shape3,
+        &face.shape,
+        &face.rgb,
+        &face.fit,
+        &face.camera,
+        images.as_ref(),
+        &opts,
+    )?;
+    let m = &dressed.mesh;
+    let view = view.unwrap_or_else(|| View::orbit_around(m, a.yaw, a.pitch));
     let scalars = match a.mode {
         Mode::Basis(i) => Some(mesh::basis_displacement(&face.model, i, &opts)?),
         _ => None,
@@ -110,9 +114,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         mode: a.mode,
         wireframe: a.wireframe,
         landmarks: a.landmarks,
-        // The renderer holds one texture: with the frontal atlas bound there is no frame to show.
-        background: a.view == ViewKind::Camera && !a.no_background && frontal.is_none(),
-        ..Scene::new(&m, Some(&texture), view)
+        // The renderer holds one texture: with the atlas bound there is no frame to show.
+        background: a.view == ViewKind::Camera
+            && !a.no_background
+            && dressed.choice == TextureChoice::Frame,
+        ..Scene::new(m, Some(&dressed.texture), view)
     };
     let t = std::time::Instant::now();
     let img = target.render(&gpu, &mut renderer, &scene)?;

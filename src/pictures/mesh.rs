@@ -20,8 +20,9 @@
 //!    through them.
 //! 4. Area-weighted per-vertex normals.
 //!
-//! [`FrontalTexture`] accumulates a frontal texture over frames, weighted by how squarely each
-//! frame sees each triangle, for when the current frame does not see the whole face.
+//! [`FrontalTexture`] accumulates a frontal texture atlas over frames, weighted by how squarely
+//! and how unoccluded each frame sees each texel, for when the current frame does not see the
+//! whole face ([`crate::pictures::texture`] gathers a clip's texture with it).
 //!
 //! Axes are the 3D shape's (camera style: x right, y down, z away from the camera, cm); triangles
 //! are wound so that `(b − a) × (c − a)` points toward the camera (−z) on a frontal face.
@@ -37,7 +38,7 @@ use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
 mod frontal;
-pub use frontal::FrontalTexture;
+pub use frontal::{AtlasLayout, FrameAtlas, FrontalTexture};
 
 /// The brow points (right brow 17..21, left brow 22..26) that each get a forehead vertex above.
 pub const BROW_POINTS: std::ops::RangeInclusive<usize> = 17..=26;
@@ -584,7 +585,7 @@ fn triangulate_reference(closed_lips: bool, closed_eyes: bool) -> Topology {
 }
 
 /// Whether `p` is inside the polygon (even-odd rule).
-fn inside(poly: &[Vec2], p: Vec2) -> bool {
+pub(crate) fn inside(poly: &[Vec2], p: Vec2) -> bool {
     let mut c = false;
     let n = poly.len();
     for i in 0..n {

@@ -1,6 +1,7 @@
 //! Pictures of the results: the face mesh and its exports ([`mesh`]), the wgpu renderer
 //! ([`render`], feature `gui`), landmark overlays ([`overlay`]), the evaluation charts
-//! ([`chart`]), the shared triangle sampling ([`sampling`]) and the orbit camera ([`orbit`]).
+//! ([`chart`]), the shared triangle sampling ([`sampling`]), the orbit camera ([`orbit`]) and
+//! the clip's gathered texture with the expression ratio image ([`texture`]).
 
 pub mod chart;
 pub mod mesh;
@@ -9,3 +10,4 @@ pub mod overlay;
 #[cfg(feature = "gui")]
 pub mod render;
 pub mod sampling;
+pub mod texture;

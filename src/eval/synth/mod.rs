@@ -10,6 +10,7 @@
 
 pub mod raster;
 pub mod score;
+pub mod texture;
 
 use crate::camera::Camera;
 use crate::error::{Error, Result};
@@ -227,6 +228,16 @@ impl Synth {
             0.0
         };
         [talk, smile, blink]
+    }
+
+    /// The image the head wears and its 68 landmarks (the true texture).
+    pub fn texture(&self) -> (&RgbImage, &Shape) {
+        (&self.texture, &self.texture_shape)
+    }
+
+    /// The backdrop behind the head.
+    pub fn background(&self) -> &RgbImage {
+        &self.background
     }
 
     /// The truth of frame `t` (any `t`: the motion goes on past the clip's end).

@@ -1,39 +1,85 @@
 //! A frontal texture accumulated over frames, so the face stays textured where the current
 //! frame does not see it (the far cheek of a turned head).
 //!
-//! The texture is an atlas laid out like [`super::REFERENCE_LAYOUT`] seen frontally. Each frame
-//! adds its pixels to the atlas triangle by triangle (a piecewise-affine warp through the mesh),
-//! weighted by how squarely the camera sees that triangle: `w = cos⁴ θ` with θ the angle
-//! between the triangle's normal and the ray to the camera, 0 below [`MIN_COSINE`]. Frontal
-//! views dominate; triangles turned away add nothing. Occlusion (the cheek behind the nose at
-//! large yaw) is not tested for: such triangles are already steep and weigh little.
+//! The texture is an atlas laid out like [`super::REFERENCE_LAYOUT`] seen frontally (x = the
+//! atlas's middle column is the face's mirror plane). A frame is first seen in the atlas
+//! ([`AtlasLayout::sample`]): texel by texel, through the mesh (a piecewise-affine warp), its
+//! colour and how well the frame sees that texel, `seen = t⁴ · visible` with
+//! `t = (cos θ − MIN_COSINE) / (1 − MIN_COSINE)`, θ the angle between the surface normal
+//! (interpolated from the vertex normals, so it varies smoothly) and the ray to the camera, and
+//! `visible` 1 where the texel is the nearest surface along its ray, falling to 0 over
+//! [`DEPTH_RAMP_CM`] behind it (a depth buffer of the mesh in the frame: the cheek behind the
+//! nose). Frontal views dominate; turned-away or hidden texels add nothing; and as every weight
+//! falls smoothly to zero, frames blend without seams. [`FrontalTexture::add_sample`] adds it
+//! with a weight of the whole frame (focus, fit).
+//!
+//! [`FrontalTexture::composite`] makes the picture: each texel the weighted mean of what the
+//! frames saw, with a share of its mirror texel's that grows as its own weight shrinks (so a
+//! texel no frame saw is its mirror's, and the change from seen to mirrored is gradual), and
+//! texels neither side saw filled from their neighbours (a push-pull pyramid), so nothing of
+//! an unseen colour shows at the mesh's edges.
 
 use super::{build, coarse_vertices, Mesh, MeshOptions, REFERENCE_LAYOUT};
 use crate::error::{Error, Result};
 use crate::face3d::Shape3;
-use crate::pictures::sampling::bilinear;
+use crate::pictures::sampling::{bilinear, scan_triangle};
 use crate::shape::{Shape, N_POINTS};
 use glam::{Vec2, Vec3};
 use image::{Rgb, RgbImage};
 
-/// Triangles seen at a cosine below this add nothing.
+/// Surfaces seen at a cosine below this add nothing.
 pub const MIN_COSINE: f32 = 0.2;
+/// How far behind the nearest surface (cm) a texel's visibility falls from 1 to 0, after the
+/// same distance of tolerance.
+pub const DEPTH_RAMP_CM: f32 = 0.5;
+/// The summed weight at which a texel counts as seen well enough to need nothing of its mirror
+/// (a quarter of one frontal view).
+pub const WELL_SEEN: f32 = 0.25;
 
-/// Colour sums and weights over a square atlas.
-#[derive(Clone, Debug)]
-pub struct FrontalTexture {
+/// Where a mesh's vertices lie in a square atlas: what frames are seen through.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AtlasLayout {
     size: u32,
     opts: MeshOptions,
     /// Per mesh vertex, where it sits in the atlas (0..1, like [`Mesh::uvs`]).
     uvs: Vec<glam::Vec2>,
+}
+
+/// Colour sums and weights over a square atlas.
+#[derive(Clone, Debug)]
+pub struct FrontalTexture {
+    layout: AtlasLayout,
     sum: Vec<[f32; 3]>,
     weight: Vec<f32>,
     frames: usize,
 }
 
-impl FrontalTexture {
-    /// An empty `size` x `size` atlas for meshes built with `opts`.
-    pub fn new(size: u32, opts: &MeshOptions) -> Result<FrontalTexture> {
+/// One frame seen in the atlas: per texel (row-major) its colour and how well the frame sees
+/// it (0: not at all, 1: squarely and unoccluded).
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrameAtlas {
+    pub size: u32,
+    pub rgb: Vec<[f32; 3]>,
+    pub seen: Vec<f32>,
+}
+
+impl FrameAtlas {
+    /// The colours as an image; texels not seen are `fill`.
+    pub fn image(&self, fill: [u8; 3]) -> RgbImage {
+        RgbImage::from_fn(self.size, self.size, |x, y| {
+            let k = (y * self.size + x) as usize;
+            if self.seen[k] > 0.0 {
+                Rgb(self.rgb[k].map(|v| v.round().clamp(0.0, 255.0) as u8))
+            } else {
+                Rgb(fill)
+            }
+        })
+    }
+}
+
+impl AtlasLayout {
+    /// A `size` x `size` atlas for meshes built with `opts`.
+    pub fn new(size: u32, opts: &MeshOptions) -> Result<AtlasLayout> {
         if !(16..=4096).contains(&size) {
             return Err(Error::Invalid(format!(
                 "frontal texture: size {size}, expected 16..=4096"
@@ -46,99 +92,27 @@ impl FrontalTexture {
         let hi = coarse.iter().copied().fold(Vec2::NEG_INFINITY, Vec2::max);
         let margin = 0.04 * size as f32;
         let scale = (size as f32 - 2.0 * margin) / (hi - lo).max_element();
-        let centre = 0.5 * (lo + hi);
+        // The layout is symmetric about x = 0: put that on the middle column, so that texel
+        // (x, y) and (size − 1 − x, y) are mirror images.
+        let centre = Vec2::new(0.0, 0.5 * (lo.y + hi.y));
         let half = 0.5 * size as f32 - 0.5;
         let atlas = Shape(layout.0.map(|p| (p - centre) * scale + Vec2::splat(half)));
         let m = build(&flat3, &atlas, (size, size), opts)?;
-        let n = (size * size) as usize;
-        Ok(FrontalTexture {
+        Ok(AtlasLayout {
             size,
             opts: *opts,
             uvs: m.uvs,
-            sum: vec![[0.0; 3]; n],
-            weight: vec![0.0; n],
-            frames: 0,
         })
     }
 
-    /// Where each vertex of a mesh built with this texture's options lies in the atlas: give
-    /// these to a mesh (`mesh.uvs = ft.uvs().to_vec()`) to draw it with [`FrontalTexture::image`].
+    /// Where each vertex of a mesh built with the atlas's options lies in the atlas: give
+    /// these to a mesh (`mesh.uvs = layout.uvs().to_vec()`) to draw it with an atlas image.
     pub fn uvs(&self) -> &[Vec2] {
         &self.uvs
     }
 
     pub fn size(&self) -> u32 {
         self.size
-    }
-
-    /// Frames added so far.
-    pub fn frames(&self) -> usize {
-        self.frames
-    }
-
-    /// Adds one frame. `mesh` must be built with this texture's options from the frame's 2D
-    /// landmarks and the 3D landmarks in the camera frame (the fitted pose applied), so that
-    /// its uvs point into `frame` and its normals give the viewing angle (camera at the origin).
-    pub fn add(&mut self, frame: &RgbImage, mesh: &Mesh) -> Result<()> {
-        if mesh.positions.len() != self.uvs.len() {
-            return Err(Error::Invalid(format!(
-                "frontal texture: a mesh of {} vertices, expected {} (built with other options?)",
-                mesh.positions.len(),
-                self.uvs.len()
-            )));
-        }
-        let (fw, fh) = frame.dimensions();
-        if fw == 0 || fh == 0 {
-            return Err(Error::Invalid("frontal texture: empty frame".into()));
-        }
-        let s = self.size as f32;
-        let fsize = Vec2::new(fw as f32, fh as f32);
-        for tri in &mesh.triangles {
-            let [a, b, c] = tri.map(|i| i as usize);
-            let (pa, pb, pc) = (mesh.positions[a], mesh.positions[b], mesh.positions[c]);
-            let normal = (pb - pa).cross(pc - pa).normalize_or_zero();
-            let centre = (pa + pb + pc) / 3.0;
-            let cos = normal.dot(-centre.normalize_or(Vec3::Z));
-            if cos < MIN_COSINE {
-                continue;
-            }
-            let w = cos.powi(4);
-            let dst = [a, b, c].map(|i| self.uvs[i] * s - 0.5);
-            let src = [a, b, c].map(|i| mesh.uvs[i] * fsize - 0.5);
-            let size = (self.size, self.size);
-            // A little past the edges, so neighbouring triangles leave no cracks.
-            crate::pictures::sampling::scan_triangle(dst, size, 1e-3, |x, y, l| {
-                let q = l[0] * src[0] + l[1] * src[1] + l[2] * src[2];
-                let Some(rgb) = bilinear(frame, q) else {
-                    return;
-                };
-                let k = (y * self.size + x) as usize;
-                for (acc, v) in self.sum[k].iter_mut().zip(rgb) {
-                    *acc += w * v;
-                }
-                self.weight[k] += w;
-            });
-        }
-        self.frames += 1;
-        Ok(())
-    }
-
-    /// The accumulated atlas; texels no frame has seen are `fill`.
-    pub fn image(&self, fill: [u8; 3]) -> RgbImage {
-        RgbImage::from_fn(self.size, self.size, |x, y| {
-            let k = (y * self.size + x) as usize;
-            let w = self.weight[k];
-            if w > 0.0 {
-                Rgb(self.sum[k].map(|v| (v / w).round().clamp(0.0, 255.0) as u8))
-            } else {
-                Rgb(fill)
-            }
-        })
-    }
-
-    /// The summed weight at each texel (0 where unseen), row-major.
-    pub fn weights(&self) -> &[f32] {
-        &self.weight
     }
 
     /// The options meshes must be built with.
@@ -150,5 +124,321 @@ impl FrontalTexture {
     pub fn landmark_pixel(&self, i: usize) -> Vec2 {
         assert!(i < N_POINTS);
         self.uvs[i] * self.size as f32 - 0.5
+    }
+
+    /// How `frame` sees the atlas. `mesh` must be built with the atlas's options from the
+    /// frame's landmarks and the 3D landmarks in the camera frame (the fitted pose applied), so
+    /// that its uvs point into `frame` and its positions and normals give the depth and the
+    /// viewing angle (camera at the origin).
+    pub fn sample(&self, frame: &RgbImage, mesh: &Mesh) -> Result<FrameAtlas> {
+        self.check(frame, mesh)?;
+        let depth = DepthBuffer::new(mesh, frame.dimensions());
+        let cosines: Vec<f32> = mesh
+            .positions
+            .iter()
+            .zip(&mesh.normals)
+            .map(|(p, n)| n.dot(-p.normalize_or(Vec3::Z)))
+            .collect();
+        let depth = &depth;
+        Ok(self.scan(frame, mesh, |tri| {
+            if tri.iter().all(|&i| cosines[i] < MIN_COSINE) {
+                return None;
+            }
+            let c = tri.map(|i| cosines[i]);
+            let z = tri.map(|i| mesh.positions[i].z);
+            Some(move |l: [f32; 3], q: Vec2| {
+                let cos = l[0] * c[0] + l[1] * c[1] + l[2] * c[2];
+                let t = ((cos - MIN_COSINE) / (1.0 - MIN_COSINE)).clamp(0.0, 1.0);
+                let behind = l[0] * z[0] + l[1] * z[1] + l[2] * z[2] - depth.at(q);
+                let visible = (2.0 - behind / DEPTH_RAMP_CM).clamp(0.0, 1.0);
+                t * t * t * t * visible
+            })
+        }))
+    }
+
+    /// `frame` warped into the atlas through every triangle of `mesh` (built with the atlas's
+    /// options; its uvs point into `frame`), with no regard to how it is seen: what a mesh
+    /// textured with the frame itself shows (`seen` is 1 wherever the frame has a pixel).
+    pub fn warp(&self, frame: &RgbImage, mesh: &Mesh) -> Result<FrameAtlas> {
+        self.check(frame, mesh)?;
+        Ok(self.scan(frame, mesh, |_| Some(|_: [f32; 3], _: Vec2| 1.0)))
+    }
+
+    fn check(&self, frame: &RgbImage, mesh: &Mesh) -> Result<()> {
+        if mesh.positions.len() != self.uvs.len() {
+            return Err(Error::Invalid(format!(
+                "frontal texture: a mesh of {} vertices, expected {} (built with other options?)",
+                mesh.positions.len(),
+                self.uvs.len()
+            )));
+        }
+        let (fw, fh) = frame.dimensions();
+        if fw == 0 || fh == 0 {
+            return Err(Error::Invalid("frontal texture: empty frame".into()));
+        }
+        Ok(())
+    }
+
+    /// Visits every atlas texel of `mesh`'s triangles: `weigh(triangle)` gives None to skip the
+    /// triangle, or the texel's weight from its barycentrics and its frame pixel.
+    fn scan<W: Fn([f32; 3], Vec2) -> f32>(
+        &self,
+        frame: &RgbImage,
+        mesh: &Mesh,
+        weigh: impl Fn([usize; 3]) -> Option<W>,
+    ) -> FrameAtlas {
+        let n = (self.size * self.size) as usize;
+        let mut out = FrameAtlas {
+            size: self.size,
+            rgb: vec![[0.0; 3]; n],
+            seen: vec![0.0; n],
+        };
+        let s = self.size as f32;
+        let (fw, fh) = frame.dimensions();
+        let fsize = Vec2::new(fw as f32, fh as f32);
+        for tri in &mesh.triangles {
+            let tri = tri.map(|i| i as usize);
+            let Some(w) = weigh(tri) else { continue };
+            let dst = tri.map(|i| self.uvs[i] * s - 0.5);
+            let src = tri.map(|i| mesh.uvs[i] * fsize - 0.5);
+            // A little past the edges, so neighbouring triangles leave no cracks.
+            scan_triangle(dst, (self.size, self.size), 1e-3, |x, y, l| {
+                let q = l[0] * src[0] + l[1] * src[1] + l[2] * src[2];
+                let Some(rgb) = bilinear(frame, q) else {
+                    return;
+                };
+                let seen = w(l, q);
+                let k = (y * self.size + x) as usize;
+                if seen > out.seen[k] || out.seen[k] == 0.0 {
+                    out.rgb[k] = rgb;
+                    out.seen[k] = seen.max(f32::MIN_POSITIVE);
+                }
+            });
+        }
+        for s in out.seen.iter_mut() {
+            if *s <= f32::MIN_POSITIVE {
+                *s = 0.0;
+            }
+        }
+        out
+    }
+
+}
+
+impl FrontalTexture {
+    /// An empty `size` x `size` atlas for meshes built with `opts`.
+    pub fn new(size: u32, opts: &MeshOptions) -> Result<FrontalTexture> {
+        let layout = AtlasLayout::new(size, opts)?;
+        let n = (size * size) as usize;
+        Ok(FrontalTexture {
+            layout,
+            sum: vec![[0.0; 3]; n],
+            weight: vec![0.0; n],
+            frames: 0,
+        })
+    }
+
+    /// The atlas the sums are over.
+    pub fn layout(&self) -> &AtlasLayout {
+        &self.layout
+    }
+
+    /// [`AtlasLayout::uvs`].
+    pub fn uvs(&self) -> &[Vec2] {
+        self.layout.uvs()
+    }
+
+    pub fn size(&self) -> u32 {
+        self.layout.size
+    }
+
+    /// Frames added so far.
+    pub fn frames(&self) -> usize {
+        self.frames
+    }
+
+    /// The summed weight at each texel (0 where unseen), row-major.
+    pub fn weights(&self) -> &[f32] {
+        &self.weight
+    }
+
+    /// [`AtlasLayout::landmark_pixel`].
+    pub fn landmark_pixel(&self, i: usize) -> Vec2 {
+        self.layout.landmark_pixel(i)
+    }
+
+    /// Adds a frame seen by [`AtlasLayout::sample`], each texel weighted by `weight` (the
+    /// whole frame's: its focus, its fit) times how well the frame sees it.
+    pub fn add_sample(&mut self, sample: &FrameAtlas, weight: f32) {
+        if sample.size == self.layout.size && weight > 0.0 && weight.is_finite() {
+            for ((acc, w), (rgb, seen)) in self
+                .sum
+                .iter_mut()
+                .zip(self.weight.iter_mut())
+                .zip(sample.rgb.iter().zip(&sample.seen))
+            {
+                let v = weight * seen;
+                if v > 0.0 {
+                    for (a, c) in acc.iter_mut().zip(rgb) {
+                        *a += v * c;
+                    }
+                    *w += v;
+                }
+            }
+        }
+        self.frames += 1;
+    }
+
+    /// Adds one frame with weight 1 ([`AtlasLayout::sample`], then
+    /// [`FrontalTexture::add_sample`]).
+    pub fn add(&mut self, frame: &RgbImage, mesh: &Mesh) -> Result<()> {
+        let s = self.layout.sample(frame, mesh)?;
+        self.add_sample(&s, 1.0);
+        Ok(())
+    }
+
+    /// The atlas picture: seen texels their weighted mean, blended with their mirror texel's as
+    /// their own weight falls below [`WELL_SEEN`]; texels neither they nor their mirror were
+    /// seen at filled from their neighbours. Grey when nothing was added.
+    pub fn composite(&self) -> RgbImage {
+        let n = self.layout.size as usize;
+        let mut sum = vec![[0.0f32; 3]; n * n];
+        let mut weight = vec![0.0f32; n * n];
+        for y in 0..n {
+            for x in 0..n {
+                let k = y * n + x;
+                let m = y * n + (n - 1 - x);
+                let own = self.weight[k];
+                let lack = (1.0 - own / WELL_SEEN).max(0.0);
+                let share = lack * lack;
+                let w = own + share * self.weight[m];
+                if w > 0.0 {
+                    for c in 0..3 {
+                        sum[k][c] = (self.sum[k][c] + share * self.sum[m][c]) / w;
+                    }
+                    weight[k] = 1.0;
+                }
+            }
+        }
+        push_pull_fill(&mut sum, &mut weight, n);
+        RgbImage::from_fn(self.layout.size, self.layout.size, |x, y| {
+            let c = sum[(y as usize) * n + x as usize];
+            Rgb(c.map(|v| v.round().clamp(0.0, 255.0) as u8))
+        })
+    }
+}
+
+/// The nearest depth (camera z, cm) of a mesh over the frame pixels it covers.
+struct DepthBuffer {
+    origin: (u32, u32),
+    width: u32,
+    height: u32,
+    z: Vec<f32>,
+}
+
+impl DepthBuffer {
+    fn new(mesh: &Mesh, (fw, fh): (u32, u32)) -> DepthBuffer {
+        let fsize = Vec2::new(fw as f32, fh as f32);
+        let px: Vec<Vec2> = mesh.uvs.iter().map(|uv| *uv * fsize - 0.5).collect();
+        let frame_max = Vec2::new(fw as f32 - 1.0, fh as f32 - 1.0);
+        let lo = px
+            .iter()
+            .copied()
+            .fold(Vec2::INFINITY, Vec2::min)
+            .floor()
+            .clamp(Vec2::ZERO, frame_max);
+        let hi = px
+            .iter()
+            .copied()
+            .fold(Vec2::NEG_INFINITY, Vec2::max)
+            .ceil()
+            .clamp(Vec2::ZERO, frame_max);
+        let (width, height) = if hi.x >= lo.x && hi.y >= lo.y {
+            ((hi.x - lo.x) as u32 + 1, (hi.y - lo.y) as u32 + 1)
+        } else {
+            (0, 0)
+        };
+        let mut z = vec![f32::INFINITY; (width * height) as usize];
+        for tri in &mesh.triangles {
+            let t = tri.map(|i| i as usize);
+            let v = t.map(|i| px[i] - lo);
+            let d = t.map(|i| mesh.positions[i].z);
+            scan_triangle(v, (width, height), 1e-3, |x, y, l| {
+                let k = (y * width + x) as usize;
+                z[k] = z[k].min(l[0] * d[0] + l[1] * d[1] + l[2] * d[2]);
+            });
+        }
+        DepthBuffer {
+            origin: (lo.x as u32, lo.y as u32),
+            width,
+            height,
+            z,
+        }
+    }
+
+    /// The nearest depth at frame pixel `q` (infinite off the mesh).
+    fn at(&self, q: Vec2) -> f32 {
+        let x = (q.x.round() as i64) - self.origin.0 as i64;
+        let y = (q.y.round() as i64) - self.origin.1 as i64;
+        if x < 0 || y < 0 || x >= self.width as i64 || y >= self.height as i64 {
+            return f32::INFINITY;
+        }
+        self.z[(y as usize) * self.width as usize + x as usize]
+    }
+}
+
+/// Fills the texels of weight 0 of an `n` x `n` image from their neighbours: each coarser level
+/// of a pyramid averages the known texels below it, and an unknown texel takes the nearest
+/// coarser level's value there (bilinear).
+pub(crate) fn push_pull_fill(rgb: &mut [[f32; 3]], weight: &mut [f32], n: usize) {
+    if n <= 1 || weight.iter().all(|&w| w > 0.0) {
+        return;
+    }
+    if weight.iter().all(|&w| w <= 0.0) {
+        rgb.fill([128.0; 3]);
+        return;
+    }
+    let m = n.div_ceil(2);
+    let mut coarse = vec![[0.0f32; 3]; m * m];
+    let mut cw = vec![0.0f32; m * m];
+    for y in 0..n {
+        for x in 0..n {
+            let k = y * n + x;
+            if weight[k] > 0.0 {
+                let c = (y / 2) * m + x / 2;
+                for ch in 0..3 {
+                    coarse[c][ch] += rgb[k][ch];
+                }
+                cw[c] += 1.0;
+            }
+        }
+    }
+    for (c, w) in coarse.iter_mut().zip(&cw) {
+        if *w > 0.0 {
+            for v in c.iter_mut() {
+                *v /= w;
+            }
+        }
+    }
+    push_pull_fill(&mut coarse, &mut cw, m);
+    for y in 0..n {
+        for x in 0..n {
+            let k = y * n + x;
+            if weight[k] > 0.0 {
+                continue;
+            }
+            // Texel centre in the coarse grid's coordinates.
+            let cx = ((x as f32 + 0.5) / 2.0 - 0.5).clamp(0.0, (m - 1) as f32);
+            let cy = ((y as f32 + 0.5) / 2.0 - 0.5).clamp(0.0, (m - 1) as f32);
+            let (x0, y0) = (cx.floor() as usize, cy.floor() as usize);
+            let (x1, y1) = ((x0 + 1).min(m - 1), (y0 + 1).min(m - 1));
+            let (fx, fy) = (cx - x0 as f32, cy - y0 as f32);
+            for ch in 0..3 {
+                let a = coarse[y0 * m + x0][ch] * (1.0 - fx) + coarse[y0 * m + x1][ch] * fx;
+                let b = coarse[y1 * m + x0][ch] * (1.0 - fx) + coarse[y1 * m + x1][ch] * fx;
+                rgb[k][ch] = a * (1.0 - fy) + b * fy;
+            }
+            weight[k] = 1.0;
+        }
     }
 }

@@ -1,0 +1,186 @@
+//! The clip texture scored on a synthetic clip, whose true texture is known (the image the
+//! head wears, warped into the atlas through its own landmarks):
+//! - the mean absolute error (grey levels, over the three channels) of the clip texture and of
+//!   each frame's single-frame texture (the frame through its tracked landmarks, what the 3D
+//!   view showed before the clip texture) against the truth, over the texels the clip texture
+//!   saw in at least one frame, the mouth's opening left out (the head shows its dark inside
+//!   there, not the texture);
+//! - background on the face: at frames turned [`BACKGROUND_YAW_DEG`] or more, the texels of the
+//!   clip texture as it stands then that are closer to the background the single-frame texture
+//!   would show there than to the true skin (where the two differ by [`DISTINCT`] or more).
+
+use super::{FrameTruth, Synth};
+use crate::error::Result;
+use crate::pictures::mesh::{self, inside, FrameAtlas};
+use crate::pictures::texture::{atlas_options, ClipTexture, ATLAS_SIZE};
+use crate::pipeline::FrameResult;
+use glam::Vec2;
+use image::RgbImage;
+
+/// Frames turned at least this far (|yaw|, degrees) have their single-frame texture scored.
+pub const SCORED_YAW_DEG: f32 = 20.0;
+/// Frames turned at least this far are checked for background on the face.
+pub const BACKGROUND_YAW_DEG: f32 = 30.0;
+/// A texel's background and true skin must differ by this much (RGB distance) to tell them
+/// apart.
+pub const DISTINCT: f32 = 30.0;
+
+/// One scored frame.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrameScore {
+    pub index: usize,
+    pub yaw_deg: f32,
+    /// The single-frame texture's error.
+    pub single_mae: f32,
+    /// Texels of the clip texture closer to the background than to the skin (frames turned
+    /// [`BACKGROUND_YAW_DEG`] or more; else 0).
+    pub background_texels: usize,
+}
+
+/// The scores of a clip.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TextureReport {
+    pub clip_mae: f32,
+    /// Texels scored (seen in at least one frame).
+    pub texels: usize,
+    /// Frames turned [`SCORED_YAW_DEG`] or more.
+    pub frames: Vec<FrameScore>,
+}
+
+impl TextureReport {
+    /// The largest clip / single-frame error ratio over the scored frames.
+    pub fn worst_ratio(&self) -> Option<f32> {
+        self.frames
+            .iter()
+            .map(|f| self.clip_mae / f.single_mae.max(1e-6))
+            .max_by(f32::total_cmp)
+    }
+}
+
+/// Gathers a synthetic clip's texture as it is tracked and scores it.
+pub struct TextureScore {
+    pub texture: ClipTexture,
+    truth: FrameAtlas,
+    /// Texels inside the mesh and outside the mouth's opening.
+    face: Vec<bool>,
+    /// Per scored frame, its index, true yaw and the single-frame texture's error per texel.
+    singles: Vec<(usize, f32, Vec<u8>)>,
+    background: Vec<usize>,
+    background_image: RgbImage,
+}
+
+impl TextureScore {
+    pub fn new(synth: &Synth) -> Result<TextureScore> {
+        let texture = ClipTexture::new(ATLAS_SIZE)?;
+        let layout = texture.layout();
+        let (image, shape) = synth.texture();
+        let m = mesh::build(&synth.model.mean, shape, image.dimensions(), &atlas_options())?;
+        let truth = layout.warp(image, &m)?;
+        let lips: Vec<Vec2> = (60..68).map(|i| layout.landmark_pixel(i)).collect();
+        let n = layout.size();
+        let face = (0..n * n)
+            .map(|k| {
+                let p = Vec2::new((k % n) as f32, (k / n) as f32);
+                truth.seen[k as usize] > 0.0 && !inside(&lips, p)
+            })
+            .collect();
+        Ok(TextureScore {
+            texture,
+            truth,
+            face,
+            singles: Vec::new(),
+            background: Vec::new(),
+            background_image: synth.background().clone(),
+        })
+    }
+
+    /// Adds a tracked frame (`r` of `frame`, whose truth is `truth`); a frame without a fit
+    /// is skipped.
+    pub fn add(&mut self, frame: &RgbImage, r: &FrameResult, truth: &FrameTruth) -> Result<()> {
+        let (Some(fit), Some(shape), Some(camera)) = (&r.fit, &r.track.shape, &r.camera) else {
+            return Ok(());
+        };
+        self.texture.add(frame, fit, camera)?;
+        let yaw = truth.pose.angles_deg[1];
+        if yaw.abs() < SCORED_YAW_DEG {
+            return Ok(());
+        }
+        let layout = self.texture.layout();
+        let tracked = mesh::build(&fit.landmarks3d, shape, frame.dimensions(), layout.options())?;
+        let single = layout.warp(frame, &tracked)?;
+        let error = (0..single.seen.len())
+            .map(|k| {
+                let d = if single.seen[k] > 0.0 {
+                    mean_abs(single.rgb[k], self.truth.rgb[k])
+                } else {
+                    // Off the frame: the 3D view showed nothing there.
+                    255.0
+                };
+                d.round() as u8
+            })
+            .collect();
+        self.singles.push((truth.index, yaw, error));
+        let mut behind = 0;
+        if yaw.abs() >= BACKGROUND_YAW_DEG {
+            let clip = self.texture.clip().composite();
+            let bg = layout.warp(&self.background_image, &tracked)?;
+            for k in 0..bg.seen.len() {
+                if !self.face[k] || bg.seen[k] <= 0.0 {
+                    continue;
+                }
+                let (skin, wall) = (self.truth.rgb[k], bg.rgb[k]);
+                if distance(skin, wall) < DISTINCT {
+                    continue;
+                }
+                let c = clip.as_raw();
+                let c = [c[3 * k], c[3 * k + 1], c[3 * k + 2]].map(f32::from);
+                behind += (distance(c, wall) < distance(c, skin)) as usize;
+            }
+        }
+        self.background.push(behind);
+        Ok(())
+    }
+
+    /// The scores over the texels the clip texture has seen.
+    pub fn report(&self) -> TextureReport {
+        let weights = self.texture.clip().weights();
+        let scored: Vec<usize> = (0..weights.len())
+            .filter(|&k| self.face[k] && weights[k] > 0.0)
+            .collect();
+        let clip = self.texture.clip().composite();
+        let c = clip.as_raw();
+        let count = scored.len().max(1) as f64;
+        let clip_mae = scored
+            .iter()
+            .map(|&k| {
+                let got = [c[3 * k], c[3 * k + 1], c[3 * k + 2]].map(f32::from);
+                mean_abs(got, self.truth.rgb[k]) as f64
+            })
+            .sum::<f64>()
+            / count;
+        let frames = self
+            .singles
+            .iter()
+            .zip(&self.background)
+            .map(|((index, yaw, error), &behind)| FrameScore {
+                index: *index,
+                yaw_deg: *yaw,
+                single_mae: (scored.iter().map(|&k| error[k] as f64).sum::<f64>() / count) as f32,
+                background_texels: behind,
+            })
+            .collect();
+        TextureReport {
+            clip_mae: clip_mae as f32,
+            texels: scored.len(),
+            frames,
+        }
+    }
+}
+
+fn mean_abs(a: [f32; 3], b: [f32; 3]) -> f32 {
+    ((a[0] - b[0]).abs() + (a[1] - b[1]).abs() + (a[2] - b[2]).abs()) / 3.0
+}
+
+fn distance(a: [f32; 3], b: [f32; 3]) -> f32 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt()
+}
