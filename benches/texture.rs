@@ -37,7 +37,10 @@ fn main() {
             Some((frame.rgb, r.fit?, r.camera?))
         })
         .collect();
-    assert!(frames.len() >= 40, "the demo clip's first frames are fitted");
+    assert!(
+        frames.len() >= 40,
+        "the demo clip's first frames are fitted"
+    );
     let mut clip = ClipTexture::new(ATLAS_SIZE).expect("the atlas");
     let (add, add95) = time(400, |i| {
         let (rgb, fit, camera) = &frames[i % frames.len()];

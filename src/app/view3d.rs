@@ -10,14 +10,14 @@ use crate::camera::Camera;
 use crate::face3d::{FaceModel3d, Shape3};
 use crate::fit::FrameFit;
 use crate::pictures::mesh::{self, MeshOptions};
-use crate::pictures::texture::{self, Dressed, TextureChoice, TextureImages};
-use std::borrow::Cow;
 use crate::pictures::render::{
     FaceRenderer, Gpu, GraphicsApi, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT,
 };
+use crate::pictures::texture::{self, Dressed, TextureChoice, TextureImages};
 use crate::shape::Shape;
 use eframe::{egui, egui_wgpu};
 use egui::{Color32, TextureHandle, TextureOptions};
+use std::borrow::Cow;
 
 /// What the 3D view needs of the current frame.
 pub struct Face3dInput<'a> {

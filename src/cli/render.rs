@@ -3,10 +3,10 @@
 use super::face_input::{FaceInput, MeshArgs};
 use anyhow::Context;
 use facetrace::pictures::mesh;
-use facetrace::pictures::texture::{self, TextureChoice};
 use facetrace::pictures::render::{
     FaceRenderer, Gpu, GraphicsApi, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT,
 };
+use facetrace::pictures::texture::{self, TextureChoice};
 use std::path::PathBuf;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]

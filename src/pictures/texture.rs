@@ -56,8 +56,11 @@ pub enum TextureChoice {
 }
 
 impl TextureChoice {
-    pub const ALL: [TextureChoice; 3] =
-        [TextureChoice::Frame, TextureChoice::Clip, TextureChoice::Ratio];
+    pub const ALL: [TextureChoice; 3] = [
+        TextureChoice::Frame,
+        TextureChoice::Clip,
+        TextureChoice::Ratio,
+    ];
 
     pub fn name(&self) -> &'static str {
         match self {
@@ -149,7 +152,12 @@ impl ClipTexture {
     }
 
     /// Adds one tracked frame: `fit` of `frame` under `camera`.
-    pub fn add(&mut self, frame: &RgbImage, fit: &FrameFit, camera: &Camera) -> Result<FrameWeights> {
+    pub fn add(
+        &mut self,
+        frame: &RgbImage,
+        fit: &FrameFit,
+        camera: &Camera,
+    ) -> Result<FrameWeights> {
         let m = frame_mesh(self.layout(), fit, camera, frame.dimensions())?;
         let seen = self.layout().sample(frame, &m)?;
         let s = sharpness(frame, &m);
@@ -163,7 +171,11 @@ impl ClipTexture {
         let open = smoothstep(0.5, 0.8, eyes / self.eyes_max.max(1e-6));
         let w = FrameWeights {
             fit: 1.0 / (1.0 + (fit.rms_px / FIT_RMS_PX).powi(2)),
-            focus: if mean > 0.0 { (s / mean).powi(2).min(1.0) } else { 1.0 },
+            focus: if mean > 0.0 {
+                (s / mean).powi(2).min(1.0)
+            } else {
+                1.0
+            },
             // Never quite 0: a clip that never rests still has a neutral texture.
             neutral: ((-closed).exp() * open).max(1e-3),
         };

@@ -7,7 +7,8 @@
 //!   there, not the texture);
 //! - background on the face: at frames turned [`BACKGROUND_YAW_DEG`] or more, the texels of the
 //!   clip texture as it stands then that are closer to the background the single-frame texture
-//!   would show there than to the true skin (where the two differ by [`DISTINCT`] or more).
+//!   would show there than to the true skin under any light the clip has ([`SHADES`]: the
+//!   gathered texture is lit, the truth is not), where the two differ by [`DISTINCT`] or more.
 
 use super::{FrameTruth, Synth};
 use crate::error::Result;
@@ -24,6 +25,9 @@ pub const BACKGROUND_YAW_DEG: f32 = 30.0;
 /// A texel's background and true skin must differ by this much (RGB distance) to tell them
 /// apart.
 pub const DISTINCT: f32 = 30.0;
+/// The factors the synthetic light multiplies the texture by (ambient 0.35 to 0.55, plus up
+/// to 0.65 of diffuse light).
+pub const SHADES: std::ops::RangeInclusive<f32> = 0.35..=1.2;
 
 /// One scored frame.
 #[derive(Clone, Debug, PartialEq)]
@@ -74,7 +78,12 @@ impl TextureScore {
         let texture = ClipTexture::new(ATLAS_SIZE)?;
         let layout = texture.layout();
         let (image, shape) = synth.texture();
-        let m = mesh::build(&synth.model.mean, shape, image.dimensions(), &atlas_options())?;
+        let m = mesh::build(
+            &synth.model.mean,
+            shape,
+            image.dimensions(),
+            &atlas_options(),
+        )?;
         let truth = layout.warp(image, &m)?;
         let lips: Vec<Vec2> = (60..68).map(|i| layout.landmark_pixel(i)).collect();
         let n = layout.size();
@@ -106,7 +115,12 @@ impl TextureScore {
             return Ok(());
         }
         let layout = self.texture.layout();
-        let tracked = mesh::build(&fit.landmarks3d, shape, frame.dimensions(), layout.options())?;
+        let tracked = mesh::build(
+            &fit.landmarks3d,
+            shape,
+            frame.dimensions(),
+            layout.options(),
+        )?;
         let single = layout.warp(frame, &tracked)?;
         let error = (0..single.seen.len())
             .map(|k| {
@@ -129,12 +143,12 @@ impl TextureScore {
                     continue;
                 }
                 let (skin, wall) = (self.truth.rgb[k], bg.rgb[k]);
-                if distance(skin, wall) < DISTINCT {
+                if distance_to_skin(wall, skin) < DISTINCT {
                     continue;
                 }
                 let c = clip.as_raw();
                 let c = [c[3 * k], c[3 * k + 1], c[3 * k + 2]].map(f32::from);
-                behind += (distance(c, wall) < distance(c, skin)) as usize;
+                behind += (distance(c, wall) < distance_to_skin(c, skin)) as usize;
             }
         }
         self.background.push(behind);
@@ -179,6 +193,14 @@ impl TextureScore {
 
 fn mean_abs(a: [f32; 3], b: [f32; 3]) -> f32 {
     ((a[0] - b[0]).abs() + (a[1] - b[1]).abs() + (a[2] - b[2]).abs()) / 3.0
+}
+
+/// The RGB distance from `c` to the nearest of `skin` lit by the [`SHADES`].
+fn distance_to_skin(c: [f32; 3], skin: [f32; 3]) -> f32 {
+    let dot = c[0] * skin[0] + c[1] * skin[1] + c[2] * skin[2];
+    let norm = skin[0] * skin[0] + skin[1] * skin[1] + skin[2] * skin[2];
+    let g = (dot / norm.max(1e-6)).clamp(*SHADES.start(), *SHADES.end());
+    distance(c, skin.map(|v| g * v))
 }
 
 fn distance(a: [f32; 3], b: [f32; 3]) -> f32 {

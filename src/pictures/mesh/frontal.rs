@@ -222,7 +222,6 @@ impl AtlasLayout {
         }
         out
     }
-
 }
 
 impl FrontalTexture {
