@@ -257,7 +257,7 @@ fn luminance(c: &[f32; 3]) -> f32 {
 }
 
 /// The frame's sharpness over the face: the mean absolute luminance difference between
-/// neighbouring pixels inside the mesh's bounding box, times the box's width (so that it does
+/// neighbouring pixels inside the mesh's bounding box (on every other row and column), times the box's width (so that it does
 /// not change with the face's size in the frame).
 fn sharpness(frame: &RgbImage, m: &Mesh) -> f32 {
     let (w, h) = frame.dimensions();
@@ -275,8 +275,9 @@ fn sharpness(frame: &RgbImage, m: &Mesh) -> f32 {
     }
     let lum = |x, y| luminance(&frame.get_pixel(x, y).0.map(f32::from));
     let (mut sum, mut n) = (0.0f64, 0usize);
-    for y in y0..y1 {
-        for x in x0..x1 {
+    // Every other row and column: an average needs no more.
+    for y in (y0..y1).step_by(2) {
+        for x in (x0..x1).step_by(2) {
             let c = lum(x, y);
             sum += ((lum(x + 1, y) - c).abs() + (lum(x, y + 1) - c).abs()) as f64;
             n += 1;
@@ -366,7 +367,7 @@ pub fn expression_ratio(
 }
 
 /// The smooth part of a log ratio over the atlas: a quadratic in the texel's position, fitted by
-/// least squares weighted by `seen`, three times reweighted (Cauchy, scale 0.2) so that what an
+/// least squares weighted by `seen` (on every other texel each way), three times reweighted (Cauchy, scale 0.2) so that what an
 /// expression changes (the mouth, creases) does not pull it. Zero where nothing is seen.
 fn fit_illumination(log_ratio: &[f32], seen: &[f32], n: u32) -> impl Fn(u32, u32) -> f32 {
     let at = move |x: u32, y: u32| {
@@ -380,8 +381,9 @@ fn fit_illumination(log_ratio: &[f32], seen: &[f32], n: u32) -> impl Fn(u32, u32
     for round in 0..4 {
         let mut ata = nalgebra::Matrix6::<f64>::zeros();
         let mut atb = nalgebra::Vector6::<f64>::zeros();
-        for y in 0..n {
-            for x in 0..n {
+        // Every other texel each way: a quadratic needs no more, and this runs per frame shown.
+        for y in (0..n).step_by(2) {
+            for x in (0..n).step_by(2) {
                 let k = (y * n + x) as usize;
                 if seen[k] <= 0.0 {
                     continue;
