@@ -474,8 +474,8 @@ impl App {
                     "no 3D view has been drawn yet".into(),
                 )),
             },
-            Export::Mesh => match (&self.view3d.last_mesh, c.images.get(self.play.current)) {
-                (Some(m), Some(img)) => export::write_mesh(m, &img.full, path, &note)
+            Export::Mesh => match (&self.view3d.last_mesh, &self.view3d.last_texture) {
+                (Some(m), Some(img)) => export::write_mesh(m, img, path, &note)
                     .map(|_| format!("wrote {} ({note})", path.display())),
                 _ => Err(crate::Error::Invalid(
                     "no 3D face on the frame shown".into(),
@@ -679,6 +679,7 @@ fn take_in_tracking(n: &mut Loaded) {
                 reason,
                 ..
             } => n.clip.push_damaged(timestamp_s, reason),
+            Tracked::Texture(t) => n.clip.texture = Some(t),
         }
     }
     if let Some(r) = n.tracking.result().filter(|_| !n.clip.tracking_done) {
@@ -834,13 +835,13 @@ impl eframe::App for App {
                 let input = match (record, &fit, image) {
                     (Some(r), Some(Ok(f)), Some(image)) => {
                         r.track.shape.as_ref().map(|s| view3d::Face3dInput {
-                            image: &image.shown,
-                            frame_size: image.size(),
+                            image: &image.full,
                             shape2d: s,
                             fit: f,
                             camera,
                             coeff_override: over,
                             key: [clip_id, c.active, r.index],
+                            texture: c.texture.as_deref(),
                         })
                     }
                     _ => None,
