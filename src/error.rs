@@ -33,6 +33,9 @@ pub enum Error {
         path: PathBuf,
         damage: crate::io::video::Damage,
     },
+    /// A camera that is missing, busy, refuses a mode or stopped delivering.
+    #[error("camera {device}: {msg}")]
+    Camera { device: String, msg: String },
     #[error("{path}:{line}: {msg}")]
     Csv {
         path: PathBuf,

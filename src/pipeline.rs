@@ -276,3 +276,76 @@ pub fn run(
     }
     Ok(summary)
 }
+
+/// What [`run_live`] hands over for each frame it tracked.
+pub struct LiveItem<'a> {
+    /// The frame, its `index` its place among the frames tracked (0, 1, 2, ... as a recording
+    /// of them numbers them), its timestamp the device's.
+    pub frame: Frame,
+    pub result: &'a FrameResult,
+    /// The device's number of the frame (gaps: frames dropped while tracking was busy).
+    pub device_index: usize,
+    /// When the frame reached the program.
+    pub arrived: std::time::Instant,
+    /// Frames delivered and dropped so far.
+    pub counts: crate::io::video::live::CaptureCounts,
+}
+
+/// How a live run went.
+#[derive(Clone, Debug, Default)]
+pub struct LiveSummary {
+    /// Frames tracked.
+    pub tracked: usize,
+    /// Frames the camera delivered, and of them dropped because tracking was busy.
+    pub counts: crate::io::video::live::CaptureCounts,
+    /// The device time of the last frame tracked, seconds.
+    pub last_timestamp_s: f64,
+    /// Arrival to result ready (tracking and fit done), per frame tracked.
+    pub latency: crate::io::video::live::LatencyStats,
+    /// Why the stream ended, when the camera ended it with an error.
+    pub error: Option<String>,
+}
+
+/// Tracks a live stream as it comes: each frame the capture holds is tracked and handed to
+/// `on_frame` (false stops); frames that came while tracking was busy are dropped, never
+/// queued, so each result is at most one frame behind the camera.
+pub fn run_live(
+    capture: &crate::io::video::live::Capture,
+    pipeline: &mut Pipeline,
+    on_frame: &mut dyn FnMut(LiveItem<'_>) -> bool,
+) -> LiveSummary {
+    let mut summary = LiveSummary::default();
+    loop {
+        let live = match capture.take() {
+            Ok(Some(f)) => f,
+            Ok(None) => break,
+            Err(e) => {
+                summary.error = Some(e.to_string());
+                break;
+            }
+        };
+        let device_index = live.frame.index;
+        let frame = Frame {
+            index: summary.tracked,
+            ..live.frame
+        };
+        let result = pipeline.process(&frame, 0.0);
+        summary.tracked += 1;
+        summary.last_timestamp_s = frame.timestamp_s;
+        summary
+            .latency
+            .add(live.arrived.elapsed().as_secs_f64() * 1e3);
+        let go_on = on_frame(LiveItem {
+            frame,
+            result: &result,
+            device_index,
+            arrived: live.arrived,
+            counts: capture.counts(),
+        });
+        if !go_on {
+            break;
+        }
+    }
+    summary.counts = capture.counts();
+    summary
+}

@@ -883,3 +883,144 @@ fn a_frame_that_cannot_be_decoded_keeps_its_place_and_says_why() {
     assert!(h.state().clip().images.failure(10).is_some());
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A 320 x 240 stand-in camera at 30 fps for `frames` frames.
+fn synthetic_camera(frames: usize) -> Input {
+    use facetrace::eval::synth::live::LiveOptions;
+    use facetrace::eval::synth::SynthOptions;
+    Input::SyntheticCamera(Box::new(LiveOptions {
+        clip: SynthOptions {
+            size: (320, 240),
+            fps: 30.0,
+            absent: None,
+            pose_amplitude_deg: [20.0, 10.0, 5.0],
+            ..SynthOptions::default()
+        },
+        distinct: 40,
+        late_every: 25,
+        frames: Some(frames),
+        ..LiveOptions::default()
+    }))
+}
+
+#[test]
+fn a_live_camera_is_tracked_shown_recorded_and_replays_to_the_same_track() {
+    let Some(mut h) = harness() else { return };
+    wait_tracked(&mut h, 5);
+    h.state_mut().queue(Command::Open(synthetic_camera(150)));
+    h.step();
+    step_while(&mut h, 120, "the camera never opened", App::opening);
+    assert!(h.state().clip().live.is_some());
+    h.get_by_label("Stop camera");
+    h.get_by_label_contains("dropped");
+    let dir = test_dir("live-app");
+    let mp4 = dir.join("live.mp4");
+    h.state_mut().queue(Command::Record(mp4.clone()));
+    // Real time: the camera delivers 150 frames in 5 s; the window shows the newest.
+    step_while(&mut h, 60, "the camera never ended", |a| {
+        !a.tracked_frames().1
+    });
+    for _ in 0..5 {
+        h.step();
+    }
+    let app = h.state();
+    let clip = app.clip();
+    let live = clip.live.as_ref().unwrap();
+    assert_eq!(live.counts.delivered, 150);
+    assert_eq!(
+        live.counts.dropped,
+        150 - clip.frames.len(),
+        "each frame is tracked or counted dropped"
+    );
+    assert!(
+        clip.tracked() + 10 >= clip.frames.len(),
+        "{} with a face",
+        clip.tracked()
+    );
+    // Latency from arrival to display: bounded (a queue would grow it by a frame a frame).
+    assert!(
+        live.latency.len() >= 30,
+        "{} frames shown",
+        live.latency.len()
+    );
+    assert!(
+        live.latency.quantile_ms(0.95) < 500.0,
+        "latency p95 {} ms",
+        live.latency.quantile_ms(0.95)
+    );
+    assert!(app.errors.is_empty(), "{:?}", app.errors);
+    // The recording was written out when the camera ended.
+    let rec = app
+        .last_recording()
+        .expect("the recording was finished")
+        .clone();
+    assert_eq!(rec.mp4, mp4);
+    let first = clip.frames.len() - rec.frames;
+    assert!(rec.frames >= 100, "{} frames recorded", rec.frames);
+    let live_shapes: Vec<_> = clip.frames[first..].iter().map(|f| f.track.shape).collect();
+    // "Build this person's bases": the camera's clip gets its own bases, as a file does.
+    wait_settled(&mut h);
+    assert_eq!(*h.state().model_source(), ModelSource::OwnRobust);
+    // The recording replays like a file, to the same track.
+    h.state_mut()
+        .queue(Command::Open(Input::File(rec.mp4.clone())));
+    h.step();
+    step_while(&mut h, 60, "the recording never opened", App::opening);
+    wait_tracked(&mut h, usize::MAX);
+    let replay = h.state().clip();
+    assert!(replay.live.is_none());
+    assert_eq!(replay.frames.len(), rec.frames);
+    let errors: Vec<f32> = replay
+        .frames
+        .iter()
+        .zip(&live_shapes)
+        .filter_map(|(f, l)| {
+            Some(facetrace::eval::metrics::nme(
+                f.track.shape.as_ref()?,
+                l.as_ref()?,
+            ))
+        })
+        .collect();
+    assert!(
+        errors.len() + 10 >= rec.frames,
+        "{} frames compared",
+        errors.len()
+    );
+    let mean = errors.iter().sum::<f32>() / errors.len() as f32;
+    assert!(mean <= 0.005, "replay NME against the live track {mean}");
+    std::fs::remove_dir_all(&dir).ok();
+}
+
+#[test]
+fn no_camera_shows_an_error_in_the_window_and_the_clip_stays() {
+    let Some(mut h) = harness() else { return };
+    wait_tracked(&mut h, 5);
+    h.get_by_label("Open camera…").click();
+    h.step();
+    step_while(&mut h, 30, "the cameras were never listed", |a| {
+        a.camera_dialog.listing()
+    });
+    h.step();
+    h.step();
+    let errors = h.state().errors.clone();
+    assert_eq!(errors.len(), 1, "{errors:?}");
+    let e = &errors[0];
+    assert!(
+        e.contains("no camera found") || e.contains("no camera support"),
+        "{e}"
+    );
+    h.get_by_label_contains(&format!("Error: {e}"));
+    // A camera asked for by number: its error, and the demo clip stays.
+    h.state_mut().queue(Command::Open(Input::Camera {
+        index: 7,
+        mode: None,
+    }));
+    h.step();
+    step_while(&mut h, 30, "still opening", App::opening);
+    h.step();
+    let errors = &h.state().errors;
+    assert_eq!(errors.len(), 2, "{errors:?}");
+    assert!(errors[1].contains("camera"), "{}", errors[1]);
+    assert!(h.state().clip().live.is_none());
+    assert!(h.state().tracked_frames().0 >= 5);
+}

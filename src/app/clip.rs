@@ -128,6 +128,8 @@ pub struct Clip {
     tracked: usize,
     /// The runs of frames that could not be decoded, in order.
     damage: Vec<std::ops::Range<usize>>,
+    /// A live camera's read-outs and recording (None for a file).
+    pub live: Option<super::live::LiveState>,
 }
 
 impl Clip {
@@ -137,7 +139,10 @@ impl Clip {
             Input::File(p) => p
                 .file_name()
                 .map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into()),
+            Input::Camera { index, .. } => format!("camera {index}"),
+            Input::SyntheticCamera(_) => "synthetic camera (stand-in)".into(),
         };
+        let live = input.is_live().then(super::live::LiveState::default);
         Clip {
             input,
             name,
@@ -153,6 +158,7 @@ impl Clip {
             error: None,
             tracked: 0,
             damage: Vec::new(),
+            live,
         }
     }
 

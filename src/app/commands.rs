@@ -18,8 +18,17 @@ pub enum Command {
     Open(Input),
     /// Ask for a file in a dialog (on a thread).
     OpenDialog,
-    /// Stop tracking the clip (what was tracked stays).
+    /// Stop tracking the clip (what was tracked stays); for a live camera, stop the camera.
     StopTracking,
+    /// Show the "Open camera…" window (it lists the cameras on a thread).
+    OpenCameraDialog,
+    /// Ask where to record the live camera, in a dialog.
+    RecordDialog,
+    /// Record the live camera to this MP4 (its track CSV beside it).
+    Record(PathBuf),
+    StopRecording,
+    /// Show the newest frame of the live camera again.
+    FollowLive,
     DismissErrors,
     /// Fit every frame with this model and the settings' k (at once when it was fitted so
     /// before; else built and refitted in the background).

@@ -14,6 +14,7 @@ pub mod commands;
 pub mod export;
 pub mod frames;
 pub mod inspector;
+pub mod live;
 pub mod plot;
 pub mod state;
 pub mod task;
@@ -69,6 +70,8 @@ enum ModelJob {
 struct Loaded {
     clip: Clip,
     tracking: Task<Tracked, TrackEnd>,
+    /// Starts and stops recordings of a live camera (None for a file).
+    control: Option<std::sync::mpsc::Sender<live::Control>>,
     frames: FrameServer,
     job: Option<ModelJob>,
     /// The clip's own bases are built and used when tracking ends (not after a cancel).
@@ -79,6 +82,8 @@ struct Loaded {
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Dialog {
     OpenVideo,
+    /// Where to record a live camera.
+    Record,
     Export(Export),
     ModelFile,
 }
@@ -120,6 +125,11 @@ pub struct App {
     pub stats: PlaybackStats,
     /// When the frame shown last changed while playing (the displayed frame rate).
     frame_changes: VecDeque<Instant>,
+    pub camera_dialog: live::CameraDialog,
+    /// A live clip shows its newest frame (until the user steps or seeks).
+    live_follow: bool,
+    /// The last recording of a live camera that was written out.
+    last_recording: Option<crate::io::record::Recorded>,
 }
 
 impl App {
@@ -164,6 +174,9 @@ impl App {
             wake,
             stats: PlaybackStats::default(),
             frame_changes: VecDeque::new(),
+            camera_dialog: Default::default(),
+            live_follow: true,
+            last_recording: None,
         };
         app.inspector.hide_times = opts.hide_timings;
         if let Some(p) = opts.video {
@@ -231,6 +244,11 @@ impl App {
             .then(|| (self.frame_changes.len() - 1) as f64 / span)
     }
 
+    /// The last recording of a live camera written out (its MP4, its track CSV, its frames).
+    pub fn last_recording(&self) -> Option<&crate::io::record::Recorded> {
+        self.last_recording.as_ref()
+    }
+
     /// Queues a command (as the menus, drag and drop and the command line do).
     pub fn queue(&mut self, c: Command) {
         self.commands.push(c);
@@ -256,6 +274,7 @@ impl App {
                     (Ok(Some(p)), Dialog::OpenVideo) => {
                         self.commands.push(Command::Open(Input::File(p)))
                     }
+                    (Ok(Some(p)), Dialog::Record) => self.commands.push(Command::Record(p)),
                     (Ok(Some(p)), Dialog::Export(e)) => self.commands.push(Command::ExportTo(e, p)),
                     (Ok(Some(p)), Dialog::ModelFile) => {
                         self.commands.push(Command::UseModel(ModelSource::File(p)))
@@ -287,6 +306,7 @@ impl App {
                 self.now = p;
                 self.clip_id += 1;
                 self.play = Default::default();
+                self.live_follow = true;
                 self.inspector.coeff_override = None;
             } else if p.clip.tracking_done {
                 let msg = p
@@ -299,6 +319,20 @@ impl App {
             }
         }
         take_in_tracking(&mut self.now);
+        if let Some(r) = self.now.clip.live.as_mut().and_then(|l| l.recorded.take()) {
+            match r {
+                Ok(r) => {
+                    self.notice = Some(format!(
+                        "recorded {} frames to {} and {}",
+                        r.frames,
+                        r.mp4.display(),
+                        r.csv.display()
+                    ));
+                    self.last_recording = Some(r);
+                }
+                Err(e) => self.errors.push(format!("recording: {e}")),
+            }
+        }
         self.take_in_model_work();
     }
 
@@ -434,6 +468,12 @@ impl App {
                         .add_filter("any file", &["*"])
                         .pick_file(),
                 ),
+                Dialog::Record => pollster::block_on(
+                    d.set_title("Record the camera to")
+                        .set_file_name("live.mp4")
+                        .add_filter("MP4", &["mp4"])
+                        .save_file(),
+                ),
                 Dialog::ModelFile => pollster::block_on(
                     d.set_title("A 3D model (face3d file)")
                         .add_filter("face3d", &["ftb", "json"])
@@ -498,8 +538,14 @@ impl App {
                 Command::ExportTo(e, p) => self.export(e, &p),
                 Command::StopTracking => {
                     self.now.tracking.cancel();
-                    self.now.own_bases_after_tracking = false;
+                    // A camera stopped is a clip complete: its own bases are built as a file's.
+                    self.now.own_bases_after_tracking &= self.now.clip.live.is_some();
                 }
+                Command::OpenCameraDialog => self.camera_dialog.show(self.wake.clone()),
+                Command::RecordDialog => self.file_dialog(Dialog::Record),
+                Command::Record(p) => self.control(live::Control::Record(p)),
+                Command::StopRecording => self.control(live::Control::StopRecording),
+                Command::FollowLive => self.live_follow = true,
                 Command::CancelModelWork => {
                     self.now.job = None;
                     self.now.clip.drop_incomplete();
@@ -512,8 +558,29 @@ impl App {
                     self.now.clip.drop_incomplete();
                     self.refit(what, Arc::new(*model));
                 }
-                other => self.play.apply(&other, available),
+                other => {
+                    if matches!(
+                        other,
+                        Command::Step(_) | Command::Seek(_) | Command::First | Command::TogglePlay
+                    ) {
+                        self.live_follow = false;
+                    }
+                    self.play.apply(&other, available)
+                }
             }
+        }
+    }
+
+    /// Sends a recording request to the live task of the clip shown.
+    fn control(&mut self, c: live::Control) {
+        let sent = self
+            .now
+            .control
+            .as_ref()
+            .is_some_and(|tx| tx.send(c).is_ok());
+        if !sent || self.now.clip.tracking_done {
+            self.errors
+                .push("recording needs a live camera that is running".into());
         }
     }
 
@@ -526,6 +593,9 @@ impl App {
             }
             if ui.button("Demo clip").clicked() {
                 self.commands.push(Command::Open(Input::Demo));
+            }
+            if ui.button("Open camera…").clicked() {
+                self.commands.push(Command::OpenCameraDialog);
             }
             if !self.settings.recent_files.is_empty() {
                 ui.menu_button("Recent", |ui| {
@@ -566,6 +636,15 @@ impl App {
                 ui.label("opening…");
             }
             let frames = c.frames.len();
+            if let Some(l) = &c.live {
+                live::bar(
+                    ui,
+                    l,
+                    !c.tracking_done,
+                    self.live_follow,
+                    &mut self.commands,
+                );
+            }
             if !c.tracking_done {
                 let text = format!("tracking: {frames} frames");
                 match c.progress() {
@@ -577,7 +656,12 @@ impl App {
                         ui.label(text);
                     }
                 }
-                if ui.button("Stop tracking").clicked() {
+                let stop = if c.live.is_some() {
+                    "Stop camera"
+                } else {
+                    "Stop tracking"
+                };
+                if ui.button(stop).clicked() {
                     self.commands.push(Command::StopTracking);
                 }
             } else {
@@ -654,8 +738,16 @@ impl App {
 /// Opens `input` for tracking with the shipped model (the clip's own bases follow).
 fn load(input: Input, shipped: &Arc<FaceModel3d>, k: usize, budget: usize, wake: Wake) -> Loaded {
     let fits = FitSet::new(ModelSource::Shipped, shipped.clone(), k);
+    let (tracking, control) = if input.is_live() {
+        let (tx, rx) = std::sync::mpsc::channel();
+        let task = live::track_live(input.clone(), &fits, rx, wake.clone());
+        (task, Some(tx))
+    } else {
+        (worker::track(input.clone(), &fits, wake.clone()), None)
+    };
     Loaded {
-        tracking: worker::track(input.clone(), &fits, wake.clone()),
+        tracking,
+        control,
         frames: FrameServer::start(input.clone(), wake),
         clip: Clip::new(input, fits, budget),
         job: None,
@@ -679,6 +771,11 @@ fn take_in_tracking(n: &mut Loaded) {
                 reason,
                 ..
             } => n.clip.push_damaged(timestamp_s, reason),
+            Tracked::Live(r) => {
+                if let Some(l) = n.clip.live.as_mut() {
+                    l.take(r);
+                }
+            }
         }
     }
     if let Some(r) = n.tracking.result().filter(|_| !n.clip.tracking_done) {
@@ -738,6 +835,9 @@ impl eframe::App for App {
         let available = self.now.clip.frames.len();
         let dt = ctx.input(|i| i.stable_dt).min(0.1) as f64;
         let c = &self.now.clip;
+        if c.live.is_some() && !c.tracking_done && self.live_follow {
+            self.play.current = available.saturating_sub(1);
+        }
         let moved = self.play.tick(
             dt,
             if c.fps > 0.0 { c.fps } else { 25.0 },
@@ -816,6 +916,7 @@ impl eframe::App for App {
                 );
             });
         let image = c.images.get(current);
+        let shown_image = image.is_some();
         let mut face_shown = false;
         egui::CentralPanel::default().show(ui, |ui| {
             let clip_id = self.clip_id;
@@ -853,6 +954,14 @@ impl eframe::App for App {
             }
         }
         self.count_shown(moved, image.is_some(), face_shown);
+        if let Some(l) = self.now.clip.live.as_mut() {
+            if shown_image {
+                l.shown(current);
+            }
+        }
+        if let Some(e) = self.camera_dialog.ui(&ctx, &mut self.commands) {
+            self.errors.push(e);
+        }
         self.apply(available);
         if self.play.playing {
             ctx.request_repaint();

@@ -18,6 +18,9 @@ const REFRESH: Duration = Duration::from_millis(250);
 /// About the most points drawn per curve.
 const MAX_POINTS: usize = 2000;
 
+/// A live camera's plot scrolls over this many seconds, the newest frame at its right.
+pub const LIVE_WINDOW_S: f64 = 10.0;
+
 /// Named curves, each split into runs where it has values.
 type Series = Vec<(String, Vec<Vec<[f64; 2]>>)>;
 
@@ -38,9 +41,10 @@ const PALETTE: [egui::Color32; 5] = [
     egui::Color32::from_rgb(200, 120, 230),
 ];
 
-/// Points of a per-frame series, split into runs where it has values (gaps stay gaps). Beyond
-/// [`MAX_POINTS`] frames, each stretch of frames gives its lowest and highest point.
-fn runs(values: impl Iterator<Item = Option<f64>>) -> Vec<Vec<[f64; 2]>> {
+/// Points of a per-frame series from frame `first` on, split into runs where it has values
+/// (gaps stay gaps). Beyond [`MAX_POINTS`] frames, each stretch of frames gives its lowest and
+/// highest point.
+fn runs(values: impl Iterator<Item = Option<f64>>, first: usize) -> Vec<Vec<[f64; 2]>> {
     let values: Vec<Option<f64>> = values.collect();
     let stretch = values.len().div_ceil(MAX_POINTS / 2).max(1);
     let mut runs: Vec<Vec<[f64; 2]>> = vec![Vec::new()];
@@ -48,7 +52,7 @@ fn runs(values: impl Iterator<Item = Option<f64>>) -> Vec<Vec<[f64; 2]>> {
         let pts: Vec<[f64; 2]> = chunk
             .iter()
             .enumerate()
-            .filter_map(|(i, v)| v.map(|v| [(s * stretch + i) as f64, v]))
+            .filter_map(|(i, v)| v.map(|v| [(first + s * stretch + i) as f64, v]))
             .collect();
         let run = runs.last_mut().expect("never empty");
         match (pts.is_empty(), stretch) {
@@ -76,20 +80,21 @@ fn runs(values: impl Iterator<Item = Option<f64>>) -> Vec<Vec<[f64; 2]>> {
     runs
 }
 
-/// A per-frame plot with one colour per named series, the cursor, and click-to-seek.
+/// A per-frame plot of frames `frames` with one colour per named series, the cursor, and
+/// click-to-seek.
 fn series_plot(
     ui: &mut egui::Ui,
     id: &str,
     y_label: &str,
     series: &Series,
-    frames: usize,
+    frames: std::ops::Range<usize>,
     current: usize,
     out: &mut Commands,
 ) {
     let response = Plot::new(id)
         .legend(Legend::default())
-        .include_x(0.0)
-        .include_x(frames as f64)
+        .include_x(frames.start as f64)
+        .include_x(frames.end as f64)
         .include_y(0.0)
         .x_axis_label("frame")
         .y_axis_label(y_label)
@@ -127,17 +132,25 @@ impl RmsPlot {
             clip.frames.len(),
             clip.fit_set().frames.len(),
         );
+        // A live camera's plot shows its last seconds only.
+        let first = match &clip.live {
+            Some(_) => clip
+                .frames
+                .len()
+                .saturating_sub((LIVE_WINDOW_S * clip.fps.max(1.0)) as usize),
+            None => 0,
+        };
         let stale = self.made.as_ref().is_none_or(|(k, made, ..)| {
             (k.0, k.1) != (key.0, key.1) || (*k != key && made.elapsed() >= REFRESH)
         });
         if stale {
-            let (rms, truth) = curves(clip);
+            let (rms, truth) = curves(clip, first);
             self.made = Some((key, Instant::now(), rms, truth));
         }
         let (_, _, rms, truth) = self.made.as_ref().expect("made above");
-        let n = clip.total.unwrap_or(clip.frames.len()).max(1);
+        let n = first..clip.total.unwrap_or(clip.frames.len()).max(first + 1);
         let Some(truth) = truth else {
-            series_plot(ui, "rms per frame", "RMS px", rms, n, current, out);
+            series_plot(ui, "rms per frame", "RMS px", rms, n.clone(), current, out);
             return;
         };
         ui.columns(2, |cols| {
@@ -146,7 +159,7 @@ impl RmsPlot {
                 "rms per frame",
                 "RMS px",
                 rms,
-                n,
+                n.clone(),
                 current,
                 out,
             );
@@ -163,8 +176,9 @@ impl RmsPlot {
     }
 }
 
-/// The RMS curves of the fit set in use, and for a synthetic clip the errors against its truth.
-fn curves(clip: &Clip) -> (Series, Option<Series>) {
+/// The RMS curves of the fit set in use from frame `first` on, and for a synthetic clip the
+/// errors against its truth.
+fn curves(clip: &Clip, first: usize) -> (Series, Option<Series>) {
     let fits = clip.fit_set();
     let mut order: Vec<usize> = (0..fits.curve_ks.len()).collect();
     order.sort_by_key(|&j| fits.curve_ks[j]);
@@ -177,25 +191,28 @@ fn curves(clip: &Clip) -> (Series, Option<Series>) {
             } else {
                 format!("k = {k}")
             };
-            let values = fits
-                .frames
+            let values = fits.frames[first.min(fits.frames.len())..]
                 .iter()
                 .map(|o| o.curve_rms.get(j).copied().flatten().map(f64::from));
-            (name, runs(values))
+            (name, runs(values, first))
         })
         .collect();
     if clip.frames.first().is_none_or(|f| f.truth.is_none()) {
         return (rms, None);
     }
-    let nme = runs(clip.frames.iter().map(|f| {
-        let truth = f.truth.as_ref()?.landmarks.as_ref()?;
-        Some(100.0 * crate::eval::metrics::nme(f.track.shape.as_ref()?, truth) as f64)
-    }));
+    let nme = runs(
+        clip.frames.iter().map(|f| {
+            let truth = f.truth.as_ref()?.landmarks.as_ref()?;
+            Some(100.0 * crate::eval::metrics::nme(f.track.shape.as_ref()?, truth) as f64)
+        }),
+        0,
+    );
     let pose = runs(
         clip.frames
             .iter()
             .zip(&fits.frames)
             .map(|(f, o)| Some(pose_error(o.fit.as_ref()?, f.truth.as_ref()?).0 as f64)),
+        0,
     );
     let truth = vec![
         ("landmark NME %".to_string(), nme),

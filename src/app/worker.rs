@@ -23,6 +23,20 @@ pub enum Input {
     /// The embedded demo: a synthetic talking head ([`SynthOptions::demo`]), truth known.
     Demo,
     File(PathBuf),
+    /// A webcam, live: its number among the cameras found, and its mode (None: the preferred).
+    Camera {
+        index: usize,
+        mode: Option<crate::io::video::camera::CameraMode>,
+    },
+    /// The stand-in camera: a synthetic talking head delivered in real time.
+    SyntheticCamera(Box<crate::eval::synth::live::LiveOptions>),
+}
+
+impl Input {
+    /// Whether the input is a live stream (no frame count, no seeking, nothing to reopen).
+    pub fn is_live(&self) -> bool {
+        matches!(self, Input::Camera { .. } | Input::SyntheticCamera(_))
+    }
 }
 
 /// A clip's frames, and for the demo the generator that knows their truth.
@@ -40,6 +54,10 @@ pub fn open_input(input: &Input) -> Result<Opened, String> {
         Input::File(p) => video::open(p)
             .map(|v| (v, None))
             .map_err(|e| format!("cannot open {}: {e}", p.display())),
+        Input::Camera { .. } | Input::SyntheticCamera(_) => Err(
+            "a live camera's frames are only kept near the newest one: record to replay them"
+                .into(),
+        ),
     }
 }
 
@@ -58,6 +76,8 @@ pub enum Tracked {
         timestamp_s: f64,
         reason: String,
     },
+    /// A live camera's news beside its frames.
+    Live(super::live::LiveReport),
 }
 
 /// How tracking ended: `Ok` with the decode error that ended it early, if one did; `Err` when
@@ -106,7 +126,7 @@ pub fn track(input: Input, fits: &FitSet, wake: Wake) -> Task<Tracked, TrackEnd>
 }
 
 /// The fit stage of a fit set: its model, k and RMS curves, on `camera` when given.
-fn fit_stage(fits: &FitSet, camera: Option<Camera>) -> FitStage {
+pub(super) fn fit_stage(fits: &FitSet, camera: Option<Camera>) -> FitStage {
     let mut stage = FitStage::new((*fits.model).clone(), fits.k, FitOptions::default(), None)
         .with_curves(&fits.curve_ks);
     if let Some(c) = camera {

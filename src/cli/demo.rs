@@ -41,7 +41,7 @@ fn spread(s: &facetrace::eval::metrics::ErrorSummary) -> serde_json::Value {
 }
 
 /// Resident and peak memory of this process in MB (Linux; None elsewhere).
-fn memory_mb() -> Option<(f64, f64)> {
+pub fn memory_mb() -> Option<(f64, f64)> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;
     let field = |name: &str| -> Option<f64> {
         let line = status.lines().find(|l| l.starts_with(name))?;

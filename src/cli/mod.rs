@@ -19,6 +19,7 @@ mod fit_common;
 #[cfg(feature = "gui")]
 mod gui;
 mod landmarks;
+mod live;
 mod plots;
 pub mod progress;
 #[cfg(feature = "gui")]
@@ -83,8 +84,11 @@ pub enum Command {
     TrainAsm(train_asm::Args),
     /// Find the 68 landmarks in one image.
     Landmarks(landmarks::Args),
-    /// Track the 68 landmarks through a video (and fit the 3D face with --k), writing a CSV.
+    /// Track the 68 landmarks through a video or a live camera (and fit the 3D face with --k),
+    /// writing a CSV.
     Track(track::Args),
+    /// The cameras on this machine, with their modes (`track --camera N` tracks one live).
+    Cameras(live::CamerasArgs),
     /// Tracking rate, agreement with a reference track, jitter and speed on a video.
     EvalTrack(eval_track::Args),
     /// Landmark accuracy (300-W NME) and speed on folders of annotated faces.
@@ -147,6 +151,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Landmarks(a) => landmarks::run(a),
         Command::EvalLandmarks(a) => eval_landmarks::run(a),
         Command::Track(a) => track::run(a),
+        Command::Cameras(a) => live::cameras(a),
         Command::EvalTrack(a) => eval_track::run(a),
         Command::VideoInfo(a) => video_info::run(a),
         Command::EvalFit(a) => eval_fit::run(a),

@@ -62,7 +62,23 @@ impl TrackerArgs {
 pub struct Args {
     /// The video (MP4/H.264, GIF, Y4M, a folder of images; anything FFmpeg reads in an
     /// `ffmpeg` build).
-    video: PathBuf,
+    #[arg(required_unless_present = "camera", conflicts_with = "camera")]
+    video: Option<PathBuf>,
+    /// Track a live camera instead: its number in `facetrace cameras` (default 0), or
+    /// `synthetic`, a stand-in camera (a synthetic talking head delivered in real time).
+    #[arg(long, num_args = 0..=1, default_missing_value = "0", value_name = "N")]
+    camera: Option<super::live::CameraArg>,
+    /// With --camera: the mode, WxH@FPS[:FORMAT] (e.g. 640x480@30:yuyv; default: the one
+    /// closest to 640 x 480 at 30 fps).
+    #[arg(long, requires = "camera", value_parser = super::live::parse_mode)]
+    camera_mode: Option<facetrace::io::video::camera::CameraMode>,
+    /// With --camera: also record the frames tracked to this MP4, their track beside it
+    /// (clip.mp4, clip.csv), to replay later like any file.
+    #[arg(long, requires = "camera")]
+    record: Option<PathBuf>,
+    /// With --camera: stop after this many seconds (default: at Ctrl-C).
+    #[arg(long, requires = "camera")]
+    seconds: Option<f64>,
     /// The per-frame CSV to write.
     #[arg(long)]
     out: PathBuf,
@@ -194,8 +210,6 @@ pub fn warn_damage(video: &std::path::Path, spans: &[Damage]) {
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
-    let mut source = a.decoder.open(&a.video)?;
-    let total = a.frames.or(source.frame_count()).unwrap_or(0);
     let fit = match a.k {
         Some(k) => {
             let model = match &a.bases {
@@ -217,6 +231,24 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         tracker: a.tracker.tracker()?,
         fit,
     };
+    let video = match (a.video.clone(), a.camera.clone()) {
+        (Some(v), _) => v,
+        (None, Some(camera)) => {
+            let live = super::live::LiveArgs {
+                camera,
+                mode: a.camera_mode,
+                out: a.out,
+                record: a.record,
+                seconds: a.seconds,
+                k: a.k,
+                json: a.json,
+            };
+            return super::live::track(live, pipeline);
+        }
+        (None, None) => anyhow::bail!("a video or --camera is needed"),
+    };
+    let mut source = a.decoder.open(&video)?;
+    let total = a.frames.or(source.frame_count()).unwrap_or(0);
     if let Some(d) = &a.pts_dir {
         std::fs::create_dir_all(d).map_err(|e| anyhow::anyhow!("{}: {e}", d.display()))?;
     }
@@ -283,7 +315,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             anyhow::bail!(
                 "stopped after {} frames: {}: {d}",
                 summary.frames,
-                a.video.display()
+                video.display()
             );
         }
     }
@@ -303,7 +335,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             eprintln!();
         }
         tally.print();
-        warn_damage(&a.video, &summary.damage);
+        warn_damage(&video, &summary.damage);
         println!("wrote {}", a.out.display());
     }
     if let Some(e) = summary.error {

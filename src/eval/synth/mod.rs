@@ -8,6 +8,7 @@
 //! The same seed gives the same frames on every machine. Frames are made on demand, so a clip
 //! of any length costs no memory ([`SynthSource`] serves them as a video).
 
+pub mod live;
 pub mod raster;
 pub mod score;
 

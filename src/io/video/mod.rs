@@ -23,8 +23,10 @@ use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
 
+pub mod camera;
 pub mod folder;
 pub mod gif;
+pub mod live;
 pub mod mp4;
 pub mod mp4_writer;
 pub mod y4m;

@@ -149,6 +149,8 @@ pub struct Mp4Writer {
     fps: f64,
     gop: usize,
     encoder: H264Encoder,
+    /// Each frame's presentation time, seconds from the first.
+    times: Vec<f64>,
 }
 
 impl Mp4Writer {
@@ -159,19 +161,50 @@ impl Mp4Writer {
             path,
             fps,
             gop: (fps.round() as usize).max(1) * 2,
+            times: Vec::new(),
         })
     }
 
+    /// The next frame, at the constant frame rate.
     pub fn write_frame(&mut self, img: &RgbImage) -> Result<()> {
+        let t = self.times.len() as f64 / self.fps;
+        self.write_frame_at(img, t)
+    }
+
+    /// The next frame, shown at `timestamp_s` (after the frame before: a live camera's own
+    /// timing, kept so that a recording replays with it).
+    pub fn write_frame_at(&mut self, img: &RgbImage, timestamp_s: f64) -> Result<()> {
+        if let Some(&last) = self.times.last() {
+            if timestamp_s.is_nan() || timestamp_s <= last {
+                return Err(super::video_err(
+                    &self.path,
+                    format!("frame at {timestamp_s} s does not come after the one at {last} s"),
+                ));
+            }
+        }
         let keyframe = self.encoder.track.samples.len().is_multiple_of(self.gop);
-        self.encoder.encode(img, keyframe)
+        self.encoder.encode(img, keyframe)?;
+        self.times.push(timestamp_s);
+        Ok(())
+    }
+
+    /// Frames written so far.
+    pub fn frames(&self) -> usize {
+        self.times.len()
     }
 
     /// Writes the file ("faststart": the index before the data).
     pub fn finish(self) -> Result<PathBuf> {
-        // Timescale 90 kHz, each frame 90000 / fps ticks.
-        let frame_dur = (90_000.0 / self.fps).round().max(1.0) as u32;
-        let bytes = mux_mp4(&self.encoder.finish(), 90_000, frame_dur, true);
+        // Timescale 90 kHz; the last frame lasts one nominal interval.
+        let ticks = |s: f64| (s * 90_000.0).round() as u64;
+        let nominal = ticks(1.0 / self.fps).max(1) as u32;
+        let durations: Vec<u32> = self
+            .times
+            .windows(2)
+            .map(|w| (ticks(w[1]) - ticks(w[0])).clamp(1, u32::MAX as u64) as u32)
+            .chain((!self.times.is_empty()).then_some(nominal))
+            .collect();
+        let bytes = mux_mp4_timed(&self.encoder.finish(), 90_000, &durations, true);
         std::fs::write(&self.path, bytes).map_err(|e| Error::io(&self.path, e))?;
         Ok(self.path)
     }
@@ -203,6 +236,11 @@ fn matrix() -> Vec<u8> {
 /// A minimal, valid MP4: one H.264 track, one chunk, constant frame duration `frame_dur` in
 /// units of `timescale`. `moov_first` gives a "faststart" layout.
 pub fn mux_mp4(t: &H264Track, timescale: u32, frame_dur: u32, moov_first: bool) -> Vec<u8> {
+    mux_mp4_timed(t, timescale, &vec![frame_dur; t.samples.len()], moov_first)
+}
+
+/// [`mux_mp4`] with each sample's own duration (one per sample, in decode order).
+fn mux_mp4_timed(t: &H264Track, timescale: u32, durations: &[u32], moov_first: bool) -> Vec<u8> {
     let ftyp = bx(
         b"ftyp",
         &cat(&[b"isom", &0x200u32.to_be_bytes(), b"isomavc1mp41"]),
@@ -210,13 +248,13 @@ pub fn mux_mp4(t: &H264Track, timescale: u32, frame_dur: u32, moov_first: bool) 
     let mdat_payload: Vec<u8> = t.samples.iter().flat_map(|s| s.data.clone()).collect();
     let mdat = bx(b"mdat", &mdat_payload);
     // The chunk offset depends on the moov size, which does not depend on the offset's value.
-    let probe = moov(t, timescale, frame_dur, 0);
+    let probe = moov(t, timescale, durations, 0);
     let data_start = if moov_first {
         ftyp.len() + probe.len() + 8
     } else {
         ftyp.len() + 8
     };
-    let moov = moov(t, timescale, frame_dur, data_start as u32);
+    let moov = moov(t, timescale, durations, data_start as u32);
     if moov_first {
         cat(&[&ftyp, &moov, &mdat])
     } else {
@@ -224,9 +262,13 @@ pub fn mux_mp4(t: &H264Track, timescale: u32, frame_dur: u32, moov_first: bool) 
     }
 }
 
-fn moov(t: &H264Track, timescale: u32, frame_dur: u32, chunk_offset: u32) -> Vec<u8> {
+fn moov(t: &H264Track, timescale: u32, durations: &[u32], chunk_offset: u32) -> Vec<u8> {
     let n = t.samples.len() as u32;
-    let duration = n * frame_dur;
+    let duration = durations
+        .iter()
+        .map(|&d| d as u64)
+        .sum::<u64>()
+        .min(u32::MAX as u64) as u32;
     let be = |v: u32| v.to_be_bytes();
     let mvhd = full(
         b"mvhd",
@@ -310,7 +352,20 @@ fn moov(t: &H264Track, timescale: u32, frame_dur: u32, chunk_offset: u32) -> Vec
         ]),
     );
     let stsd = full(b"stsd", 0, &cat(&[&be(1), &avc1]));
-    let stts = full(b"stts", 0, &cat(&[&be(1), &be(n), &be(frame_dur)]));
+    // Runs of equal durations, as (count, duration) entries.
+    let mut runs: Vec<(u32, u32)> = Vec::new();
+    for &d in durations {
+        match runs.last_mut() {
+            Some((count, dur)) if *dur == d => *count += 1,
+            _ => runs.push((1, d)),
+        }
+    }
+    let mut stts_body = be(runs.len() as u32).to_vec();
+    for (count, dur) in runs {
+        stts_body.extend_from_slice(&be(count));
+        stts_body.extend_from_slice(&be(dur));
+    }
+    let stts = full(b"stts", 0, &stts_body);
     let mut ctts_body = be(n).to_vec();
     for s in &t.samples {
         ctts_body.extend_from_slice(&be(1));
