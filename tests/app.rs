@@ -892,9 +892,7 @@ fn synthetic_camera(frames: usize) -> Input {
         clip: SynthOptions {
             size: (320, 240),
             fps: 30.0,
-            absent: None,
-            pose_amplitude_deg: [20.0, 10.0, 5.0],
-            ..SynthOptions::default()
+            ..LiveOptions::default().clip
         },
         distinct: 40,
         late_every: 25,

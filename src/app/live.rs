@@ -251,7 +251,7 @@ pub fn bar(
         ui.label("camera stopped");
         return;
     }
-    ui.colored_label(egui::Color32::from_rgb(230, 70, 60), "● live");
+    ui.colored_label(egui::Color32::from_rgb(230, 70, 60), "LIVE");
     let (camera, tracking) = live.rates().unwrap_or((0.0, 0.0));
     let display = live.display_fps().unwrap_or(0.0);
     ui.small(format!(
@@ -273,7 +273,7 @@ pub fn bar(
     match &live.recording {
         Some((path, _)) => {
             if ui
-                .button("■ Stop recording")
+                .button("Stop recording")
                 .on_hover_text(path.display().to_string())
                 .clicked()
             {
@@ -282,7 +282,7 @@ pub fn bar(
         }
         None => {
             if ui
-                .button("● Record…")
+                .button("Record…")
                 .on_hover_text("the frames tracked to an MP4 with their track CSV beside it")
                 .clicked()
             {

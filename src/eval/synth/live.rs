@@ -33,13 +33,15 @@ pub struct LiveOptions {
 
 impl Default for LiveOptions {
     /// A 640 x 480 camera at 30 fps, one frame in 50 arriving 1.5 intervals late, the face
-    /// always in view.
+    /// always in view on the demo's moderate head path (yaw ±20°, pitch ±10°, roll ±5°: a
+    /// person at a desk).
     fn default() -> Self {
         LiveOptions {
             clip: SynthOptions {
                 size: (640, 480),
                 fps: 30.0,
                 absent: None,
+                pose_amplitude_deg: [20.0, 10.0, 5.0],
                 ..SynthOptions::default()
             },
             distinct: 60,
