@@ -73,9 +73,8 @@ impl SynthLive {
                 options.distinct
             )));
         }
-        if !(options.late_by.is_finite() && options.late_by >= 0.0)
-            || !(options.jitter_ms.is_finite() && options.jitter_ms >= 0.0)
-        {
+        let sane = |v: f64| v.is_finite() && v >= 0.0;
+        if !sane(options.late_by) || !sane(options.jitter_ms) {
             return Err(Error::Invalid(format!(
                 "synthetic camera: lateness {} intervals and jitter {} ms must be finite and \
                  not negative",

@@ -367,16 +367,24 @@ mod device {
                 fps: mode.fps as f64,
                 format: mode.format.name().into(),
             },
-            camera,
+            camera: OwnedCamera(camera),
             mode,
             first: None,
             next: 0,
         }))
     }
 
+    /// A camera moved once to the capture thread and used there alone.
+    struct OwnedCamera(nokhwa::Camera);
+
+    // SAFETY: nokhwa declares its `Camera` Send only with its threaded feature (which wraps it
+    // in a lock for use from several threads). Here it is opened on one thread, moved once into
+    // the capture thread and used from that thread alone until dropped, never shared.
+    unsafe impl Send for OwnedCamera {}
+
     struct CameraSource {
         info: LiveInfo,
-        camera: nokhwa::Camera,
+        camera: OwnedCamera,
         mode: CameraMode,
         /// The first frame's device timestamp (or arrival, where the backend gives none).
         first: Option<(Option<Duration>, Instant)>,
@@ -391,6 +399,7 @@ mod device {
         fn next_frame(&mut self) -> Result<Option<LiveFrame>> {
             let buffer = self
                 .camera
+                .0
                 .frame()
                 .map_err(|e| explain(&self.info.name, "stopped delivering frames", e))?;
             let arrived = Instant::now();
