@@ -1,8 +1,7 @@
 //! `export-mesh`: one frame's textured 3D face as OBJ + MTL + PNG and as a coloured PLY.
 
-use super::face_input::{FaceInput, MeshArgs};
+use super::face_input::{FaceInput, MeshArgs, TextureArgs};
 use facetrace::pictures::mesh;
-use facetrace::pictures::texture::{self, TextureChoice};
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
@@ -20,34 +19,22 @@ pub struct Args {
     /// model's pose-free frame.
     #[arg(long)]
     camera_frame: bool,
-    /// The texture: frame (the frame itself, through the tracked landmarks), clip (gathered
-    /// over the tracked frames, each texel from the frames that saw it best, the unseen from
-    /// the mirror side) or ratio (the clip's texture with this frame's expression: the paper's
-    /// expression ratio image).
-    #[arg(long, default_value = "ratio")]
-    texture: TextureChoice,
+    #[command(flatten)]
+    texture: TextureArgs,
     #[command(flatten)]
     mesh: MeshArgs,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     let opts = a.mesh.options();
-    let (face, images) = a.input.load_textured(a.texture)?;
+    let textured = a.input.load_textured(&a.texture)?;
+    let face = &textured.face;
     let shape3 = if a.camera_frame {
         face.fit.landmarks_camera()
     } else {
         face.fit.landmarks3d
     };
-    let dressed = texture::dress(
-        a.texture,
-        &shape3,
-        &face.shape,
-        &face.rgb,
-        &face.fit,
-        &face.camera,
-        images.as_ref(),
-        &opts,
-    )?;
+    let dressed = textured.dress(&shape3, &opts)?;
     let (m, texture) = (&dressed.mesh, dressed.texture.as_ref());
     let note = format!(
         "3D model: {}, k = {}",

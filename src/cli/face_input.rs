@@ -8,7 +8,9 @@ use facetrace::face3d::FaceModel3d;
 use facetrace::fit::FrameFit;
 use facetrace::io::video::Frame;
 use facetrace::landmarks::track::{Tracker, TrackerOptions};
-use facetrace::pictures::texture::{ClipTexture, TextureChoice, TextureImages, ATLAS_SIZE};
+use facetrace::pictures::texture::{
+    self, ClipTexture, Dressed, TextureChoice, TextureImages, ATLAS_SIZE,
+};
 use facetrace::pipeline::{FrameResult, Pipeline};
 use facetrace::shape::Shape;
 use image::RgbImage;
@@ -143,13 +145,50 @@ impl FaceInput {
     }
 }
 
-impl FaceInput {
-    /// [`FaceInput::load_with`], and for `choice` other than the frame's own texture, the clip
-    /// texture gathered over every tracked frame.
-    pub fn load_textured(
+/// The texture the face wears, on the command line.
+#[derive(clap::Args, Clone)]
+pub struct TextureArgs {
+    /// frame (the frame itself, through the tracked landmarks), clip (gathered over the tracked
+    /// frames, each texel from the frames that saw it best, the unseen from the mirror side) or
+    /// ratio (the clip's texture with this frame's expression: the paper's expression ratio
+    /// image).
+    #[arg(long, default_value = "ratio")]
+    pub texture: TextureChoice,
+}
+
+/// A fitted face and the clip texture gathered up to it (None for the frame's own texture).
+pub struct TexturedFace {
+    pub face: FittedFace,
+    pub images: Option<TextureImages>,
+    pub choice: TextureChoice,
+}
+
+impl TexturedFace {
+    /// The mesh of `shape3` (the model's frame or the camera's) wearing the chosen texture.
+    pub fn dress(
         &self,
-        choice: TextureChoice,
-    ) -> anyhow::Result<(FittedFace, Option<TextureImages>)> {
+        shape3: &facetrace::face3d::Shape3,
+        opts: &facetrace::pictures::mesh::MeshOptions,
+    ) -> facetrace::Result<Dressed<'_>> {
+        let f = &self.face;
+        texture::dress(
+            self.choice,
+            shape3,
+            &f.shape,
+            &f.rgb,
+            &f.fit,
+            &f.camera,
+            self.images.as_ref(),
+            opts,
+        )
+    }
+}
+
+impl FaceInput {
+    /// [`FaceInput::load_with`], and for a texture other than the frame's own, the clip
+    /// texture gathered over every tracked frame.
+    pub fn load_textured(&self, t: &TextureArgs) -> anyhow::Result<TexturedFace> {
+        let choice = t.texture;
         let mut gathered = (choice != TextureChoice::Frame)
             .then(|| ClipTexture::new(ATLAS_SIZE))
             .transpose()?;
@@ -168,7 +207,11 @@ impl FaceInput {
         if let Some(t) = &gathered {
             println!("clip texture gathered over {} frames", t.frames());
         }
-        Ok((face, gathered.map(|t| t.images())))
+        Ok(TexturedFace {
+            face,
+            images: gathered.map(|t| t.images()),
+            choice,
+        })
     }
 }
 

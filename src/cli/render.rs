@@ -1,12 +1,12 @@
 //! `render`: one frame's 3D face drawn offscreen by the wgpu renderer, to PNG.
 
-use super::face_input::{FaceInput, MeshArgs};
+use super::face_input::{FaceInput, MeshArgs, TextureArgs};
 use anyhow::Context;
 use facetrace::pictures::mesh;
 use facetrace::pictures::render::{
     FaceRenderer, Gpu, GraphicsApi, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT,
 };
-use facetrace::pictures::texture::{self, TextureChoice};
+use facetrace::pictures::texture::TextureChoice;
 use std::path::PathBuf;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -51,17 +51,16 @@ pub struct Args {
     /// auto (Vulkan, then GL), vulkan or gl.
     #[arg(long, default_value = "auto")]
     backend: GraphicsApi,
-    /// The texture: frame (the frame itself, through the tracked landmarks), clip (gathered
-    /// over the tracked frames) or ratio (the clip's texture with this frame's expression).
-    #[arg(long, default_value = "ratio")]
-    texture: TextureChoice,
+    #[command(flatten)]
+    texture: TextureArgs,
     #[command(flatten)]
     mesh: MeshArgs,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
     let opts = a.mesh.options();
-    let (face, images) = a.input.load_textured(a.texture)?;
+    let textured = a.input.load_textured(&a.texture)?;
+    let face = &textured.face;
     let frame_size = face.rgb.dimensions();
     let (shape3, view, size) = match a.view {
         ViewKind::Orbit => (face.fit.landmarks3d, None, {
@@ -90,16 +89,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             )
         }
     };
-    let dressed = texture::dress(
-        a.texture,
-        &shape3,
-        &face.shape,
-        &face.rgb,
-        &face.fit,
-        &face.camera,
-        images.as_ref(),
-        &opts,
-    )?;
+    let dressed = textured.dress(&shape3, &opts)?;
     let m = &dressed.mesh;
     let view = view.unwrap_or_else(|| View::orbit_around(m, a.yaw, a.pitch));
     let scalars = match a.mode {
