@@ -218,3 +218,57 @@ fn the_ratio_image_keeps_the_clip_texture_under_a_change_of_light() {
     let small = RgbImage::new(64, 64);
     assert!(texture::expression_ratio(&small, &neutral, &seen).is_err());
 }
+
+#[test]
+fn export_mesh_writes_the_texture_asked_for() {
+    let dir = std::env::temp_dir().join(format!("facetrace-texture-cli-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let facetrace = |args: &[&std::ffi::OsStr]| {
+        let out = std::process::Command::new(env!("CARGO_BIN_EXE_facetrace"))
+            .args(args)
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    };
+    let clip = dir.join("clip.y4m");
+    facetrace(&[
+        "synth".as_ref(),
+        "--frames".as_ref(),
+        "20".as_ref(),
+        "--size".as_ref(),
+        "320x240".as_ref(),
+        "--always-present".as_ref(),
+        "--out".as_ref(),
+        clip.as_os_str(),
+    ]);
+    // The frame's own texture is the frame; the clip's (and the ratio image) the atlas.
+    for (choice, size) in [
+        ("frame", (320, 240)),
+        ("clip", (texture::ATLAS_SIZE, texture::ATLAS_SIZE)),
+        ("ratio", (texture::ATLAS_SIZE, texture::ATLAS_SIZE)),
+    ] {
+        let out = dir.join(choice);
+        facetrace(&[
+            "export-mesh".as_ref(),
+            clip.as_os_str(),
+            "--frame".as_ref(),
+            "15".as_ref(),
+            "--texture".as_ref(),
+            choice.as_ref(),
+            "--out".as_ref(),
+            out.as_os_str(),
+        ]);
+        let png = image::open(out.join("face.png")).unwrap();
+        assert_eq!((png.width(), png.height()), size, "--texture {choice}");
+        let obj = std::fs::read_to_string(out.join("face.obj")).unwrap();
+        assert!(
+            obj.lines().any(|l| l.starts_with("vt ")),
+            "{choice}: no uvs"
+        );
+    }
+    std::fs::remove_dir_all(&dir).ok();
+}
