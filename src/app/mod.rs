@@ -40,6 +40,9 @@ use std::time::Instant;
 use task::{Task, Wake};
 use worker::{Input, TrackEnd, Tracked};
 
+/// The width the top bar's timings label needs, points.
+const TIMINGS_WIDTH: f32 = 190.0;
+
 /// How the app starts.
 #[derive(Clone, Debug, Default)]
 pub struct AppOptions {
@@ -701,7 +704,12 @@ impl App {
             }
             let mut sorted: Vec<f32> = self.frame_ms.iter().copied().collect();
             sorted.sort_by(f32::total_cmp);
-            if let Some(med) = sorted.get(sorted.len() / 2).filter(|_| !self.hide_timings) {
+            // The bar's least needed item: shown only where it has room, never over the others.
+            let room = ui.available_width() >= TIMINGS_WIDTH;
+            if let Some(med) = sorted
+                .get(sorted.len() / 2)
+                .filter(|_| room && !self.hide_timings)
+            {
                 ui.with_layout(egui::Layout::right_to_left(egui::Align::Center), |ui| {
                     ui.small(format!(
                         "UI {med:.1} ms · 3D render {:.1} ms",
