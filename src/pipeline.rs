@@ -335,6 +335,8 @@ pub struct LiveItem<'a> {
     pub arrived: std::time::Instant,
     /// Frames delivered and dropped so far.
     pub counts: crate::io::video::live::CaptureCounts,
+    /// The pipeline, for a change that takes effect from the next frame on (a new 3D model).
+    pub pipeline: &'a mut Pipeline,
 }
 
 /// How a live run went.
@@ -387,6 +389,7 @@ pub fn run_live(
             device_index,
             arrived: live.arrived,
             counts: capture.counts(),
+            pipeline,
         });
         if !go_on {
             break;

@@ -1001,6 +1001,66 @@ fn a_live_camera_is_tracked_shown_recorded_and_replays_to_the_same_track() {
 }
 
 #[test]
+fn a_live_cameras_own_bases_are_built_and_fitted_while_it_runs() {
+    let Some(mut h) = harness() else { return };
+    wait_tracked(&mut h, 5);
+    h.state_mut().queue(Command::Open(synthetic_camera(900)));
+    h.step();
+    step_while(&mut h, 120, "the camera never opened", App::opening);
+    step_while(&mut h, 60, "too few live frames", |a| {
+        a.clip().frames.len() < 60
+    });
+    // "Build this person's bases" while the camera runs: from the frames so far, then the
+    // camera's next frames are fitted with them and the earlier ones refitted.
+    h.state_mut()
+        .queue(Command::UseModel(ModelSource::OwnRobust));
+    step_while(&mut h, 120, "the live bases never came into use", |a| {
+        *a.model_source() != ModelSource::OwnRobust
+    });
+    let clip = h.state().clip();
+    assert!(clip.is_live(), "the camera still runs");
+    let set = clip.fit_set();
+    let built_from = set.bases_from.expect("built while live");
+    assert!(built_from >= 60, "bases from {built_from} frames");
+    assert!(set
+        .label()
+        .contains(&format!("from the first {built_from} frames")));
+    assert_eq!(
+        set.frames.len(),
+        clip.frames.len(),
+        "every frame has its fit"
+    );
+    let switched = clip.frames.len();
+    step_while(&mut h, 60, "the camera stalled", |a| {
+        a.clip().frames.len() < switched + 30
+    });
+    let clip = h.state().clip();
+    let set = clip.fit_set();
+    assert_eq!(*h.state().model_source(), ModelSource::OwnRobust);
+    assert_eq!(
+        set.frames.len(),
+        clip.frames.len(),
+        "new frames are fitted with it"
+    );
+    let fitted = set.frames[switched..]
+        .iter()
+        .filter(|o| o.fit.is_some())
+        .count();
+    assert!(
+        fitted >= 25,
+        "{fitted} of 30 new frames fitted with the live bases"
+    );
+    assert!(h.state().errors.is_empty(), "{:?}", h.state().errors);
+    // Stopped, the camera's clip gets bases from all its frames, as a file does.
+    h.state_mut().queue(Command::StopTracking);
+    wait_settled(&mut h);
+    let clip = h.state().clip();
+    assert_eq!(*h.state().model_source(), ModelSource::OwnRobust);
+    assert_eq!(clip.fit_set().bases_from, None);
+    assert_eq!(clip.fit_set().frames.len(), clip.frames.len());
+}
+
+#[test]
 fn no_camera_shows_an_error_in_the_window_and_the_clip_stays() {
     let Some(mut h) = harness() else { return };
     wait_tracked(&mut h, 5);

@@ -78,6 +78,9 @@ pub struct FitSet {
     pub curve_ks: Vec<usize>,
     /// By frame index; shorter than the clip while it is being filled.
     pub frames: Vec<FitOutcome>,
+    /// Bases built from the clip's first this many frames, while its camera was live (the
+    /// whole clip's are built when the camera stops).
+    pub bases_from: Option<usize>,
 }
 
 impl FitSet {
@@ -93,12 +96,20 @@ impl FitSet {
             k,
             curve_ks,
             frames: Vec::new(),
+            bases_from: None,
         }
     }
 
     /// "the shipped 300-W model, k = 10".
     pub fn label(&self) -> String {
-        format!("{}, k = {}", self.source.label(), self.k)
+        match self.bases_from {
+            Some(n) => format!(
+                "{} from the first {n} frames, k = {}",
+                self.source.label(),
+                self.k
+            ),
+            None => format!("{}, k = {}", self.source.label(), self.k),
+        }
     }
 }
 
@@ -133,6 +144,11 @@ pub struct Clip {
     damage: Vec<std::ops::Range<usize>>,
     /// A live camera's read-outs and recording (None for a file).
     pub live: Option<super::live::LiveState>,
+    /// The fit set tracked frames' fits go to (a live camera's changes with its 3D model).
+    live_set: usize,
+    /// Fits of live frames that came while the frames before them were being refitted into
+    /// `live_set`: they join it when that refit is done.
+    live_tail: Vec<FitOutcome>,
 }
 
 impl Clip {
@@ -163,6 +179,8 @@ impl Clip {
             tracked: 0,
             damage: Vec::new(),
             live,
+            live_set: 0,
+            live_tail: Vec::new(),
         }
     }
 
@@ -173,7 +191,7 @@ impl Clip {
         }
         let index = self.frames.len();
         self.tracked += r.track.shape.is_some() as usize;
-        self.fits[0].frames.push(FitOutcome {
+        self.push_fit(FitOutcome {
             fit: r.fit,
             error: r.fit_error,
             curve_rms: r.curve_rms,
@@ -189,6 +207,43 @@ impl Clip {
         self.images.offer(index, image);
     }
 
+    /// A live camera that is still running.
+    pub fn is_live(&self) -> bool {
+        self.live.is_some() && !self.tracking_done
+    }
+
+    /// The fit set tracked frames' fits go to.
+    pub fn live_set(&self) -> usize {
+        self.live_set
+    }
+
+    /// The fit of the frame about to be pushed, into the set tracking fits with.
+    fn push_fit(&mut self, o: FitOutcome) {
+        let set = &mut self.fits[self.live_set];
+        if set.frames.len() == self.frames.len() && self.live_tail.is_empty() {
+            set.frames.push(o);
+        } else {
+            self.live_tail.push(o);
+        }
+    }
+
+    /// From the next frame on, tracked frames' fits go to `fits` (a live camera's new 3D
+    /// model); its frames so far are refitted (then [`Clip::join_live_tail`]). Returns its index.
+    pub fn follow_live(&mut self, fits: FitSet) -> usize {
+        self.fits.push(fits);
+        self.live_set = self.fits.len() - 1;
+        self.live_tail.clear();
+        self.live_set
+    }
+
+    /// Appends the live fits that waited for the refit of the frames before them.
+    pub fn join_live_tail(&mut self) {
+        let set = &mut self.fits[self.live_set];
+        if set.frames.len() + self.live_tail.len() == self.frames.len() {
+            set.frames.append(&mut self.live_tail);
+        }
+    }
+
     /// Takes in a frame the source could not decode: it stays in its place, lost, with why.
     pub fn push_damaged(&mut self, timestamp_s: f64, reason: String) {
         let index = self.frames.len();
@@ -196,7 +251,7 @@ impl Clip {
             Some(run) if run.end == index => run.end += 1,
             _ => self.damage.push(index..index + 1),
         }
-        self.fits[0].frames.push(FitOutcome::default());
+        self.push_fit(FitOutcome::default());
         self.images.mark_failed(index, reason.clone());
         self.frames.push(FrameRecord {
             index,
@@ -238,16 +293,17 @@ impl Clip {
         self.fits[i].frames.len() == self.frames.len()
     }
 
-    /// Drops the fit sets a cancelled refit left part-filled (never used: the one in use is
-    /// complete, and a refit's set is always the last).
+    /// Drops the fit sets a cancelled refit left part-filled, and those a live camera stopped
+    /// filling when its 3D model changed; keeps the one in use and the one tracking fills.
     pub fn drop_incomplete(&mut self) {
         let n = self.frames.len();
-        let active = self.active;
-        let mut i = 0;
-        self.fits.retain(|f| {
-            i += 1;
-            i - 1 == active || f.frames.len() == n
-        });
+        let keep: Vec<bool> = (0..self.fits.len())
+            .map(|i| i == self.active || i == self.live_set || self.fits[i].frames.len() == n)
+            .collect();
+        let kept_before = |i: usize| keep[..i].iter().filter(|&&k| k).count();
+        (self.active, self.live_set) = (kept_before(self.active), kept_before(self.live_set));
+        let mut keep = keep.into_iter();
+        self.fits.retain(|_| keep.next().unwrap_or(true));
     }
 
     /// The tracked shapes, None where the face was lost.

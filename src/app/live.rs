@@ -13,7 +13,7 @@ use crate::io::video::camera::{self, CameraDevice, CameraMode};
 use crate::io::video::live::{Capture, CaptureCounts, LatencyStats, LiveInfo, LiveSource};
 use crate::landmarks::asm::AsmModel;
 use crate::landmarks::track::{Tracker, TrackerOptions};
-use crate::pipeline::{self, Pipeline};
+use crate::pipeline::{self, FitStage, Pipeline};
 use eframe::egui;
 use std::collections::VecDeque;
 use std::path::PathBuf;
@@ -21,11 +21,12 @@ use std::sync::mpsc::{Receiver, TryRecvError};
 use std::time::{Duration, Instant};
 
 /// What the UI asks of the live task.
-#[derive(Clone, Debug, PartialEq)]
 pub enum Control {
     /// Record from the next frame on to this MP4 (its track beside it as .csv).
     Record(PathBuf),
     StopRecording,
+    /// Fit from the next frame on with this stage (a 3D model built or chosen while live).
+    Fit(Box<FitStage>),
 }
 
 /// What the live task tells beside the frames.
@@ -43,6 +44,8 @@ pub enum LiveReport {
     Recording { path: PathBuf, first: usize },
     /// A recording ended: what it holds, or why it failed.
     Recorded(Result<Recorded, String>),
+    /// The stage sent with [`Control::Fit`] fits from the clip's frame `first` on.
+    Refitting { first: usize },
 }
 
 /// Opens a live input (the stand-in camera renders its frames first).
@@ -85,6 +88,7 @@ pub fn track_live(
             Tracked::Live(LiveReport::Recorded(r.finish().map_err(|e| e.to_string())))
         };
         let summary = pipeline::run_live(&capture, &mut pipeline, &mut |item| {
+            let mut refitting = false;
             loop {
                 match control.try_recv() {
                     Ok(Control::Record(path)) => {
@@ -109,6 +113,10 @@ pub fn track_live(
                             rep.item(finish(r));
                         }
                     }
+                    Ok(Control::Fit(stage)) => {
+                        item.pipeline.fit = Some(*stage);
+                        refitting = true;
+                    }
                     Err(TryRecvError::Empty | TryRecvError::Disconnected) => break,
                 }
             }
@@ -126,7 +134,9 @@ pub fn track_live(
                     index,
                     arrived: item.arrived,
                     counts: item.counts,
-                }));
+                }))
+                && (!refitting
+                    || rep.item(Tracked::Live(LiveReport::Refitting { first: index + 1 })));
             sent && !rep.cancelled()
         });
         drop(capture);
@@ -199,6 +209,8 @@ impl LiveState {
                 self.recording = None;
                 self.recorded = Some(r);
             }
+            // The clip's fit sets take it in (`take_in_tracking`).
+            LiveReport::Refitting { .. } => {}
         }
     }
 

@@ -61,6 +61,8 @@ enum ModelJob {
     Build {
         source: ModelSource,
         task: Box<Task<(), Result<Reconstruction, String>>>,
+        /// The clip's frames when the build began (a live clip goes on growing).
+        frames: usize,
     },
     /// Filling `clip.fits[set]`; the set comes into use when it is complete.
     Refit {
@@ -79,6 +81,11 @@ struct Loaded {
     job: Option<ModelJob>,
     /// The clip's own bases are built and used when tracking ends (not after a cancel).
     own_bases_after_tracking: bool,
+    /// A fit set sent to the live task, until it says from which frame it fits with it.
+    live_switch: Option<FitSet>,
+    /// The live task fits with the newest set from this frame on: the frames before it are
+    /// to be refitted.
+    live_refit_from: Option<usize>,
 }
 
 /// What a file dialog is for.
@@ -350,15 +357,32 @@ impl App {
             }
         }
         let n = &mut self.now;
+        if let Some(first) = n.live_refit_from.take() {
+            let c = &n.clip;
+            let track = c.frames[..first.min(c.frames.len())]
+                .iter()
+                .map(|f| (f.track.shape, f.track.detected))
+                .collect();
+            let set = c.live_set();
+            let task = worker::refit(&c.fits[set], c.camera(), track, self.wake.clone());
+            n.job = Some(ModelJob::Refit { set, task });
+        }
         match &mut n.job {
             None => {}
-            Some(ModelJob::Build { source, task }) => {
+            Some(ModelJob::Build {
+                source,
+                task,
+                frames,
+            }) => {
                 task.poll();
                 if let Some(r) = task.take_result() {
-                    let source = source.clone();
+                    let (source, frames) = (source.clone(), *frames);
                     n.job = None;
                     match r.and_then(|r| r) {
-                        Ok(rec) => self.refit(source, Arc::new(rec.model)),
+                        Ok(rec) => {
+                            let live = n.clip.is_live().then_some(frames);
+                            self.refit(source, Arc::new(rec.model), live)
+                        }
                         Err(e) => {
                             self.errors
                                 .push(format!("{}: {}: {e}", n.clip.name, source.label()))
@@ -376,6 +400,9 @@ impl App {
                 if task.finished() {
                     let set = *set;
                     n.job = None;
+                    if set == n.clip.live_set() {
+                        n.clip.join_live_tail();
+                    }
                     if n.clip.complete(set) {
                         n.clip.active = set;
                         self.inspector.coeff_override = None;
@@ -388,10 +415,18 @@ impl App {
     }
 
     /// Refits every frame with `model` from `source` and the settings' k; the new set comes into
-    /// use when it is complete.
-    fn refit(&mut self, source: ModelSource, model: Arc<FaceModel3d>) {
+    /// use when it is complete. A live camera fits its next frames with it (`bases_from`: the
+    /// frames its bases were built from, if built from the clip).
+    fn refit(&mut self, source: ModelSource, model: Arc<FaceModel3d>, bases_from: Option<usize>) {
         let c = &mut self.now.clip;
-        let fits = FitSet::new(source, model, self.settings.k);
+        let mut fits = FitSet::new(source, model, self.settings.k);
+        fits.bases_from = bases_from;
+        if c.is_live() {
+            let stage = worker::fit_stage(&fits, Some(c.camera()));
+            self.now.live_switch = Some(fits);
+            self.control(live::Control::Fit(Box::new(stage)));
+            return;
+        }
         let track = c
             .frames
             .iter()
@@ -408,16 +443,25 @@ impl App {
     /// Uses `source`'s model with the settings' k: at once when the clip was fitted with it
     /// already, else after building and refitting in the background.
     fn use_model(&mut self, source: ModelSource) {
-        if !self.now.clip.tracking_done {
+        let n = &self.now;
+        if !n.clip.tracking_done && !n.clip.is_live() {
             self.errors
                 .push("the 3D model can be changed once tracking has ended".into());
+            return;
+        }
+        if n.clip.is_live() && (n.job.is_some() || n.live_switch.is_some()) {
+            self.errors
+                .push("a change of the live camera's 3D model is under way".into());
             return;
         }
         let k = self.settings.k;
         let c = &mut self.now.clip;
         if let Some(i) = (0..c.fits.len()).find(|&i| {
             let f = &c.fits[i];
-            f.source == source && f.k == k.min(f.model.num_bases()) && c.complete(i)
+            f.source == source
+                && f.k == k.min(f.model.num_bases())
+                && f.bases_from.is_none()
+                && c.complete(i)
         }) {
             c.active = i;
             self.inspector.coeff_override = None;
@@ -429,7 +473,7 @@ impl App {
         let known = c
             .fits
             .iter()
-            .find(|f| f.source == source)
+            .find(|f| f.source == source && f.bases_from.is_none())
             .map(|f| f.model.clone());
         let model = match (&source, known) {
             (_, Some(m)) => m,
@@ -446,12 +490,13 @@ impl App {
                 self.now.job = Some(ModelJob::Build {
                     source,
                     task: Box::new(task),
+                    frames: c.frames.len(),
                 });
                 return;
             }
             (ModelSource::Teaching(_), None) => return,
         };
-        self.refit(source, model);
+        self.refit(source, model, None);
     }
 
     /// Shows a file dialog on a thread.
@@ -559,7 +604,7 @@ impl App {
                 Command::UseBases(what, model) => {
                     self.now.job = None;
                     self.now.clip.drop_incomplete();
-                    self.refit(what, Arc::new(*model));
+                    self.refit(what, Arc::new(*model), None);
                 }
                 other => {
                     if matches!(
@@ -583,7 +628,7 @@ impl App {
             .is_some_and(|tx| tx.send(c).is_ok());
         if !sent || self.now.clip.tracking_done {
             self.errors
-                .push("recording needs a live camera that is running".into());
+                .push("the live camera has stopped (recording and model changes need it)".into());
         }
     }
 
@@ -680,7 +725,7 @@ impl App {
             }
             if let Some(job) = &n.job {
                 let (text, progress) = match job {
-                    ModelJob::Build { source, task } => (
+                    ModelJob::Build { source, task, .. } => (
                         format!(
                             "building {}: {}",
                             source.label(),
@@ -760,6 +805,8 @@ fn load(input: Input, shipped: &Arc<FaceModel3d>, k: usize, budget: usize, wake:
         clip: Clip::new(input, fits, budget),
         job: None,
         own_bases_after_tracking: true,
+        live_switch: None,
+        live_refit_from: None,
     }
 }
 
@@ -780,6 +827,12 @@ fn take_in_tracking(n: &mut Loaded) {
                 ..
             } => n.clip.push_damaged(timestamp_s, reason),
             Tracked::Texture(t) => n.clip.texture = Some(t),
+            Tracked::Live(live::LiveReport::Refitting { first }) => {
+                if let Some(fits) = n.live_switch.take() {
+                    n.clip.follow_live(fits);
+                    n.live_refit_from = Some(first);
+                }
+            }
             Tracked::Live(r) => {
                 if let Some(l) = n.clip.live.as_mut() {
                     l.take(r);
@@ -801,7 +854,7 @@ fn take_in_tracking(n: &mut Loaded) {
 /// a file, and any bases the teaching views made.
 fn model_menu(ui: &mut egui::Ui, c: &Clip, out: &mut Commands) {
     let current = c.fit_set();
-    ui.add_enabled_ui(c.tracking_done, |ui| {
+    ui.add_enabled_ui(c.tracking_done || c.is_live(), |ui| {
         ui.menu_button(format!("3D model: {}", current.label()), |ui| {
             let mut choices = vec![
                 ModelSource::OwnRobust,
@@ -831,7 +884,7 @@ fn model_menu(ui: &mut egui::Ui, c: &Clip, out: &mut Commands) {
             }
         })
         .response
-        .on_disabled_hover_text("available once tracking has ended");
+        .on_disabled_hover_text("available while a camera is live, or once tracking has ended");
     });
 }
 
@@ -844,7 +897,7 @@ impl eframe::App for App {
         let available = self.now.clip.frames.len();
         let dt = ctx.input(|i| i.stable_dt).min(0.1) as f64;
         let c = &self.now.clip;
-        if c.live.is_some() && !c.tracking_done && self.live_follow {
+        if c.is_live() && self.live_follow {
             self.play.current = available.saturating_sub(1);
         }
         let moved = self.play.tick(

@@ -1,18 +1,31 @@
-//! Face detection: the SeetaFace frontal detector (rustface, BSD-2, model shipped in `assets/`)
-//! run on a downscaled copy of the frame, since it is slow on large images.
+//! Face detection: the SeetaFace frontal detector (rustface, BSD-2, model shipped in `assets/`).
+//!
+//! A full-frame search is where the time goes (a lost face must come back at once, and a live
+//! frame has 33 ms in all), so it runs coarse: on a copy at most `FRAME_SIDE` pixels long, with
+//! a sparse scale pyramid (SeetaFace's last stages regress the box, so its size is not
+//! quantised to the pyramid's steps). The ASM's box placement is trained on these boxes.
 
 use crate::gray::GrayImage;
 use crate::shape::Shape;
 use glam::Vec2;
+use std::sync::OnceLock;
 
 static SEETA_MODEL: &[u8] = include_bytes!("../../assets/seeta_fd_frontal_v1.0.bin");
 
-/// Detection runs on a copy whose longer side is at most this many pixels.
-const DETECT_MAX_SIDE: usize = 400;
-/// Smallest face searched for, in pixels of the downscaled copy (rustface's minimum is 20).
-const MIN_FACE: u32 = 24;
+/// The window SeetaFace classifies, pixels: the smallest face it finds in the image it is given.
+const WINDOW: f32 = 40.0;
+/// The full-frame search runs on a copy whose longer side is at most this many pixels: faces
+/// from an eighth of the frame's longer side up (80 px in a 640 x 480 frame).
+const FRAME_SIDE: usize = 320;
+/// When that finds nothing, once more on a copy this long: faces down to a twelfth.
+const SMALL_FACE_SIDE: usize = 480;
+/// Scale step of the full-frame pyramid (0.8 costs 2.1 times as much on a 640 x 480 frame:
+/// `cargo bench --bench detect`).
+const FRAME_STEP: f32 = 0.75;
+/// Scale step of the verification crop's pyramid.
+const VERIFY_STEP: f32 = 0.8;
 /// Size of the tracked face's landmark box in the verification crop, pixels.
-const VERIFY_FACE_PX: u32 = 40;
+const VERIFY_FACE_PX: f32 = 40.0;
 
 /// A detected face: an axis-aligned box in frame pixels and the detector's score.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -36,10 +49,103 @@ impl FaceBox {
     pub fn area(&self) -> f32 {
         self.width * self.height
     }
+
+    /// This box (in an image scaled by `scale` and cropped at `origin`) in frame pixels.
+    fn to_frame(self, origin: Vec2, scale: f32) -> FaceBox {
+        FaceBox {
+            x: self.x / scale + origin.x,
+            y: self.y / scale + origin.y,
+            width: self.width / scale,
+            height: self.height / scale,
+            score: self.score,
+        }
+    }
+}
+
+/// One configured SeetaFace search.
+struct Search(Box<dyn rustface::Detector>);
+
+impl Search {
+    /// A search with pyramid step `step`, for faces at most `max_face` pixels wide (None: any).
+    fn new(step: f32, max_face: Option<u32>) -> Search {
+        static MODEL: OnceLock<rustface::Model> = OnceLock::new();
+        let model = MODEL.get_or_init(|| {
+            rustface::read_model(SEETA_MODEL).expect("the embedded SeetaFace model is valid")
+        });
+        let mut inner = rustface::create_detector_with_model(model.clone());
+        if let Some(max) = max_face {
+            inner.set_max_face_size(max);
+        }
+        inner.set_score_thresh(2.0);
+        inner.set_pyramid_scale_factor(step);
+        inner.set_slide_window_step(4, 4);
+        Search(inner)
+    }
+
+    /// Faces in `img` (its own pixels), any order.
+    fn run(&mut self, img: &GrayImage) -> Vec<FaceBox> {
+        if img.width < WINDOW as usize || img.height < WINDOW as usize {
+            return Vec::new();
+        }
+        let bytes = img.to_luma8();
+        let data = rustface::ImageData::new(bytes.as_raw(), img.width as u32, img.height as u32);
+        self.0
+            .detect(&data)
+            .into_iter()
+            .map(|f| {
+                let b = f.bbox();
+                FaceBox {
+                    x: b.x() as f32,
+                    y: b.y() as f32,
+                    width: b.width() as f32,
+                    height: b.height() as f32,
+                    score: f.score() as f32,
+                }
+            })
+            .collect()
+    }
+
+    /// Faces in `img` shrunk so its longer side is at most `side`, in frame pixels.
+    fn run_shrunk(&mut self, img: &GrayImage, side: usize) -> Vec<FaceBox> {
+        let longer = img.width.max(img.height);
+        if longer <= side {
+            return self.run(img);
+        }
+        let scale = side as f32 / longer as f32;
+        let w = ((img.width as f32 * scale).round() as usize).max(1);
+        let h = ((img.height as f32 * scale).round() as usize).max(1);
+        let small = img.resampled(Vec2::ZERO, scale, w, h);
+        self.run(&small)
+            .into_iter()
+            .map(|b| b.to_frame(Vec2::ZERO, scale))
+            .collect()
+    }
+
+    /// Faces in a square crop centred on `centre`, scaled so that `size` frame pixels become
+    /// `face_px`, with a border of half that size around; in frame pixels.
+    fn run_around(
+        &mut self,
+        img: &GrayImage,
+        centre: Vec2,
+        size: f32,
+        face_px: f32,
+    ) -> Vec<FaceBox> {
+        let scale = face_px / size.max(1.0);
+        let origin = centre - Vec2::splat(size);
+        let side = (2.0 * face_px).ceil() as usize;
+        let crop = img.resampled(origin, scale, side, side);
+        self.run(&crop)
+            .into_iter()
+            .map(|b| b.to_frame(origin, scale))
+            .collect()
+    }
 }
 
 pub struct Detector {
-    inner: Box<dyn rustface::Detector>,
+    /// The full-frame search.
+    frame: Search,
+    /// The search in a small crop around a tracked shape.
+    verify: Search,
 }
 
 impl Default for Detector {
@@ -50,90 +156,32 @@ impl Default for Detector {
 
 impl Detector {
     pub fn new() -> Detector {
-        Detector::with_face_sizes(MIN_FACE, None)
-    }
-
-    /// A detector that only looks for faces between `min` and `max` pixels wide (in the image it
-    /// is given, after the downscaling to DETECT_MAX_SIDE): fewer scales, faster.
-    pub fn with_face_sizes(min: u32, max: Option<u32>) -> Detector {
-        let model =
-            rustface::read_model(SEETA_MODEL).expect("the embedded SeetaFace model is valid");
-        let mut inner = rustface::create_detector_with_model(model);
-        inner.set_min_face_size(min.max(20));
-        if let Some(max) = max {
-            inner.set_max_face_size(max);
+        Detector {
+            frame: Search::new(FRAME_STEP, None),
+            verify: Search::new(VERIFY_STEP, Some((2.0 * VERIFY_FACE_PX) as u32)),
         }
-        inner.set_score_thresh(2.0);
-        inner.set_pyramid_scale_factor(0.8);
-        inner.set_slide_window_step(4, 4);
-        Detector { inner }
     }
 
-    /// All faces found, best score first. An image too small to hold a face gives none.
+    /// All faces found in the whole frame, best score first. An image too small to hold a face
+    /// gives none.
     pub fn detect(&mut self, img: &GrayImage) -> Vec<FaceBox> {
-        if img.width < MIN_FACE as usize || img.height < MIN_FACE as usize {
-            return Vec::new();
+        let mut faces = self.frame.run_shrunk(img, FRAME_SIDE);
+        if faces.is_empty() && img.width.max(img.height) > FRAME_SIDE {
+            faces = self.frame.run_shrunk(img, SMALL_FACE_SIDE);
         }
-        let longer = img.width.max(img.height);
-        let scale = if longer > DETECT_MAX_SIDE {
-            DETECT_MAX_SIDE as f32 / longer as f32
-        } else {
-            1.0
-        };
-        let small = if scale < 1.0 {
-            let w = ((img.width as f32 * scale).round() as usize).max(1);
-            let h = ((img.height as f32 * scale).round() as usize).max(1);
-            img.resampled(Vec2::ZERO, scale, w, h)
-        } else {
-            img.clone()
-        };
-        let bytes = small.to_luma8();
-        let data =
-            rustface::ImageData::new(bytes.as_raw(), small.width as u32, small.height as u32);
-        let mut faces: Vec<FaceBox> = self
-            .inner
-            .detect(&data)
-            .into_iter()
-            .map(|f| {
-                let b = f.bbox();
-                FaceBox {
-                    x: b.x() as f32 / scale,
-                    y: b.y() as f32 / scale,
-                    width: b.width() as f32 / scale,
-                    height: b.height() as f32 / scale,
-                    score: f.score() as f32,
-                }
-            })
-            .collect();
         faces.sort_by(|a, b| b.score.total_cmp(&a.score));
         faces
     }
 
-    /// A detector for [`Detector::verify`]: faces near the crop's scale only.
-    pub fn verifier() -> Detector {
-        Detector::with_face_sizes(VERIFY_FACE_PX / 2, Some(VERIFY_FACE_PX * 2))
-    }
-
-    /// Looks for a face in a small crop around `s` (a tracked shape: is it still a face?); returns the box (frame pixels) if one
-    /// holding the shape's centroid is found.
+    /// Looks for a face in a small crop around `s` (a tracked shape: is it still a face?);
+    /// returns the box (frame pixels) if one holding the shape's centroid is found.
     pub fn verify(&mut self, img: &GrayImage, s: &Shape) -> Option<FaceBox> {
         let (min, max) = s.bbox();
         let size = (max - min).max_element();
-        // The crop shows the face at about VERIFY_FACE_PX, inside a border of half its size.
-        let scale = VERIFY_FACE_PX as f32 / size.max(1.0);
-        let origin = min - Vec2::splat(0.5 * size);
-        let side = ((2.0 * size * scale).ceil() as usize).max(24);
-        let crop = img.resampled(origin, scale, side, side);
         let c = s.centroid();
-        self.detect(&crop)
+        self.verify
+            .run_around(img, 0.5 * (min + max), size, VERIFY_FACE_PX)
             .into_iter()
-            .map(|b| FaceBox {
-                x: b.x / scale + origin.x,
-                y: b.y / scale + origin.y,
-                width: b.width / scale,
-                height: b.height / scale,
-                score: b.score,
-            })
             .find(|b| b.contains(c))
     }
 }

@@ -85,8 +85,6 @@ pub struct TrackedFrame {
 pub struct Tracker {
     model: AsmModel,
     detector: Detector,
-    /// A detector tuned for the small crops of `verify`.
-    verifier: Detector,
     opts: TrackerOptions,
     previous: Option<Shape>,
     since_verify: usize,
@@ -98,7 +96,6 @@ impl Tracker {
         Tracker {
             model,
             detector: Detector::new(),
-            verifier: Detector::verifier(),
             smoother: None,
             previous: None,
             since_verify: 0,
@@ -152,7 +149,7 @@ impl Tracker {
         if !detected && (!sane || suspicious || self.since_verify >= self.opts.verify_every) {
             self.since_verify = 0;
             let t = Instant::now();
-            let ok = sane && self.verifier.verify(img, &found.shape).is_some();
+            let ok = sane && self.detector.verify(img, &found.shape).is_some();
             times.detect_ms += ms(t);
             if !ok {
                 // Lost: re-detect on this same frame rather than drift.
