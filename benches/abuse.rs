@@ -144,6 +144,8 @@ impl egui::DroppedFile for Dropped {
 }
 
 fn main() {
+    // As the program does.
+    facetrace::app::limit_heap_arenas();
     let dir = std::env::temp_dir().join(format!("facetrace-bench-abuse-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let small = clip(&dir, "small.mp4", 100, 25, (640, 480));

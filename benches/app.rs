@@ -68,6 +68,8 @@ fn play(h: &mut Harness<'_, App>, clock: Instant, seconds: f64, what: &str) {
 }
 
 fn main() {
+    // As the program does.
+    facetrace::app::limit_heap_arenas();
     let arg = std::env::args().skip(1).find(|a| !a.starts_with('-'));
     let dir = std::env::temp_dir().join(format!("facetrace-bench-app-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();

@@ -15,6 +15,8 @@ use facetrace::app::{App, AppOptions};
 use std::time::{Duration, Instant};
 
 fn main() {
+    // As the program does.
+    facetrace::app::limit_heap_arenas();
     let seconds: f64 = std::env::args()
         .skip(1)
         .find(|a| !a.starts_with('-'))

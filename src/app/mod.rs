@@ -1047,8 +1047,22 @@ pub fn display_available() -> bool {
         .any(|v| std::env::var_os(v).is_some_and(|s| !s.is_empty()))
 }
 
+/// Keeps glibc's allocator to two arenas. Frames are decoded, tracked and dropped on different
+/// threads, and with glibc's default (an arena per thread, up to eight per core) the memory of
+/// dropped frames stays held in the arenas they came from: a dropped folder of 10,000 frames,
+/// tracked and played, held 864 MB above the start, 630 MB with two (`cargo bench --bench
+/// abuse`, one run each). Call it before the app's threads start.
+pub fn limit_heap_arenas() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes an allocator setting.
+    unsafe {
+        libc::mallopt(libc::M_ARENA_MAX, 2);
+    }
+}
+
 /// Opens the window and runs until it is closed.
 pub fn run(opts: AppOptions) -> anyhow::Result<()> {
+    limit_heap_arenas();
     let native = eframe::NativeOptions {
         viewport: egui::ViewportBuilder::default()
             .with_title("facetrace")
