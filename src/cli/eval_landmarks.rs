@@ -35,6 +35,30 @@ enum Init {
     Truth,
 }
 
+/// `NAME=FILE`: a named curve of per-face errors read from FILE.
+fn parse_curve(arg: &str) -> Result<(String, Vec<f32>), String> {
+    let (name, path) = arg
+        .split_once('=')
+        .ok_or_else(|| format!("{arg:?}: expected NAME=FILE"))?;
+    let text = std::fs::read_to_string(path).map_err(|e| format!("{path}: {e}"))?;
+    let errors = text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| {
+            l.trim()
+                .parse::<f32>()
+                .ok()
+                .filter(|e| e.is_finite() && *e >= 0.0)
+                .ok_or_else(|| format!("{path} line {}: {l:?} is not an error (a fraction)", i + 1))
+        })
+        .collect::<Result<Vec<f32>, String>>()?;
+    if errors.is_empty() {
+        return Err(format!("{path}: no errors in it"));
+    }
+    Ok((name.to_string(), errors))
+}
+
 #[derive(clap::Args)]
 pub struct Args {
     /// Folders of annotated faces (.pts + image).
@@ -47,6 +71,13 @@ pub struct Args {
     /// Write the cumulative error curve as a PNG.
     #[arg(long)]
     ced_png: Option<PathBuf>,
+    /// Add another curve to the PNG: `NAME=FILE`, FILE one face's NME per line (as `--errors`
+    /// writes them, or a peer's on the same faces). Repeatable.
+    #[arg(long, value_name = "NAME=FILE", value_parser = parse_curve)]
+    ced_with: Vec<(String, Vec<f32>)>,
+    /// Write each face's NME (a fraction, one per line, faces in file-name order).
+    #[arg(long, value_name = "FILE")]
+    errors: Option<PathBuf>,
     /// Where the search starts: the detector's box (the real task), or the annotation itself
     /// (how far the profile models pull a correct shape away: a diagnostic).
     #[arg(long, default_value = "detector")]
@@ -154,11 +185,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         ms_search: 1e3 * t_search / n,
         ms_detect_search: 1e3 * (t_search + t_detect) / n,
     };
+    if let Some(p) = &a.errors {
+        let text: String = errors.iter().map(|e| format!("{e}\n")).collect();
+        std::fs::write(p, text).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+    }
     if let Some(p) = &a.ced_png {
-        super::plots::cumulative_error_png(
-            p,
-            &[(format!("facetrace ({:?})", a.mode), errors.clone())],
-        )?;
+        let mut curves = vec![(format!("facetrace ({:?})", a.mode), errors.clone())];
+        curves.extend(a.ced_with.iter().cloned());
+        super::plots::cumulative_error_png(p, &curves)?;
     }
     if a.json {
         println!("{}", serde_json::to_string(&summary)?);

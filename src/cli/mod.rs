@@ -201,4 +201,26 @@ mod tests {
             assert!(e.contains(flag), "{args}: {e}");
         }
     }
+
+    #[test]
+    fn a_peer_curve_is_read_and_a_bad_line_is_named() {
+        let dir = std::env::temp_dir().join(format!("facetrace-ced-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let good = dir.join("good.txt");
+        std::fs::write(&good, "0.02\n0.031\n\n0.09\n").unwrap();
+        let bad = dir.join("bad.txt");
+        std::fs::write(&bad, "0.02\nNaN\n").unwrap();
+        let cmd = |f: &std::path::Path| {
+            format!(
+                "eval-landmarks d --ced-png c.png --ced-with dlib={}",
+                f.display()
+            )
+        };
+        assert_eq!(error(&cmd(&good)), None);
+        let e = error(&cmd(&bad)).unwrap();
+        assert!(e.contains("bad.txt line 2"), "{e}");
+        let e = error("eval-landmarks d --ced-with dlib").unwrap();
+        assert!(e.contains("NAME=FILE"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
+    }
 }
