@@ -1,12 +1,16 @@
 //! `cargo bench --bench texture`: what the clip texture costs, on the demo clip's first 48
-//! frames (480 x 360, tracked and fitted with the embedded model, k = 10), one thread:
-//! - `add`: one tracked frame gathered into the clip texture (seen in the 256 x 256 atlas
-//!   through its fit, depth-tested, weighted, added to the clip's and the neutral atlas);
-//! - `images`: the pictures of both atlases (mirror fill, hole fill), made every
-//!   `IMAGES_EVERY` tracked frames while tracking;
-//! - per tracked frame: `add` plus an `IMAGES_EVERY`-th of `images` (target ≤ 1 ms);
+//! frames (480 x 360 at 25 frames/s, tracked and fitted with the embedded model, k = 10), one
+//! thread:
+//! - `gather`: one frame gathered into the clip texture (seen in the 256 x 256 atlas through
+//!   its fit, depth-tested, weighted, added to the clip's and the neutral atlas);
+//! - `pictures`: the pictures of both atlases (mirror fill, hole fill), made every
+//!   `IMAGES_EVERY` gathered frames while tracking;
+//! - per tracked frame (target ≤ 1 ms): `ClipTexture::add` on every frame of the clip in
+//!   order, at its timestamps, so that it gathers at most `GATHER_HZ` frames a second (every
+//!   third frame here) and passes over the rest, plus a picture every `IMAGES_EVERY` gathered
+//!   frames: amortised over the frames, as the tracking thread pays it;
 //! - `ratio`: one frame's expression ratio image (what the 3D view makes per frame shown in its
-//!   "with this frame's expression" mode, on the UI thread).
+//!   "with this frame's expression" mode, in the background).
 
 use facetrace::eval::synth::{Synth, SynthOptions};
 use facetrace::pictures::texture::{self, ClipTexture, ATLAS_SIZE};
@@ -34,7 +38,7 @@ fn main() {
         .filter_map(|t| {
             let (frame, _) = synth.frame(t);
             let r = pipeline.process(&frame, 0.0);
-            Some((frame.rgb, r.fit?, r.camera?))
+            Some((frame.rgb, r.fit?, r.camera?, frame.timestamp_s))
         })
         .collect();
     assert!(
@@ -42,26 +46,45 @@ fn main() {
         "the demo clip's first frames are fitted"
     );
     let mut clip = ClipTexture::new(ATLAS_SIZE).expect("the atlas");
-    let (add, add95) = time(400, |i| {
-        let (rgb, fit, camera) = &frames[i % frames.len()];
-        black_box(clip.add(rgb, fit, camera).expect("a fitted frame"));
+    // Timestamps a second apart: every call gathers.
+    let (gather, gather95) = time(400, |i| {
+        let (rgb, fit, camera, _) = &frames[i % frames.len()];
+        black_box(clip.add(rgb, fit, camera, i as f64).expect("a fitted frame"));
     });
-    let (images, images95) = time(40, |_| {
+    let (pictures, pictures95) = time(40, |_| {
         black_box(clip.images());
     });
+    // The clip in order, 8 times over (a fresh texture each time round).
+    let (mut tracked, mut gathered, mut since) = (0usize, 0usize, 0usize);
+    let start = Instant::now();
+    for _ in 0..8 {
+        let mut clip = ClipTexture::new(ATLAS_SIZE).expect("the atlas");
+        for (rgb, fit, camera, t) in &frames {
+            tracked += 1;
+            if clip.add(rgb, fit, camera, *t).expect("a fitted frame").is_some() {
+                gathered += 1;
+                since += 1;
+                if since == texture::IMAGES_EVERY {
+                    since = 0;
+                    black_box(clip.images());
+                }
+            }
+        }
+    }
+    let per_frame = start.elapsed().as_secs_f64() * 1e3 / tracked as f64;
     let snapshot = clip.images();
-    let (rgb, fit, camera) = &frames[frames.len() / 2];
+    let (rgb, fit, camera, _) = &frames[frames.len() / 2];
     let (ratio, ratio95) = time(100, |_| {
         let seen = texture::frame_atlas(&snapshot.layout, rgb, fit, camera).expect("seen");
         black_box(texture::expression_ratio(&snapshot.clip, &snapshot.neutral, &seen).ok());
     });
     let every = texture::IMAGES_EVERY;
     println!("clip texture, {ATLAS_SIZE} x {ATLAS_SIZE} atlas, 480 x 360 frames (median, p95):");
-    println!("  add one frame:           {add:.3} ms, {add95:.3} ms");
-    println!("  pictures of both atlases: {images:.3} ms, {images95:.3} ms (every {every} frames)");
+    println!("  gather one frame:          {gather:.3} ms, {gather95:.3} ms");
+    println!("  pictures of both atlases:  {pictures:.3} ms, {pictures95:.3} ms (every {every} gathered frames)");
     println!(
-        "  per tracked frame:       {:.3} ms (target ≤ 1 ms)",
-        add + images / every as f64
+        "  per tracked frame:         {per_frame:.3} ms (target ≤ 1 ms; {gathered} of {tracked} frames gathered at ≤ {} a second, the rest passed over, amortised)",
+        texture::GATHER_HZ
     );
-    println!("  expression ratio image:  {ratio:.3} ms, {ratio95:.3} ms (per frame shown)");
+    println!("  expression ratio image:    {ratio:.3} ms, {ratio95:.3} ms (per frame shown)");
 }

@@ -154,8 +154,13 @@ fn a_blurred_frame_weighs_less_than_a_sharp_one() {
     let r = pipeline.process(&frame, 0.0);
     let (fit, camera) = (r.fit.unwrap(), r.camera.unwrap());
     let mut clip = ClipTexture::new(128).unwrap();
-    let sharp = clip.add(&frame.rgb, &fit, &camera).unwrap();
-    let soft = clip.add(&blurred.frame(0).0.rgb, &fit, &camera).unwrap();
+    let sharp = clip.add(&frame.rgb, &fit, &camera, 0.0).unwrap().unwrap();
+    // A frame too soon after the last is passed over.
+    assert!(clip.add(&frame.rgb, &fit, &camera, 0.05).unwrap().is_none());
+    let soft = clip
+        .add(&blurred.frame(0).0.rgb, &fit, &camera, 0.1)
+        .unwrap()
+        .unwrap();
     assert_eq!(sharp.focus, 1.0);
     assert!(
         soft.focus < 0.8,

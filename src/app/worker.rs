@@ -78,7 +78,7 @@ pub enum Tracked {
         timestamp_s: f64,
         reason: String,
     },
-    /// The clip texture as gathered so far (every [`IMAGES_EVERY`] tracked frames and at the end).
+    /// The clip texture as gathered so far (every [`IMAGES_EVERY`] gathered frames and at the end).
     Texture(Arc<TextureImages>),
     /// A live camera's news beside its frames.
     Live(super::live::LiveReport),
@@ -110,7 +110,8 @@ pub fn track(input: Input, fits: &FitSet, wake: Wake) -> Task<Tracked, TrackEnd>
                 pipeline::Item::Frame(frame, r) => {
                     if let (Some(fit), Some(camera)) = (&r.fit, &r.camera) {
                         // A fit the texture cannot use (behind the camera) only adds nothing.
-                        unsent += texture.add(&frame.rgb, fit, camera).is_ok() as usize;
+                        let added = texture.add(&frame.rgb, fit, camera, frame.timestamp_s);
+                        unsent += matches!(added, Ok(Some(_))) as usize;
                     }
                     if unsent >= IMAGES_EVERY {
                         unsent = 0;

@@ -42,6 +42,12 @@ pub struct Args {
     /// turned 20° or more, so at most 5,000 frames).
     #[arg(long)]
     texture: bool,
+    /// With --texture: write the atlases at the clip's end into this folder (clip.png, the
+    /// clip texture; truth.png; error.png, its error per texel, 4 levels per grey level;
+    /// weight.png, its summed weight per texel; background.png, in red the texels closer to the
+    /// background than to the skin on turned frames).
+    #[arg(long, requires = "texture")]
+    texture_out: Option<PathBuf>,
 }
 
 /// Mean, median and 95th percentile of a set of errors that are not NME (degrees, cm).
@@ -173,6 +179,14 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let (nme, rot, trans) = (score.nme(), score.rotation(), score.translation());
     let mean_rms = rms.iter().sum::<f32>() / rms.len().max(1) as f32;
     let memory = memory_mb();
+    if let (Some(d), Some(t)) = (&a.texture_out, &texture) {
+        std::fs::create_dir_all(d).map_err(|e| anyhow::anyhow!("{}: {e}", d.display()))?;
+        for (name, img) in t.pictures() {
+            let p = d.join(format!("{name}.png"));
+            img.save(&p)
+                .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+        }
+    }
     let texture = texture.map(|t| t.report());
     if a.json {
         let j = serde_json::json!({

@@ -186,7 +186,7 @@ impl TexturedFace {
 
 impl FaceInput {
     /// [`FaceInput::load_with`], and for a texture other than the frame's own, the clip
-    /// texture gathered over every tracked frame.
+    /// texture gathered over the tracked frames.
     pub fn load_textured(&self, t: &TextureArgs) -> anyhow::Result<TexturedFace> {
         let choice = t.texture;
         let mut gathered = (choice != TextureChoice::Frame)
@@ -197,7 +197,7 @@ impl FaceInput {
             let (Some(t), Some(fit)) = (gathered.as_mut(), &r.fit) else {
                 return;
             };
-            if let Err(e) = t.add(&frame.rgb, fit, camera) {
+            if let Err(e) = t.add(&frame.rgb, fit, camera, frame.timestamp_s) {
                 add_error.get_or_insert(e);
             }
         })?;

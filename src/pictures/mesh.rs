@@ -331,6 +331,25 @@ fn subdivide(
     *triangles = out;
 }
 
+/// Vertex normals averaged over their triangles' vertices `rounds` times: the 68-landmark
+/// geometry creases where no landmark lies (beside the nose), and light would show every crease.
+pub fn smoothed_normals(normals: &[Vec3], triangles: &[[u32; 3]], rounds: usize) -> Vec<Vec3> {
+    let mut n = normals.to_vec();
+    for _ in 0..rounds {
+        let mut acc = vec![Vec3::ZERO; n.len()];
+        for t in triangles {
+            let sum: Vec3 = t.iter().map(|&i| n[i as usize]).sum();
+            for &i in t {
+                acc[i as usize] += sum;
+            }
+        }
+        for (v, a) in n.iter_mut().zip(acc) {
+            *v = a.try_normalize().unwrap_or(*v);
+        }
+    }
+    n
+}
+
 /// Area-weighted vertex normals, `(b − a) × (c − a)` summed over each vertex's triangles.
 pub fn vertex_normals(positions: &[Vec3], triangles: &[[u32; 3]]) -> Vec<Vec3> {
     let mut n = vec![Vec3::ZERO; positions.len()];

@@ -16,10 +16,15 @@ pub fn bilinear(img: &RgbImage, p: Vec2) -> Option<[f32; 3]> {
     {
         return None;
     }
-    let (x0, y0) = (p.x.floor() as u32, p.y.floor() as u32);
+    // p is non-negative here, so truncation is the floor (and needs no libm call).
+    let (x0, y0) = (p.x as u32, p.y as u32);
     let (x1, y1) = ((x0 + 1).min(w - 1), (y0 + 1).min(h - 1));
     let (fx, fy) = (p.x - x0 as f32, p.y - y0 as f32);
-    let px = |x, y| img.get_pixel(x, y).0.map(|v| v as f32);
+    let raw = img.as_raw();
+    let px = |x: u32, y: u32| {
+        let k = 3 * (y as usize * w as usize + x as usize);
+        [raw[k] as f32, raw[k + 1] as f32, raw[k + 2] as f32]
+    };
     let (a, b, c, d) = (px(x0, y0), px(x1, y0), px(x0, y1), px(x1, y1));
     Some(std::array::from_fn(|ch| {
         (a[ch] * (1.0 - fx) + b[ch] * fx) * (1.0 - fy) + (c[ch] * (1.0 - fx) + d[ch] * fx) * fy

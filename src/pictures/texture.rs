@@ -29,9 +29,14 @@ use image::{Rgb, RgbImage};
 
 /// The atlas size the app and the exports use (texels along each side).
 pub const ATLAS_SIZE: u32 = 256;
-/// Tracked frames between two pictures of a clip texture gathered while tracking (the app's):
-/// a picture ([`ClipTexture::images`]) costs a few times one frame's update.
+/// Gathered frames between two pictures of a clip texture gathered while tracking (the app's):
+/// a picture ([`ClipTexture::images`]) costs about what one frame's update does.
 pub const IMAGES_EVERY: usize = 10;
+/// The most frames a second of video the clip texture gathers (a frame closer than
+/// `1 / GATHER_HZ` s after the last one gathered is passed over): at 25 frames/s, every third
+/// frame. Frames that close see the face nearly alike, and the update costs more than the
+/// tracking's budget allows on every frame.
+pub const GATHER_HZ: f64 = 10.0;
 /// The fit's RMS error (px) at which a frame's weight halves.
 pub const FIT_RMS_PX: f32 = 2.0;
 /// How much wider than the clip's most closed mouth (as a share of the face's width) a frame's
@@ -40,6 +45,7 @@ pub const MOUTH_NEUTRAL: f32 = 0.015;
 /// A frame's texels count fully in the ratio image from this visibility up (how well the frame
 /// sees them, [`AtlasLayout::sample`]); below it, the ratio fades toward 1.
 pub const RATIO_SEEN: f32 = 0.15;
+
 
 /// Which texture the 3D face wears.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -111,6 +117,8 @@ pub struct ClipTexture {
     /// The most closed mouth and most open eyes seen so far (shares of face and eye width).
     mouth_min: f32,
     eyes_max: f32,
+    /// The timestamp of the last frame gathered.
+    last_s: Option<f64>,
 }
 
 /// A clip's texture at one moment: what the 3D view and the exports show.
@@ -134,6 +142,7 @@ impl ClipTexture {
             sharpness_frames: 0,
             mouth_min: f32::INFINITY,
             eyes_max: 0.0,
+            last_s: None,
         })
     }
 
@@ -151,13 +160,23 @@ impl ClipTexture {
         self.clip.frames()
     }
 
-    /// Adds one tracked frame: `fit` of `frame` under `camera`.
+    /// Adds one tracked frame: `fit` of `frame` (at `timestamp_s` in the video) under
+    /// `camera`. None when the frame comes too soon after the last one gathered
+    /// ([`GATHER_HZ`]) and is passed over.
     pub fn add(
         &mut self,
         frame: &RgbImage,
         fit: &FrameFit,
         camera: &Camera,
-    ) -> Result<FrameWeights> {
+        timestamp_s: f64,
+    ) -> Result<Option<FrameWeights>> {
+        // A timestamp before the last (a seek back) starts the spacing afresh.
+        if self
+            .last_s
+            .is_some_and(|last| (0.0..1.0 / GATHER_HZ - 1e-6).contains(&(timestamp_s - last)))
+        {
+            return Ok(None);
+        }
         let m = frame_mesh(self.layout(), fit, camera, frame.dimensions())?;
         let seen = self.layout().sample(frame, &m)?;
         let s = sharpness(frame, &m);
@@ -182,7 +201,8 @@ impl ClipTexture {
         let frame_weight = w.fit * w.focus;
         self.clip.add_sample(&seen, frame_weight);
         self.neutral.add_sample(&seen, frame_weight * w.neutral);
-        Ok(w)
+        self.last_s = Some(timestamp_s);
+        Ok(Some(w))
     }
 
     /// The clip's texture and its neutral texture as they stand.

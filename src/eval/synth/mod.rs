@@ -371,7 +371,7 @@ impl Synth {
             Material::Flat([70.0, 28.0, 32.0]),
             light,
         );
-        let normals = smoothed_normals(&m.normals, &m.triangles, 4);
+        let normals = mesh::smoothed_normals(&m.normals, &m.triangles, 4);
         canvas.draw(
             &m.positions,
             &normals,
@@ -381,25 +381,6 @@ impl Synth {
             light,
         );
     }
-}
-
-/// Vertex normals averaged over their triangles' vertices `rounds` times: the 68-landmark
-/// geometry creases where no landmark lies (beside the nose), and light would show every crease.
-fn smoothed_normals(normals: &[Vec3], triangles: &[[u32; 3]], rounds: usize) -> Vec<Vec3> {
-    let mut n = normals.to_vec();
-    for _ in 0..rounds {
-        let mut acc = vec![Vec3::ZERO; n.len()];
-        for t in triangles {
-            let sum: Vec3 = t.iter().map(|&i| n[i as usize]).sum();
-            for &i in t {
-                acc[i as usize] += sum;
-            }
-        }
-        for (v, a) in n.iter_mut().zip(acc) {
-            *v = a.try_normalize().unwrap_or(*v);
-        }
-    }
-    n
 }
 
 /// The expressions as coefficient patterns: each an intended displacement of S₀'s landmarks

@@ -70,6 +70,8 @@ pub struct TextureScore {
     /// Per scored frame, its index, true yaw and the single-frame texture's error per texel.
     singles: Vec<(usize, f32, Vec<u8>)>,
     background: Vec<usize>,
+    /// Per texel, the frames checked for background at which it was closer to the background.
+    background_at: Vec<u32>,
     background_image: RgbImage,
 }
 
@@ -99,6 +101,7 @@ impl TextureScore {
             face,
             singles: Vec::new(),
             background: Vec::new(),
+            background_at: vec![0; (n * n) as usize],
             background_image: synth.background().clone(),
         })
     }
@@ -109,7 +112,7 @@ impl TextureScore {
         let (Some(fit), Some(shape), Some(camera)) = (&r.fit, &r.track.shape, &r.camera) else {
             return Ok(());
         };
-        self.texture.add(frame, fit, camera)?;
+        self.texture.add(frame, fit, camera, truth.timestamp_s)?;
         let yaw = truth.pose.angles_deg[1];
         if yaw.abs() < SCORED_YAW_DEG {
             return Ok(());
@@ -148,19 +151,67 @@ impl TextureScore {
                 }
                 let c = clip.as_raw();
                 let c = [c[3 * k], c[3 * k + 1], c[3 * k + 2]].map(f32::from);
-                behind += (distance(c, wall) < distance_to_skin(c, skin)) as usize;
+                if distance(c, wall) < distance_to_skin(c, skin) {
+                    behind += 1;
+                    self.background_at[k] += 1;
+                }
             }
         }
         self.background.push(behind);
         Ok(())
     }
 
+    /// Pictures of the atlas as it stands: `clip` (the clip texture), `truth` (the true
+    /// texture), `error` (the clip texture's error per scored texel, 4 grey levels of picture
+    /// per grey level of error; blue where not scored) and `weight` (the clip texture's summed
+    /// weight per texel, 1 = white; red where no frame saw it), `background` (per texel, red
+    /// as often as it was closer to the background than to the skin, over the clip texture).
+    pub fn pictures(&self) -> [(&'static str, RgbImage); 5] {
+        let clip = self.texture.clip().composite();
+        let n = clip.width();
+        let weights = self.texture.clip().weights();
+        let truth = RgbImage::from_fn(n, n, |x, y| {
+            let k = (y * n + x) as usize;
+            image::Rgb(self.truth.rgb[k].map(|v| v.round().clamp(0.0, 255.0) as u8))
+        });
+        let error = RgbImage::from_fn(n, n, |x, y| {
+            let k = (y * n + x) as usize;
+            if !self.face[k] {
+                return image::Rgb([0, 0, 160]);
+            }
+            let got = clip.get_pixel(x, y).0.map(f32::from);
+            let e = (4.0 * mean_abs(got, self.truth.rgb[k])).round().min(255.0) as u8;
+            image::Rgb([e; 3])
+        });
+        let weight = RgbImage::from_fn(n, n, |x, y| {
+            let w = weights[(y * n + x) as usize];
+            if w <= 0.0 {
+                image::Rgb([160, 0, 0])
+            } else {
+                image::Rgb([(255.0 * w.min(1.0)).round() as u8; 3])
+            }
+        });
+        let most = self.background_at.iter().copied().max().unwrap_or(0).max(1);
+        let background = RgbImage::from_fn(n, n, |x, y| {
+            let k = (y * n + x) as usize;
+            let c = clip.get_pixel(x, y).0;
+            match self.background_at[k] {
+                0 => image::Rgb(c.map(|v| v / 2)),
+                b => image::Rgb([(128 + 127 * b / most) as u8, 0, 0]),
+            }
+        });
+        [
+            ("background", background),
+            ("clip", clip),
+            ("truth", truth),
+            ("error", error),
+            ("weight", weight),
+        ]
+    }
+
     /// The scores over the texels the clip texture has seen.
     pub fn report(&self) -> TextureReport {
-        let weights = self.texture.clip().weights();
-        let scored: Vec<usize> = (0..weights.len())
-            .filter(|&k| self.face[k] && weights[k] > 0.0)
-            .collect();
+        let scored: Vec<usize> = (0..self.face.len()).filter(|&k| self.face[k]).collect();
         let clip = self.texture.clip().composite();
         let c = clip.as_raw();
         let count = scored.len().max(1) as f64;

@@ -4,13 +4,16 @@
 //! The texture is an atlas laid out like [`super::REFERENCE_LAYOUT`] seen frontally (x = the
 //! atlas's middle column is the face's mirror plane). A frame is first seen in the atlas
 //! ([`AtlasLayout::sample`]): texel by texel, through the mesh (a piecewise-affine warp), its
-//! colour and how well the frame sees that texel, `seen = t⁴ · visible` with
+//! colour and how well the frame sees that texel, `seen = t⁴ · visible · inside` with
 //! `t = (cos θ − MIN_COSINE) / (1 − MIN_COSINE)`, θ the angle between the surface normal
-//! (interpolated from the vertex normals, so it varies smoothly) and the ray to the camera, and
-//! `visible` 1 where the texel is the nearest surface along its ray, falling to 0 over
-//! [`DEPTH_RAMP_CM`] behind it (a depth buffer of the mesh in the frame: the cheek behind the
-//! nose). Frontal views dominate; turned-away or hidden texels add nothing; and as every weight
-//! falls smoothly to zero, frames blend without seams. [`FrontalTexture::add_sample`] adds it
+//! (interpolated from the vertex normals, smoothed over [`NORMAL_SMOOTHING`] rounds, so it
+//! varies smoothly) and the ray to the camera, `visible` 1 where the texel is the nearest
+//! surface along its ray, falling to 0 over [`DEPTH_RAMP_CM`] behind it (a depth buffer of the
+//! mesh in the frame: the cheek behind the nose), and `inside` 0 within [`SILHOUETTE_PX`] of
+//! the mesh's silhouette in the frame, rising to 1 over as much again (the outline, where the
+//! background shows). Triangles facing away add nothing. Frontal views dominate; turned-away
+//! or hidden texels add nothing; and as every weight falls smoothly to zero, frames blend
+//! without seams. [`FrontalTexture::add_sample`] adds it
 //! with a weight of the whole frame (focus, fit).
 //!
 //! [`FrontalTexture::composite`] makes the picture: each texel the weighted mean of what the
@@ -18,8 +21,11 @@
 //! texel no frame saw is its mirror's, and the change from seen to mirrored is gradual), and
 //! texels neither side saw filled from their neighbours (a push-pull pyramid), so nothing of
 //! an unseen colour shows at the mesh's edges.
+//!
+//! `facetrace demo --texture --texture-out DIR` writes the atlases of the demo clip (the clip
+//! texture, the truth, the error and weight per texel, where background shows).
 
-use super::{build, coarse_vertices, Mesh, MeshOptions, REFERENCE_LAYOUT};
+use super::{build, coarse_vertices, smoothed_normals, Mesh, MeshOptions, REFERENCE_LAYOUT};
 use crate::error::{Error, Result};
 use crate::face3d::Shape3;
 use crate::pictures::sampling::{bilinear, scan_triangle};
@@ -27,11 +33,29 @@ use crate::shape::{Shape, N_POINTS};
 use glam::{Vec2, Vec3};
 use image::{Rgb, RgbImage};
 
+/// Rounds of normal smoothing before the viewing angle is taken: the 68-landmark mesh creases
+/// where no landmark lies (from the eyes' inner corners down beside the nose), and a creased
+/// normal would weigh its thin triangles by other frames than their neighbours (seen as a
+/// streak of another lighting).
+pub const NORMAL_SMOOTHING: usize = 4;
 /// Surfaces seen at a cosine below this add nothing.
 pub const MIN_COSINE: f32 = 0.2;
 /// How far behind the nearest surface (cm) a texel's visibility falls from 1 to 0, after the
 /// same distance of tolerance.
 pub const DEPTH_RAMP_CM: f32 = 0.5;
+/// The depth buffer's resolution, a share of the frame's each way (it only needs to tell the
+/// cheek from the nose in front of it, and the silhouette to a pixel or two).
+pub const DEPTH_SCALE: f32 = 0.5;
+/// Frame pixels this close (px) to the edge of the mesh's silhouette add nothing; the weight
+/// rises to 1 over the same distance again. The outline there mixes in the background (the
+/// fitted outline is a pixel or two off the face's, and the face's edge is anti-aliased).
+pub const SILHOUETTE_PX: f32 = 4.0;
+/// The summed weight below which a texel's own colour gives way to its neighbours' (a frame
+/// that saw it barely, as at the silhouette, may have seen the background).
+pub const FAINT: f32 = 0.05;
+/// Rings of texels around the seen ones that take the nearest seen colour (within the mesh)
+/// before the rest is filled smoothly.
+pub const EXTEND_TEXELS: usize = 6;
 /// The summed weight at which a texel counts as seen well enough to need nothing of its mirror
 /// (a quarter of one frontal view).
 pub const WELL_SEEN: f32 = 0.25;
@@ -43,6 +67,19 @@ pub struct AtlasLayout {
     opts: MeshOptions,
     /// Per mesh vertex, where it sits in the atlas (0..1, like [`Mesh::uvs`]).
     uvs: Vec<glam::Vec2>,
+    /// The texels the mesh covers, each with its triangle and barycentrics, by triangle: the
+    /// layout is fixed, so every frame is read through these without rasterising again.
+    texels: std::sync::Arc<[AtlasTexel]>,
+    triangles: usize,
+}
+
+/// An atlas texel and where in the mesh it lies.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct AtlasTexel {
+    /// Row-major index.
+    k: u32,
+    triangle: u32,
+    barycentric: [f32; 3],
 }
 
 /// Colour sums and weights over a square atlas.
@@ -98,10 +135,35 @@ impl AtlasLayout {
         let half = 0.5 * size as f32 - 0.5;
         let atlas = Shape(layout.0.map(|p| (p - centre) * scale + Vec2::splat(half)));
         let m = build(&flat3, &atlas, (size, size), opts)?;
+        // Each texel in the triangle it lies deepest inside (a little past the edges counts,
+        // so neighbouring triangles leave no cracks).
+        let n = (size * size) as usize;
+        let mut best: Vec<Option<AtlasTexel>> = vec![None; n];
+        let mut depth = vec![f32::NEG_INFINITY; n];
+        let s = size as f32;
+        for (t, tri) in m.triangles.iter().enumerate() {
+            let dst = tri.map(|i| m.uvs[i as usize] * s - 0.5);
+            scan_triangle(dst, (size, size), 1e-3, |x, y, l| {
+                let k = (y * size + x) as usize;
+                let inside = l[0].min(l[1]).min(l[2]);
+                if inside > depth[k] {
+                    depth[k] = inside;
+                    best[k] = Some(AtlasTexel {
+                        k: k as u32,
+                        triangle: t as u32,
+                        barycentric: l,
+                    });
+                }
+            });
+        }
+        let mut texels: Vec<AtlasTexel> = best.into_iter().flatten().collect();
+        texels.sort_by_key(|t| (t.triangle, t.k));
         Ok(AtlasLayout {
             size,
             opts: *opts,
             uvs: m.uvs,
+            texels: texels.into(),
+            triangles: m.triangles.len(),
         })
     }
 
@@ -133,15 +195,16 @@ impl AtlasLayout {
     pub fn sample(&self, frame: &RgbImage, mesh: &Mesh) -> Result<FrameAtlas> {
         self.check(frame, mesh)?;
         let depth = DepthBuffer::new(mesh, frame.dimensions());
-        let cosines: Vec<f32> = mesh
-            .positions
-            .iter()
-            .zip(&mesh.normals)
-            .map(|(p, n)| n.dot(-p.normalize_or(Vec3::Z)))
-            .collect();
+        let cosines = view_cosines(mesh);
         let depth = &depth;
+        let cosines = &cosines;
         Ok(self.scan(frame, mesh, |tri| {
-            if tri.iter().all(|&i| cosines[i] < MIN_COSINE) {
+            let p = tri.map(|i| mesh.positions[i]);
+            // Facing away (folded over in the frame: what the frame shows there is a surface
+            // in front of it), or seen too obliquely at every corner.
+            if (p[1] - p[0]).cross(p[2] - p[0]).dot(p[0]) >= 0.0
+                || tri.iter().all(|&i| cosines[i] < MIN_COSINE)
+            {
                 return None;
             }
             let c = tri.map(|i| cosines[i]);
@@ -149,9 +212,12 @@ impl AtlasLayout {
             Some(move |l: [f32; 3], q: Vec2| {
                 let cos = l[0] * c[0] + l[1] * c[1] + l[2] * c[2];
                 let t = ((cos - MIN_COSINE) / (1.0 - MIN_COSINE)).clamp(0.0, 1.0);
-                let behind = l[0] * z[0] + l[1] * z[1] + l[2] * z[2] - depth.at(q);
+                let (nearest, inside) = depth.at(q);
+                let behind = l[0] * z[0] + l[1] * z[1] + l[2] * z[2] - nearest;
                 let visible = (2.0 - behind / DEPTH_RAMP_CM).clamp(0.0, 1.0);
-                t * t * t * t * visible
+                let inside = (inside / SILHOUETTE_PX - 1.0).clamp(0.0, 1.0);
+                let t2 = t * t;
+                t2 * t2 * visible * inside
             })
         }))
     }
@@ -165,11 +231,13 @@ impl AtlasLayout {
     }
 
     fn check(&self, frame: &RgbImage, mesh: &Mesh) -> Result<()> {
-        if mesh.positions.len() != self.uvs.len() {
+        if mesh.positions.len() != self.uvs.len() || mesh.triangles.len() != self.triangles {
             return Err(Error::Invalid(format!(
-                "frontal texture: a mesh of {} vertices, expected {} (built with other options?)",
+                "frontal texture: a mesh of {} vertices and {} triangles, expected {} and {} (built with other options?)",
                 mesh.positions.len(),
-                self.uvs.len()
+                mesh.triangles.len(),
+                self.uvs.len(),
+                self.triangles
             )));
         }
         let (fw, fh) = frame.dimensions();
@@ -180,7 +248,8 @@ impl AtlasLayout {
     }
 
     /// Visits every atlas texel of `mesh`'s triangles: `weigh(triangle)` gives None to skip the
-    /// triangle, or the texel's weight from its barycentrics and its frame pixel.
+    /// triangle, or the texel's weight from its barycentrics and its frame pixel; texels of
+    /// weight 0 are not read.
     fn scan<W: Fn([f32; 3], Vec2) -> f32>(
         &self,
         frame: &RgbImage,
@@ -193,31 +262,29 @@ impl AtlasLayout {
             rgb: vec![[0.0; 3]; n],
             seen: vec![0.0; n],
         };
-        let s = self.size as f32;
         let (fw, fh) = frame.dimensions();
         let fsize = Vec2::new(fw as f32, fh as f32);
-        for tri in &mesh.triangles {
-            let tri = tri.map(|i| i as usize);
-            let Some(w) = weigh(tri) else { continue };
-            let dst = tri.map(|i| self.uvs[i] * s - 0.5);
-            let src = tri.map(|i| mesh.uvs[i] * fsize - 0.5);
-            // A little past the edges, so neighbouring triangles leave no cracks.
-            scan_triangle(dst, (self.size, self.size), 1e-3, |x, y, l| {
-                let q = l[0] * src[0] + l[1] * src[1] + l[2] * src[2];
-                let Some(rgb) = bilinear(frame, q) else {
-                    return;
-                };
-                let seen = w(l, q);
-                let k = (y * self.size + x) as usize;
-                if seen > out.seen[k] || out.seen[k] == 0.0 {
+        let views: Vec<Option<(W, [Vec2; 3])>> = mesh
+            .triangles
+            .iter()
+            .map(|tri| {
+                let tri = tri.map(|i| i as usize);
+                Some((weigh(tri)?, tri.map(|i| mesh.uvs[i] * fsize - 0.5)))
+            })
+            .collect();
+        for t in self.texels.iter() {
+            let Some((w, src)) = &views[t.triangle as usize] else {
+                continue;
+            };
+            let l = t.barycentric;
+            let q = l[0] * src[0] + l[1] * src[1] + l[2] * src[2];
+            let seen = w(l, q);
+            if seen > 0.0 {
+                if let Some(rgb) = bilinear(frame, q) {
+                    let k = t.k as usize;
                     out.rgb[k] = rgb;
-                    out.seen[k] = seen.max(f32::MIN_POSITIVE);
+                    out.seen[k] = seen;
                 }
-            });
-        }
-        for s in out.seen.iter_mut() {
-            if *s <= f32::MIN_POSITIVE {
-                *s = 0.0;
             }
         }
         out
@@ -297,12 +364,14 @@ impl FrontalTexture {
     }
 
     /// The atlas picture: seen texels their weighted mean, blended with their mirror texel's as
-    /// their own weight falls below [`WELL_SEEN`]; texels neither they nor their mirror were
-    /// seen at filled from their neighbours. Grey when nothing was added.
+    /// their own weight falls below [`WELL_SEEN`]; texels whose weight and their mirror's come
+    /// to less than [`FAINT`] blended toward (at 0: filled from) their neighbours: the nearest
+    /// seen colour [`EXTEND_TEXELS`] rings out, beyond that a smooth fill. Grey when nothing
+    /// was added.
     pub fn composite(&self) -> RgbImage {
         let n = self.layout.size as usize;
-        let mut sum = vec![[0.0f32; 3]; n * n];
-        let mut weight = vec![0.0f32; n * n];
+        let mut mean = vec![[0.0f32; 3]; n * n];
+        let mut seen = vec![0.0f32; n * n];
         for y in 0..n {
             for x in 0..n {
                 let k = y * n + x;
@@ -313,32 +382,66 @@ impl FrontalTexture {
                 let w = own + share * self.weight[m];
                 if w > 0.0 {
                     let (a, b) = (self.sum[k], self.sum[m]);
-                    sum[k] = std::array::from_fn(|c| (a[c] + share * b[c]) / w);
-                    weight[k] = 1.0;
+                    mean[k] = std::array::from_fn(|c| (a[c] + share * b[c]) / w);
+                    seen[k] = w;
                 }
             }
         }
-        push_pull_fill(&mut sum, &mut weight, n);
+        let mut fill = mean.clone();
+        let mut known: Vec<f32> = seen.iter().map(|&w| (w >= FAINT) as u8 as f32).collect();
+        // The edge's own colour first (the face darkens toward its outline), then the rest.
+        let mut open: Vec<usize> = self
+            .layout
+            .texels
+            .iter()
+            .map(|t| t.k as usize)
+            .filter(|&k| known[k] == 0.0)
+            .collect();
+        for _ in 0..EXTEND_TEXELS {
+            extend(&mut fill, &mut known, &mut open, n);
+        }
+        push_pull_fill(&mut fill, &mut known, n);
         RgbImage::from_fn(self.layout.size, self.layout.size, |x, y| {
-            let c = sum[(y as usize) * n + x as usize];
-            Rgb(c.map(|v| v.round().clamp(0.0, 255.0) as u8))
+            let k = (y as usize) * n + x as usize;
+            let t = (seen[k] / FAINT).min(1.0);
+            Rgb(std::array::from_fn(|c| {
+                (fill[k][c] + t * (mean[k][c] - fill[k][c]))
+                    .round()
+                    .clamp(0.0, 255.0) as u8
+            }))
         })
     }
 }
 
-/// The nearest depth (camera z, cm) of a mesh over the frame pixels it covers.
+/// Per vertex of a mesh in the camera frame (camera at the origin), the cosine between its
+/// normal, smoothed over [`NORMAL_SMOOTHING`] rounds, and the ray toward the camera.
+fn view_cosines(mesh: &Mesh) -> Vec<f32> {
+    let normals = smoothed_normals(&mesh.normals, &mesh.triangles, NORMAL_SMOOTHING);
+    mesh.positions
+        .iter()
+        .zip(&normals)
+        .map(|(p, n)| n.dot(-p.normalize_or(Vec3::Z)))
+        .collect()
+}
+
+/// The nearest depth (camera z, cm) of a mesh over the frame it covers, and how far (frame px)
+/// each point lies inside the mesh's silhouette, at [`DEPTH_SCALE`] of the frame's resolution.
 struct DepthBuffer {
     origin: (u32, u32),
     width: u32,
     height: u32,
     z: Vec<f32>,
+    /// Distance (frame px, chamfer: 1 along a row or column, √2 diagonally) to the nearest
+    /// pixel the mesh does not cover, up to `2 SILHOUETTE_PX`.
+    inside: Vec<f32>,
 }
 
 impl DepthBuffer {
     fn new(mesh: &Mesh, (fw, fh): (u32, u32)) -> DepthBuffer {
-        let fsize = Vec2::new(fw as f32, fh as f32);
+        // Its own pixels, DEPTH_SCALE of the frame's each way.
+        let fsize = Vec2::new(fw as f32, fh as f32) * DEPTH_SCALE;
         let px: Vec<Vec2> = mesh.uvs.iter().map(|uv| *uv * fsize - 0.5).collect();
-        let frame_max = Vec2::new(fw as f32 - 1.0, fh as f32 - 1.0);
+        let frame_max = fsize.ceil() - 1.0;
         let lo = px
             .iter()
             .copied()
@@ -366,23 +469,123 @@ impl DepthBuffer {
                 z[k] = z[k].min(l[0] * d[0] + l[1] * d[1] + l[2] * d[2]);
             });
         }
+        let cap = 2.0 * SILHOUETTE_PX * DEPTH_SCALE;
+        let mut inside = distance_inside(&z, width as usize, height as usize, cap);
+        for d in inside.iter_mut() {
+            *d /= DEPTH_SCALE;
+        }
         DepthBuffer {
             origin: (lo.x as u32, lo.y as u32),
             width,
             height,
             z,
+            inside,
         }
     }
 
-    /// The nearest depth at frame pixel `q` (infinite off the mesh).
-    fn at(&self, q: Vec2) -> f32 {
-        let x = (q.x.round() as i64) - self.origin.0 as i64;
-        let y = (q.y.round() as i64) - self.origin.1 as i64;
-        if x < 0 || y < 0 || x >= self.width as i64 || y >= self.height as i64 {
-            return f32::INFINITY;
+    /// The nearest depth at frame pixel `q` and how far `q` lies inside the silhouette
+    /// (infinite and 0 off the mesh).
+    fn at(&self, q: Vec2) -> (f32, f32) {
+        // In the buffer's pixels: the nearest for the depth, bilinear for the distance (so
+        // that it falls smoothly toward the outline, not in steps of the coarser pixels).
+        let gx = (q.x + 0.5) * DEPTH_SCALE - 0.5 - self.origin.0 as f32;
+        let gy = (q.y + 0.5) * DEPTH_SCALE - 0.5 - self.origin.1 as f32;
+        let (x0, y0) = (floor(gx), floor(gy));
+        let (fx, fy) = (gx - x0 as f32, gy - y0 as f32);
+        let (w, h) = (self.width as i64, self.height as i64);
+        let inside = |x: i64, y: i64| {
+            if x < 0 || y < 0 || x >= w || y >= h {
+                0.0
+            } else {
+                self.inside[(y * w + x) as usize]
+            }
+        };
+        let d = (inside(x0, y0) * (1.0 - fx) + inside(x0 + 1, y0) * fx) * (1.0 - fy)
+            + (inside(x0, y0 + 1) * (1.0 - fx) + inside(x0 + 1, y0 + 1) * fx) * fy;
+        let (x, y) = (x0 + (fx >= 0.5) as i64, y0 + (fy >= 0.5) as i64);
+        if x < 0 || y < 0 || x >= w || y >= h {
+            return (f32::INFINITY, 0.0);
         }
-        self.z[(y as usize) * self.width as usize + x as usize]
+        (self.z[(y * w + x) as usize], d)
     }
+}
+
+/// `v.floor()` without a libm call (the default x86-64 target has no rounding instruction).
+fn floor(v: f32) -> i64 {
+    let t = v as i64;
+    t - ((v < t as f32) as i64)
+}
+
+/// Per pixel of a `w` x `h` depth buffer, the chamfer distance to the nearest pixel outside it
+/// or of infinite depth (uncovered), capped at `cap`: two passes, forward and back.
+fn distance_inside(z: &[f32], w: usize, h: usize, cap: f32) -> Vec<f32> {
+    const DIAGONAL: f32 = std::f32::consts::SQRT_2;
+    let mut d: Vec<f32> = z
+        .iter()
+        .map(|v| if v.is_finite() { cap } else { 0.0 })
+        .collect();
+    // Outside the buffer counts as uncovered: distance 0 just past each border.
+    let at = |d: &[f32], x: isize, y: isize| -> f32 {
+        if x < 0 || y < 0 || x >= w as isize || y >= h as isize {
+            0.0
+        } else {
+            d[y as usize * w + x as usize]
+        }
+    };
+    for y in 0..h as isize {
+        for x in 0..w as isize {
+            let k = y as usize * w + x as usize;
+            if d[k] > 0.0 {
+                let n = (at(&d, x - 1, y) + 1.0)
+                    .min(at(&d, x, y - 1) + 1.0)
+                    .min(at(&d, x - 1, y - 1) + DIAGONAL)
+                    .min(at(&d, x + 1, y - 1) + DIAGONAL);
+                d[k] = d[k].min(n);
+            }
+        }
+    }
+    for y in (0..h as isize).rev() {
+        for x in (0..w as isize).rev() {
+            let k = y as usize * w + x as usize;
+            if d[k] > 0.0 {
+                let n = (at(&d, x + 1, y) + 1.0)
+                    .min(at(&d, x, y + 1) + 1.0)
+                    .min(at(&d, x + 1, y + 1) + DIAGONAL)
+                    .min(at(&d, x - 1, y + 1) + DIAGONAL);
+                d[k] = d[k].min(n);
+            }
+        }
+    }
+    d
+}
+
+/// One ring of growth of the known texels (weight > 0) of an `n` x `n` image into the `open`
+/// ones: each with known 8-neighbours takes their mean (and leaves `open`).
+fn extend(rgb: &mut [[f32; 3]], weight: &mut [f32], open: &mut Vec<usize>, n: usize) {
+    let grown: Vec<(usize, [f32; 3])> = open
+        .iter()
+        .filter_map(|&k| {
+            let (x, y) = (k % n, k / n);
+            let (mut sum, mut count) = ([0.0f32; 3], 0.0f32);
+            for ny in y.saturating_sub(1)..(y + 2).min(n) {
+                for nx in x.saturating_sub(1)..(x + 2).min(n) {
+                    let j = ny * n + nx;
+                    if weight[j] > 0.0 {
+                        for c in 0..3 {
+                            sum[c] += rgb[j][c];
+                        }
+                        count += 1.0;
+                    }
+                }
+            }
+            (count > 0.0).then(|| (k, sum.map(|v| v / count)))
+        })
+        .collect();
+    for &(k, c) in &grown {
+        rgb[k] = c;
+        weight[k] = 1.0;
+    }
+    open.retain(|&k| weight[k] == 0.0);
 }
 
 /// Fills the texels of weight 0 of an `n` x `n` image from their neighbours: each coarser level
