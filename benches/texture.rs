@@ -49,7 +49,10 @@ fn main() {
     // Timestamps a second apart: every call gathers.
     let (gather, gather95) = time(400, |i| {
         let (rgb, fit, camera, _) = &frames[i % frames.len()];
-        black_box(clip.add(rgb, fit, camera, i as f64).expect("a fitted frame"));
+        black_box(
+            clip.add(rgb, fit, camera, i as f64)
+                .expect("a fitted frame"),
+        );
     });
     let (pictures, pictures95) = time(40, |_| {
         black_box(clip.images());
@@ -61,7 +64,11 @@ fn main() {
         let mut clip = ClipTexture::new(ATLAS_SIZE).expect("the atlas");
         for (rgb, fit, camera, t) in &frames {
             tracked += 1;
-            if clip.add(rgb, fit, camera, *t).expect("a fitted frame").is_some() {
+            if clip
+                .add(rgb, fit, camera, *t)
+                .expect("a fitted frame")
+                .is_some()
+            {
                 gathered += 1;
                 since += 1;
                 if since == texture::IMAGES_EVERY {

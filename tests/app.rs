@@ -117,6 +117,9 @@ fn seek(h: &mut Harness<'_, App>, frame: usize) {
     for _ in 0..4 {
         h.step();
     }
+    // The 3D view's expression ratio image is made in the background.
+    step_while(h, 30, "the ratio image never came", App::view_pending);
+    h.step();
     assert_eq!(h.state().current_frame(), frame);
 }
 

@@ -51,6 +51,8 @@ fn the_clip_texture_has_well_under_the_single_frame_error_on_turned_frames() {
         r.frames.len()
     );
     assert!(r.texels > 20_000, "{} texels seen", r.texels);
+    eprintln!("worst ratio {:?}, clip MAE {}", r.worst_ratio(), r.clip_mae);
+    eprintln!("background {:?}", r.frames.iter().map(|f| f.background_texels).collect::<Vec<_>>());
     for f in &r.frames {
         assert!(
             r.clip_mae <= 0.6 * f.single_mae,

@@ -214,6 +214,11 @@ impl App {
         self.now.job.is_some()
     }
 
+    /// Whether the 3D view still waits on its expression ratio image (made in the background).
+    pub fn view_pending(&self) -> bool {
+        self.view3d.ratio_pending()
+    }
+
     /// The picture of the 3D view as last rendered.
     pub fn view_image(&self) -> Option<&image::RgbaImage> {
         self.view3d.last_image.as_ref()

@@ -6,6 +6,7 @@
 //! over the frame.
 
 use super::state::{Mode3d, Settings};
+use super::task::{Task, Wake};
 use crate::camera::Camera;
 use crate::face3d::{FaceModel3d, Shape3};
 use crate::fit::FrameFit;
@@ -18,6 +19,7 @@ use crate::shape::Shape;
 use eframe::{egui, egui_wgpu};
 use egui::{Color32, TextureHandle, TextureOptions};
 use std::borrow::Cow;
+use std::sync::Arc;
 
 /// What the 3D view needs of the current frame.
 pub struct Face3dInput<'a> {
@@ -52,6 +54,10 @@ pub struct View3d {
     /// The mesh and its texture for the frame shown, and what they were made for (orbiting
     /// only moves the camera: the ratio image is not made again).
     dressed: Option<(Vec<u64>, Dressed<'static>)>,
+    /// The expression ratio image of the frame shown, made in the background (a few ms, too
+    /// long for the UI's frame) for the dressing of that key; meanwhile the face wears the
+    /// clip's texture.
+    ratio: Option<(Vec<u64>, Task<(), Result<image::RgbImage, String>>)>,
     /// Time of the last render + read-back, ms.
     pub render_ms: f32,
     /// The mesh, its texture and the picture of the last render (what the exports write).
@@ -77,6 +83,32 @@ pub fn shape3(model: &FaceModel3d, fit: &FrameFit, over: Option<(usize, f32)>) -
 }
 
 impl View3d {
+    /// Whether an expression ratio image is still being made.
+    pub fn ratio_pending(&self) -> bool {
+        self.ratio.is_some()
+    }
+
+    /// Puts a finished ratio image on the face it was made for (and has the view drawn again).
+    fn take_ratio(&mut self) -> Result<(), String> {
+        let Some((key, task)) = self.ratio.as_mut() else {
+            return Ok(());
+        };
+        task.poll();
+        if !task.finished() {
+            return Ok(());
+        }
+        let made = task.take_result();
+        let key = std::mem::take(key);
+        self.ratio = None;
+        let image = made.unwrap_or_else(|| Err("no ratio image".into()))??;
+        if let Some((_, d)) = self.dressed.as_mut().filter(|(k, _)| *k == key) {
+            d.texture = Cow::Owned(image);
+            d.choice = TextureChoice::Ratio;
+            self.last_key.clear();
+        }
+        Ok(())
+    }
+
     /// Uses eframe's device when there is one (else opens an adapter of its own).
     pub fn new(render_state: Option<&egui_wgpu::RenderState>) -> View3d {
         let gpu = match render_state {
@@ -221,6 +253,7 @@ impl View3d {
         h: u32,
         ctx: &egui::Context,
     ) -> Result<(), String> {
+        self.take_ratio()?;
         let key: Vec<u64> = vec![
             input.key[0] as u64,
             input.key[1] as u64,
@@ -282,8 +315,28 @@ impl View3d {
             input.texture.map_or(0, |t| t.frames as u64),
         ];
         if self.dressed.as_ref().is_none_or(|(k, _)| *k != dress_key) {
+            let ratio_images = input
+                .texture
+                .filter(|t| choice == TextureChoice::Ratio && t.frames > 0);
+            // The ratio image comes from the background; till then, the clip's texture.
+            let worn = if ratio_images.is_some() {
+                TextureChoice::Clip
+            } else {
+                choice
+            };
+            self.ratio = ratio_images.map(|images| {
+                let (images, frame) = (images.clone(), input.image.clone());
+                let (fit, camera) = (input.fit.clone(), input.camera);
+                let ctx = ctx.clone();
+                let wake: Wake = Arc::new(move || ctx.request_repaint());
+                let task = Task::spawn("ratio image", wake, move |_| {
+                    texture::ratio_texture(&images, &frame, &fit, &camera)
+                        .map_err(|e| e.to_string())
+                });
+                (dress_key.clone(), task)
+            });
             let d = texture::dress(
-                choice,
+                worn,
                 &shape,
                 input.shape2d,
                 input.image,

@@ -46,7 +46,6 @@ pub const MOUTH_NEUTRAL: f32 = 0.015;
 /// sees them, [`AtlasLayout::sample`]); below it, the ratio fades toward 1.
 pub const RATIO_SEEN: f32 = 0.15;
 
-
 /// Which texture the 3D face wears.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 pub enum TextureChoice {
@@ -431,6 +430,18 @@ fn fit_illumination(log_ratio: &[f32], seen: &[f32], n: u32) -> impl Fn(u32, u32
     move |x, y| coef.dot(&nalgebra::Vector6::from(at(x, y))) as f32
 }
 
+/// The clip's texture `images` with the expression of `frame` (seen through `fit` under
+/// `camera`): [`expression_ratio`]'s result.
+pub fn ratio_texture(
+    images: &TextureImages,
+    frame: &RgbImage,
+    fit: &FrameFit,
+    camera: &Camera,
+) -> Result<RgbImage> {
+    let seen = frame_atlas(&images.layout, frame, fit, camera)?;
+    Ok(expression_ratio(&images.clip, &images.neutral, &seen)?.textured)
+}
+
 /// A face mesh and the image it is textured with.
 pub struct Dressed<'a> {
     pub mesh: Mesh,
@@ -469,10 +480,7 @@ pub fn dress<'a>(
     let mut mesh = mesh::build(shape3, shape2d, frame.dimensions(), images.layout.options())?;
     mesh.uvs = images.layout.uvs().to_vec();
     let texture = match choice {
-        TextureChoice::Ratio => {
-            let seen = frame_atlas(&images.layout, frame, fit, camera)?;
-            expression_ratio(&images.clip, &images.neutral, &seen)?.textured
-        }
+        TextureChoice::Ratio => ratio_texture(images, frame, fit, camera)?,
         _ => images.clip.clone(),
     };
     Ok(Dressed {
