@@ -610,6 +610,9 @@ fn a_basis_slider_changes_the_3d_view() {
     for _ in 0..3 {
         h.step();
     }
+    // The reshaped face's expression ratio image is made in the background.
+    step_while(&mut h, 30, "the ratio image never came", App::view_pending);
+    h.step();
     let after = h.state().view_image().expect("a 3D view");
     assert_eq!(before.dimensions(), after.dimensions());
     let changed = before

@@ -55,8 +55,8 @@ pub struct View3d {
     /// only moves the camera: the ratio image is not made again).
     dressed: Option<(Vec<u64>, Dressed<'static>)>,
     /// The expression ratio image of the frame shown, made in the background (a few ms, too
-    /// long for the UI's frame) for the dressing of that key; meanwhile the face wears the
-    /// clip's texture.
+    /// long for the UI's frame) for the dressing of that key; meanwhile the view keeps its last
+    /// picture (or, with none yet, the face wears the clip's texture).
     ratio: Option<(Vec<u64>, Task<(), Result<image::RgbImage, String>>)>,
     /// Time of the last render + read-back, ms.
     pub render_ms: f32,
@@ -183,6 +183,10 @@ impl View3d {
         }
         let painter = ui.painter_at(rect);
         painter.rect_filled(rect, 0.0, Color32::from_rgb(5, 5, 8));
+        // A ratio image that came for a frame no longer drawn is dropped here.
+        if let Err(e) = self.take_ratio() {
+            self.error = Some(e);
+        }
         let Some(input) = input else {
             painter.text(
                 rect.center(),
@@ -253,7 +257,6 @@ impl View3d {
         h: u32,
         ctx: &egui::Context,
     ) -> Result<(), String> {
-        self.take_ratio()?;
         let key: Vec<u64> = vec![
             input.key[0] as u64,
             input.key[1] as u64,
@@ -351,7 +354,12 @@ impl View3d {
                 texture: Cow::Owned(d.texture.into_owned()),
                 choice: d.choice,
             };
-            self.dressed = Some((dress_key, owned));
+            self.dressed = Some((dress_key.clone(), owned));
+        }
+        // One render per frame: while its ratio image is being made the view keeps its last
+        // picture (a UI frame or so) rather than drawing the clip's texture first.
+        if self.texture.is_some() && self.ratio.as_ref().is_some_and(|(k, _)| *k == dress_key) {
+            return Ok(());
         }
         let (_, dressed) = self.dressed.as_ref().expect("made above");
         let m = &dressed.mesh;

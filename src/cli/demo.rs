@@ -266,7 +266,7 @@ fn texture_json(t: &TextureReport) -> serde_json::Value {
 /// The clip texture's error against the truth beside the single-frame texture's, by |yaw|.
 fn print_texture(t: &TextureReport) {
     println!(
-        "clip texture against the true texture ({} texels seen in at least one frame): MAE {:.2} grey levels",
+        "clip texture against the true texture ({} texels of the face): MAE {:.2} grey levels",
         t.texels, t.clip_mae
     );
     let edges = [SCORED_YAW_DEG, 25.0, BACKGROUND_YAW_DEG, 35.0, 90.0];

@@ -2,8 +2,8 @@
 //! head wears, warped into the atlas through its own landmarks):
 //! - the mean absolute error (grey levels, over the three channels) of the clip texture and of
 //!   each frame's single-frame texture (the frame through its tracked landmarks, what the 3D
-//!   view showed before the clip texture) against the truth, over the texels the clip texture
-//!   saw in at least one frame, the mouth's opening left out (the head shows its dark inside
+//!   view showed before the clip texture) against the truth, over every texel of the face (all
+//!   of it turns toward the camera somewhere in the clip), the mouth's opening left out (the head shows its dark inside
 //!   there, not the texture);
 //! - background on the face: at frames turned [`BACKGROUND_YAW_DEG`] or more, the texels of the
 //!   clip texture as it stands then that are closer to the background the single-frame texture
@@ -45,7 +45,7 @@ pub struct FrameScore {
 #[derive(Clone, Debug, PartialEq)]
 pub struct TextureReport {
     pub clip_mae: f32,
-    /// Texels scored (seen in at least one frame).
+    /// Texels scored (the face's, outside the mouth's opening).
     pub texels: usize,
     /// Frames turned [`SCORED_YAW_DEG`] or more.
     pub frames: Vec<FrameScore>,
@@ -209,7 +209,7 @@ impl TextureScore {
         ]
     }
 
-    /// The scores over the texels the clip texture has seen.
+    /// The scores over the face's texels.
     pub fn report(&self) -> TextureReport {
         let scored: Vec<usize> = (0..self.face.len()).filter(|&k| self.face[k]).collect();
         let clip = self.texture.clip().composite();
