@@ -37,6 +37,9 @@ pub struct Face3dInput<'a> {
     pub texture: Option<&'a TextureImages>,
 }
 
+/// Makes one frame's expression ratio image.
+type RatioTask = Task<(), Result<image::RgbImage, String>>;
+
 struct Target {
     gpu: Gpu,
     renderer: FaceRenderer,
@@ -57,7 +60,7 @@ pub struct View3d {
     /// The expression ratio image of the frame shown, made in the background (a few ms, too
     /// long for the UI's frame) for the dressing of that key; meanwhile the view keeps its last
     /// picture (or, with none yet, the face wears the clip's texture).
-    ratio: Option<(Vec<u64>, Task<(), Result<image::RgbImage, String>>)>,
+    ratio: Option<(Vec<u64>, RatioTask)>,
     /// Time of the last render + read-back, ms.
     pub render_ms: f32,
     /// The mesh, its texture and the picture of the last render (what the exports write).
