@@ -40,8 +40,9 @@ fn short_clip() -> &'static TextureReport {
     })
 }
 
-/// The target is a half on every frame turned 20° or more; on this clip the worst frame
-/// reaches 0.55 (README: the demo clip's numbers), so this holds the line at 0.6.
+/// The target is a half on every frame turned 20° or more, not met: the clip texture is
+/// the frames' lit colour, the truth unlit (README: the demo clip's numbers). Over every texel of
+/// the face the worst frame of this clip reaches 0.60, so this holds the line at 0.62.
 #[test]
 fn the_clip_texture_has_well_under_the_single_frame_error_on_turned_frames() {
     let r = short_clip();
@@ -53,7 +54,7 @@ fn the_clip_texture_has_well_under_the_single_frame_error_on_turned_frames() {
     assert!(r.texels > 20_000, "{} texels seen", r.texels);
     for f in &r.frames {
         assert!(
-            r.clip_mae <= 0.6 * f.single_mae,
+            r.clip_mae <= 0.62 * f.single_mae,
             "frame {} (yaw {:.1}°): clip texture MAE {:.2} against the single frame's {:.2}",
             f.index,
             f.yaw_deg,
@@ -63,10 +64,11 @@ fn the_clip_texture_has_well_under_the_single_frame_error_on_turned_frames() {
     }
 }
 
-/// The target is no texel at all; a few hundred of the face's 37,000 still are (README),
-/// so this holds the line at 1 %.
+/// The target: at no frame turned 30° or more is any texel of the clip texture (as it
+/// stands then) closer to the background there than to the true skin under any of the clip's
+/// light (where the two differ by 30 or more: `eval::synth::texture`).
 #[test]
-fn hardly_any_background_shows_on_the_turned_face() {
+fn no_background_shows_on_the_turned_face() {
     let r = short_clip();
     let turned: Vec<_> = r
         .frames
@@ -79,12 +81,10 @@ fn hardly_any_background_shows_on_the_turned_face() {
         turned.len()
     );
     for f in turned {
-        assert!(
-            f.background_texels * 100 <= r.texels,
-            "frame {} (yaw {:.1}°): {} texels closer to the background than to the skin",
-            f.index,
-            f.yaw_deg,
-            f.background_texels
+        assert_eq!(
+            f.background_texels, 0,
+            "frame {} (yaw {:.1}°): texels closer to the background than to the skin",
+            f.index, f.yaw_deg
         );
     }
 }
@@ -154,8 +154,13 @@ fn a_blurred_frame_weighs_less_than_a_sharp_one() {
     let r = pipeline.process(&frame, 0.0);
     let (fit, camera) = (r.fit.unwrap(), r.camera.unwrap());
     let mut clip = ClipTexture::new(128).unwrap();
-    let sharp = clip.add(&frame.rgb, &fit, &camera).unwrap();
-    let soft = clip.add(&blurred.frame(0).0.rgb, &fit, &camera).unwrap();
+    let sharp = clip.add(&frame.rgb, &fit, &camera, 0.0).unwrap().unwrap();
+    // A frame too soon after the last is passed over.
+    assert!(clip.add(&frame.rgb, &fit, &camera, 0.05).unwrap().is_none());
+    let soft = clip
+        .add(&blurred.frame(0).0.rgb, &fit, &camera, 0.1)
+        .unwrap()
+        .unwrap();
     assert_eq!(sharp.focus, 1.0);
     assert!(
         soft.focus < 0.8,
