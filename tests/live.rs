@@ -126,6 +126,7 @@ fn a_recording_replays_to_the_same_track() {
         errors.len()
     );
     let mean = errors.iter().sum::<f32>() / errors.len() as f32;
+    eprintln!("replay NME against the live track {:.3} %", 100.0 * mean);
     assert!(mean <= 0.005, "replay NME against the live track {mean}");
     std::fs::remove_dir_all(&dir).ok();
 }
