@@ -793,6 +793,10 @@ fn a_3840_x_2160_clip_opens_tracks_and_keeps_to_the_image_budget() {
     step_while(&mut h, 30, "frame 11 never decoded", |a| {
         a.clip().images.get(11).is_none()
     });
+    // What the frame server plans its frames ahead with is what a frame holds: the full frame
+    // and the smaller copy it is drawn from.
+    let clip = h.state().clip();
+    assert_eq!(clip.frame_bytes(), clip.images.get(11).unwrap().bytes());
     std::fs::remove_dir_all(&dir).ok();
 }
 

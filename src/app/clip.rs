@@ -323,8 +323,12 @@ impl Clip {
             .map(|t| (self.frames.len() as f32 / t as f32).min(1.0))
     }
 
-    /// Bytes of one decoded frame.
+    /// Bytes of one decoded frame, with the smaller copy a frame larger than a screen is drawn
+    /// from (as [`super::frames::FrameImage::bytes`] counts them).
     pub fn frame_bytes(&self) -> usize {
-        (self.size.0 as usize * self.size.1 as usize * 3).max(1)
+        let (w, h) = (self.size.0 as usize, self.size.1 as usize);
+        let shown = crate::pictures::sampling::shrunk_size(w, h, super::frames::SHOWN_MAX_PIXELS)
+            .map_or(0, |(_, sw, sh)| sw * sh * 3);
+        (w * h * 3 + shown).max(1)
     }
 }

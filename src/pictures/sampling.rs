@@ -31,16 +31,19 @@ pub fn bilinear(img: &RgbImage, p: Vec2) -> Option<[f32; 3]> {
     }))
 }
 
+/// The whole factor [`shrink`] divides a `w` x `h` image by, and the size it makes; None when
+/// the image is within `max_pixels` already.
+pub fn shrunk_size(w: usize, h: usize, max_pixels: usize) -> Option<(usize, usize, usize)> {
+    let factor = (1..).find(|f| (w / f) * (h / f) <= max_pixels.max(1))?;
+    (factor > 1).then_some((factor, w / factor, h / factor))
+}
+
 /// `img` made smaller by the least whole factor that brings it within `max_pixels` (each pixel
 /// the mean of a factor x factor block; edge pixels that make no whole block are dropped), or
 /// None when it is within already.
 pub fn shrink(img: &RgbImage, max_pixels: usize) -> Option<RgbImage> {
     let (w, h) = (img.width() as usize, img.height() as usize);
-    let factor = (1..).find(|f| (w / f) * (h / f) <= max_pixels.max(1))?;
-    if factor == 1 {
-        return None;
-    }
-    let (sw, sh) = (w / factor, h / factor);
+    let (factor, sw, sh) = shrunk_size(w, h, max_pixels)?;
     let raw = img.as_raw();
     let mut out = vec![0u8; sw * sh * 3];
     let mut sums = vec![0u32; sw * 3];
@@ -110,6 +113,8 @@ mod tests {
         // 7 x 4 = 28 pixels over 12: factor 2 gives 3 x 2; column 6 is dropped.
         let s = shrink(&img, 12).unwrap();
         assert_eq!(s.dimensions(), (3, 2));
+        assert_eq!(shrunk_size(7, 4, 12), Some((2, 3, 2)));
+        assert_eq!(shrunk_size(7, 4, 28), None);
         // Block (2, 1): x 4..6, y 2..4 -> red (40 + 50) / 2, green (20 + 30) / 2.
         assert_eq!(s.get_pixel(2, 1).0, [45, 25, 7]);
         assert_eq!(shrink(&img, 1).unwrap().dimensions(), (1, 1));
