@@ -905,6 +905,14 @@ fn a_frame_that_cannot_be_decoded_keeps_its_place_and_says_why() {
     std::fs::remove_dir_all(&dir).ok();
 }
 
+/// Opens the stand-in camera (`frames` frames) in a window that shows the demo clip first.
+fn open_synthetic_camera(h: &mut Harness<'_, App>, frames: usize) {
+    wait_tracked(h, 5);
+    h.state_mut().queue(Command::Open(synthetic_camera(frames)));
+    h.step();
+    step_while(h, 120, "the camera never opened", App::opening);
+}
+
 /// A 320 x 240 stand-in camera at 30 fps for `frames` frames.
 fn synthetic_camera(frames: usize) -> Input {
     use facetrace::eval::synth::live::LiveOptions;
@@ -925,10 +933,7 @@ fn synthetic_camera(frames: usize) -> Input {
 #[test]
 fn a_live_camera_is_tracked_shown_recorded_and_replays_to_the_same_track() {
     let Some(mut h) = harness() else { return };
-    wait_tracked(&mut h, 5);
-    h.state_mut().queue(Command::Open(synthetic_camera(150)));
-    h.step();
-    step_while(&mut h, 120, "the camera never opened", App::opening);
+    open_synthetic_camera(&mut h, 150);
     assert!(h.state().clip().live.is_some());
     h.get_by_label("Stop camera");
     h.get_by_label_contains("dropped");
@@ -1023,10 +1028,7 @@ fn a_live_camera_is_tracked_shown_recorded_and_replays_to_the_same_track() {
 #[test]
 fn a_live_cameras_own_bases_are_built_and_fitted_while_it_runs() {
     let Some(mut h) = harness() else { return };
-    wait_tracked(&mut h, 5);
-    h.state_mut().queue(Command::Open(synthetic_camera(900)));
-    h.step();
-    step_while(&mut h, 120, "the camera never opened", App::opening);
+    open_synthetic_camera(&mut h, 900);
     step_while(&mut h, 60, "too few live frames", |a| {
         a.clip().frames.len() < 60
     });

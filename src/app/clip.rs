@@ -228,12 +228,11 @@ impl Clip {
     }
 
     /// From the next frame on, tracked frames' fits go to `fits` (a live camera's new 3D
-    /// model); its frames so far are refitted (then [`Clip::join_live_tail`]). Returns its index.
-    pub fn follow_live(&mut self, fits: FitSet) -> usize {
+    /// model); its frames so far are refitted (then [`Clip::join_live_tail`]).
+    pub fn follow_live(&mut self, fits: FitSet) {
         self.fits.push(fits);
         self.live_set = self.fits.len() - 1;
         self.live_tail.clear();
-        self.live_set
     }
 
     /// Appends the live fits that waited for the refit of the frames before them.

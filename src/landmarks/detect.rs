@@ -122,17 +122,11 @@ impl Search {
     }
 
     /// Faces in a square crop centred on `centre`, scaled so that `size` frame pixels become
-    /// `face_px`, with a border of half that size around; in frame pixels.
-    fn run_around(
-        &mut self,
-        img: &GrayImage,
-        centre: Vec2,
-        size: f32,
-        face_px: f32,
-    ) -> Vec<FaceBox> {
-        let scale = face_px / size.max(1.0);
+    /// `VERIFY_FACE_PX`, with a border of half that size around; in frame pixels.
+    fn run_around(&mut self, img: &GrayImage, centre: Vec2, size: f32) -> Vec<FaceBox> {
+        let scale = VERIFY_FACE_PX / size.max(1.0);
         let origin = centre - Vec2::splat(size);
-        let side = (2.0 * face_px).ceil() as usize;
+        let side = (2.0 * VERIFY_FACE_PX).ceil() as usize;
         let crop = img.resampled(origin, scale, side, side);
         self.run(&crop)
             .into_iter()
@@ -180,7 +174,7 @@ impl Detector {
         let size = (max - min).max_element();
         let c = s.centroid();
         self.verify
-            .run_around(img, 0.5 * (min + max), size, VERIFY_FACE_PX)
+            .run_around(img, 0.5 * (min + max), size)
             .into_iter()
             .find(|b| b.contains(c))
     }
