@@ -321,6 +321,14 @@ fn a_task_wakes_the_ui_on_every_report_and_last_after_its_result() {
 fn a_finished_background_task_repaints_the_window_without_input() {
     let Some(mut h) = harness() else { return };
     wait_settled(&mut h);
+    // The 3D view's expression ratio image is made in the background and wakes the window once
+    // when it is done.
+    step_while(
+        &mut h,
+        30,
+        "the 3D view's picture never came",
+        App::view_pending,
+    );
     // Paused and idle: the window asks for no repaint.
     for _ in 0..3 {
         h.step();
