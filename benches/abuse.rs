@@ -116,7 +116,9 @@ fn harness(video: PathBuf) -> Harness<'static, App> {
     Harness::builder()
         .with_size(egui::vec2(1280.0, 800.0))
         .with_step_dt(1.0 / 60.0)
-        .wgpu()
+        .wgpu_setup(facetrace::app::frugal_wgpu(
+            egui_kittest::wgpu::default_wgpu_setup(),
+        ))
         .build_eframe(move |cc| {
             App::new(
                 cc,

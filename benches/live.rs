@@ -23,7 +23,9 @@ fn main() {
         .map_or(30.0, |s| s.parse().expect("SECONDS is a number"));
     let mut h = Harness::builder()
         .with_size(egui::vec2(1280.0, 800.0))
-        .wgpu()
+        .wgpu_setup(facetrace::app::frugal_wgpu(
+            egui_kittest::wgpu::default_wgpu_setup(),
+        ))
         .build_eframe(|cc| {
             App::new(
                 cc,

@@ -44,7 +44,9 @@ fn harness_with(opts: AppOptions) -> Option<Harness<'static, App>> {
     }
     let h = Harness::builder()
         .with_size(egui::vec2(1280.0, 800.0))
-        .wgpu()
+        .wgpu_setup(facetrace::app::frugal_wgpu(
+            egui_kittest::wgpu::default_wgpu_setup(),
+        ))
         .build_eframe(move |cc| {
             App::new(
                 cc,

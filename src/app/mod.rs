@@ -29,7 +29,7 @@ use crate::face3d::FaceModel3d;
 use crate::pipeline::FitOutcome;
 use clip::{Clip, FitSet, ModelSource};
 use commands::{Command, Commands};
-use eframe::egui;
+use eframe::{egui, egui_wgpu};
 use export::Export;
 use frames::FrameServer;
 use state::{Settings, SETTINGS_KEY};
@@ -1002,7 +1002,7 @@ impl eframe::App for App {
                 let input = match (record, &fit, image) {
                     (Some(r), Some(Ok(f)), Some(image)) => {
                         r.track.shape.as_ref().map(|s| view3d::Face3dInput {
-                            image: &image.full,
+                            image,
                             shape2d: s,
                             fit: f,
                             camera,
@@ -1065,6 +1065,21 @@ pub fn limit_heap_arenas() {
     }
 }
 
+/// `setup` asking wgpu for small memory blocks: with its default (performance) hint a software
+/// or integrated adapter reserves pools of 64 and 128 MiB on the first large upload (a 4K clip's
+/// frame), which is host memory there. The tests and benches ask for the same.
+pub fn frugal_wgpu(setup: egui_wgpu::WgpuSetup) -> egui_wgpu::WgpuSetup {
+    let egui_wgpu::WgpuSetup::CreateNew(mut new) = setup else {
+        return setup;
+    };
+    let base = new.device_descriptor.clone();
+    new.device_descriptor = Arc::new(move |adapter| wgpu::DeviceDescriptor {
+        memory_hints: wgpu::MemoryHints::MemoryUsage,
+        ..base(adapter)
+    });
+    new.into()
+}
+
 /// Opens the window and runs until it is closed.
 pub fn run(opts: AppOptions) -> anyhow::Result<()> {
     limit_heap_arenas();
@@ -1073,6 +1088,10 @@ pub fn run(opts: AppOptions) -> anyhow::Result<()> {
             .with_title("facetrace")
             .with_inner_size([1280.0, 800.0])
             .with_drag_and_drop(true),
+        wgpu_options: egui_wgpu::WgpuConfiguration {
+            wgpu_setup: frugal_wgpu(egui_wgpu::WgpuSetup::without_display_handle()),
+            ..Default::default()
+        },
         ..Default::default()
     };
     eframe::run_native(

@@ -5,6 +5,7 @@
 //! (the expression ratio image, `crate::pictures::texture`); optionally the video camera's view
 //! over the frame.
 
+use super::frames::FrameImage;
 use super::state::{Mode3d, Settings};
 use super::task::{Task, Wake};
 use crate::camera::Camera;
@@ -14,7 +15,7 @@ use crate::pictures::mesh::{self, MeshOptions};
 use crate::pictures::render::{
     FaceRenderer, Gpu, GraphicsApi, Mode, Offscreen, Scene, View, OFFSCREEN_FORMAT,
 };
-use crate::pictures::texture::{self, Dressed, TextureChoice, TextureImages};
+use crate::pictures::texture::{self, TextureChoice, TextureImages};
 use crate::shape::Shape;
 use eframe::{egui, egui_wgpu};
 use egui::{Color32, TextureHandle, TextureOptions};
@@ -23,8 +24,8 @@ use std::sync::Arc;
 
 /// What the 3D view needs of the current frame.
 pub struct Face3dInput<'a> {
-    /// The full frame, in whose pixels `shape2d` is.
-    pub image: &'a image::RgbImage,
+    /// The frame, in whose full image's pixels `shape2d` is.
+    pub image: &'a FrameImage,
     pub shape2d: &'a Shape,
     pub fit: &'a FrameFit,
     /// The clip's camera (the camera view draws through it).
@@ -35,6 +36,13 @@ pub struct Face3dInput<'a> {
     pub key: [usize; 3],
     /// The clip's texture, once some frames are gathered.
     pub texture: Option<&'a TextureImages>,
+}
+
+/// A face mesh and the texture it wears, shared rather than copied (a 4K frame is 25 MB).
+struct Worn {
+    mesh: crate::pictures::mesh::Mesh,
+    texture: Arc<image::RgbImage>,
+    choice: TextureChoice,
 }
 
 /// Makes one frame's expression ratio image.
@@ -56,16 +64,17 @@ pub struct View3d {
     basis_scalars: Option<(usize, Vec<f32>)>,
     /// The mesh and its texture for the frame shown, and what they were made for (orbiting
     /// only moves the camera: the ratio image is not made again).
-    dressed: Option<(Vec<u64>, Dressed<'static>)>,
+    dressed: Option<(Vec<u64>, Worn)>,
     /// The expression ratio image of the frame shown, made in the background (a few ms, too
     /// long for the UI's frame) for the dressing of that key; meanwhile the view keeps its last
     /// picture (or, with none yet, the face wears the clip's texture).
     ratio: Option<(Vec<u64>, RatioTask)>,
     /// Time of the last render + read-back, ms.
     pub render_ms: f32,
-    /// The mesh, its texture and the picture of the last render (what the exports write).
+    /// The mesh, its texture (the full frame when the face wears the frame) and the picture
+    /// of the last render (what the exports write).
     pub last_mesh: Option<crate::pictures::mesh::Mesh>,
-    pub last_texture: Option<image::RgbImage>,
+    pub last_texture: Option<Arc<image::RgbImage>>,
     pub last_image: Option<image::RgbaImage>,
     pub error: Option<String>,
 }
@@ -105,7 +114,7 @@ impl View3d {
         self.ratio = None;
         let image = made.unwrap_or_else(|| Err("no ratio image".into()))??;
         if let Some((_, d)) = self.dressed.as_mut().filter(|(k, _)| *k == key) {
-            d.texture = Cow::Owned(image);
+            d.texture = Arc::new(image);
             d.choice = TextureChoice::Ratio;
             self.last_key.clear();
         }
@@ -292,7 +301,7 @@ impl View3d {
         let t0 = std::time::Instant::now();
         let opts = MeshOptions::default();
         let model_shape = shape3(model, input.fit, input.coeff_override);
-        let frame_size = input.image.dimensions();
+        let frame_size = input.image.size();
         let (shape, view_size) = if s.camera_view {
             let r = input.fit.pose.rotation();
             let t = input.fit.pose.translation_cm;
@@ -331,7 +340,7 @@ impl View3d {
                 choice
             };
             self.ratio = ratio_images.map(|images| {
-                let (images, frame) = (images.clone(), input.image.clone());
+                let (images, frame) = (images.clone(), input.image.full.clone());
                 let (fit, camera) = (input.fit.clone(), input.camera);
                 let ctx = ctx.clone();
                 let wake: Wake = Arc::new(move || ctx.request_repaint());
@@ -345,16 +354,22 @@ impl View3d {
                 worn,
                 &shape,
                 input.shape2d,
-                input.image,
+                &input.image.full,
                 input.fit,
                 &input.camera,
                 input.texture,
                 &opts,
             )
             .map_err(|e| e.to_string())?;
-            let owned = Dressed {
+            // The frame itself is drawn from the copy the video panel shows (at most a
+            // screen's pixels; the uvs are normalised): a 4K texture per frame is too slow.
+            let texture = match d.texture {
+                Cow::Borrowed(_) => input.image.shown.clone(),
+                Cow::Owned(t) => Arc::new(t),
+            };
+            let owned = Worn {
                 mesh: d.mesh,
-                texture: Cow::Owned(d.texture.into_owned()),
+                texture,
                 choice: d.choice,
             };
             self.dressed = Some((dress_key.clone(), owned));
@@ -407,7 +422,7 @@ impl View3d {
             landmarks: s.landmarks3d,
             // The renderer holds one texture: with the atlas bound there is no frame to show.
             background: s.camera_view && dressed.choice == TextureChoice::Frame,
-            ..Scene::new(m, Some(&dressed.texture), view)
+            ..Scene::new(m, Some(&*dressed.texture), view)
         };
         let (vw, vh) = view_size;
         if target
@@ -430,7 +445,11 @@ impl View3d {
         self.tex_size = (vw, vh);
         self.last_key = key;
         self.last_mesh = Some(m.clone());
-        self.last_texture = Some(dressed.texture.clone().into_owned());
+        self.last_texture = Some(if dressed.choice == TextureChoice::Frame {
+            input.image.full.clone()
+        } else {
+            dressed.texture.clone()
+        });
         self.last_image = Some(img);
         self.render_ms = t0.elapsed().as_secs_f32() * 1e3;
         Ok(())

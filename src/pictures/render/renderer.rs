@@ -411,11 +411,10 @@ impl FaceRenderer {
             }));
             self.texture = Some((texture, size));
         }
-        let rgba: Vec<u8> = img
-            .as_raw()
-            .chunks_exact(3)
-            .flat_map(|p| [p[0], p[1], p[2], 255])
-            .collect();
+        let mut rgba = vec![255u8; 4 * img.as_raw().len() / 3];
+        for (d, s) in rgba.chunks_exact_mut(4).zip(img.as_raw().chunks_exact(3)) {
+            d[..3].copy_from_slice(s);
+        }
         let texture = &self.texture.as_ref().expect("created above").0;
         queue.write_texture(
             wgpu::TexelCopyTextureInfo {
