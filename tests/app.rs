@@ -1028,10 +1028,9 @@ fn a_live_camera_is_tracked_shown_recorded_and_replays_to_the_same_track() {
         errors.len(),
         dropped
     );
-    // Issue 22's target is 0.5 %; measured here 0.42–0.52 % from run to run (it moves with the
-    // frames dropped live: each re-detection restarts the cascade from a box the coding moves),
-    // so the test holds a regression bound above it.
-    assert!(mean <= 0.006, "replay NME against the live track {mean}");
+    // Issue 22's target is 0.5 %; measured here 0.21 % (0.42–0.52 % while the tracker's check
+    // missed most turned faces and restarted the cascade from a box the coding moves).
+    assert!(mean <= 0.004, "replay NME against the live track {mean}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

@@ -127,7 +127,8 @@ fn a_recording_replays_to_the_same_track() {
     );
     let mean = errors.iter().sum::<f32>() / errors.len() as f32;
     eprintln!("replay NME against the live track {:.3} %", 100.0 * mean);
-    assert!(mean <= 0.005, "replay NME against the live track {mean}");
+    // Measured 0.22 % (issue 22's target: 0.5 %).
+    assert!(mean <= 0.004, "replay NME against the live track {mean}");
     std::fs::remove_dir_all(&dir).ok();
 }
 

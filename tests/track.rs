@@ -119,3 +119,36 @@ fn one_euro_smoothing_cuts_jitter_and_follows_a_step() {
     let lag = smooth[55].unwrap()[30].x - raw[55].unwrap()[30].x;
     assert!(lag.abs() < 2.0, "lag after a jump: {lag:.2} px");
 }
+
+/// The tracker's check that a tracked shape is still a face (the face detector in a crop around
+/// it) confirms the synthetic head's true shape at turns of 20° and more, where a frontal face's
+/// crop alone often misses it: every miss would restart the track from a detector box, a jump.
+#[test]
+fn verification_confirms_turned_faces() {
+    use facetrace::eval::synth::{Synth, SynthOptions};
+    use facetrace::landmarks::detect::Detector;
+    let synth = Synth::new(SynthOptions {
+        size: (640, 480),
+        ..SynthOptions::default()
+    })
+    .expect("a synthetic clip");
+    let mut detector = Detector::new();
+    let (mut turned, mut confirmed) = (0, 0);
+    for t in 0..250 {
+        let (frame, truth) = synth.frame(t);
+        let Some(shape) = truth.landmarks else {
+            continue;
+        };
+        if truth.pose.angles_deg[1].abs() < 20.0 {
+            continue;
+        }
+        turned += 1;
+        confirmed += usize::from(detector.verify(&frame.gray(), &shape).is_some());
+    }
+    assert!(turned >= 40, "{turned} turned frames");
+    // Measured: 127 of 141 (the smaller crop alone: 38 of 141).
+    assert!(
+        confirmed * 100 >= turned * 85,
+        "{confirmed} of {turned} confirmed"
+    );
+}

@@ -24,8 +24,11 @@ const SMALL_FACE_SIDE: usize = 480;
 const FRAME_STEP: f32 = 0.75;
 /// Scale step of the verification crop's pyramid.
 const VERIFY_STEP: f32 = 0.8;
-/// Size of the tracked face's landmark box in the verification crop, pixels.
-const VERIFY_FACE_PX: f32 = 40.0;
+/// Sizes of the tracked face's landmark box in the verification crop, pixels, tried in turn: a
+/// frontal face is confirmed at the smaller (the cheaper search), a turned one, whose box is
+/// narrower than its landmarks', often only at the larger (`cargo bench --bench detect`: the
+/// synthetic head's true shapes 30 % at 40 px, 94 % at 48 px; franck's 100 % at either).
+const VERIFY_FACE_PX: [f32; 2] = [40.0, 48.0];
 
 /// A detected face: an axis-aligned box in frame pixels and the detector's score.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -66,16 +69,13 @@ impl FaceBox {
 struct Search(Box<dyn rustface::Detector>);
 
 impl Search {
-    /// A search with pyramid step `step`, for faces at most `max_face` pixels wide (None: any).
-    fn new(step: f32, max_face: Option<u32>) -> Search {
+    /// A search with pyramid step `step`.
+    fn new(step: f32) -> Search {
         static MODEL: OnceLock<rustface::Model> = OnceLock::new();
         let model = MODEL.get_or_init(|| {
             rustface::read_model(SEETA_MODEL).expect("the embedded SeetaFace model is valid")
         });
         let mut inner = rustface::create_detector_with_model(model.clone());
-        if let Some(max) = max_face {
-            inner.set_max_face_size(max);
-        }
         inner.set_score_thresh(2.0);
         inner.set_pyramid_scale_factor(step);
         inner.set_slide_window_step(4, 4);
@@ -122,11 +122,17 @@ impl Search {
     }
 
     /// Faces in a square crop centred on `centre`, scaled so that `size` frame pixels become
-    /// `VERIFY_FACE_PX`, with a border of half that size around; in frame pixels.
-    fn run_around(&mut self, img: &GrayImage, centre: Vec2, size: f32) -> Vec<FaceBox> {
-        let scale = VERIFY_FACE_PX / size.max(1.0);
+    /// `face_px`, with a border of half that size around; in frame pixels.
+    fn run_around(
+        &mut self,
+        img: &GrayImage,
+        centre: Vec2,
+        size: f32,
+        face_px: f32,
+    ) -> Vec<FaceBox> {
+        let scale = face_px / size.max(1.0);
         let origin = centre - Vec2::splat(size);
-        let side = (2.0 * VERIFY_FACE_PX).ceil() as usize;
+        let side = (2.0 * face_px).ceil() as usize;
         let crop = img.resampled(origin, scale, side, side);
         self.run(&crop)
             .into_iter()
@@ -151,8 +157,9 @@ impl Default for Detector {
 impl Detector {
     pub fn new() -> Detector {
         Detector {
-            frame: Search::new(FRAME_STEP, None),
-            verify: Search::new(VERIFY_STEP, Some((2.0 * VERIFY_FACE_PX) as u32)),
+            frame: Search::new(FRAME_STEP),
+            // The crop bounds the face's size.
+            verify: Search::new(VERIFY_STEP),
         }
     }
 
@@ -173,9 +180,11 @@ impl Detector {
         let (min, max) = s.bbox();
         let size = (max - min).max_element();
         let c = s.centroid();
-        self.verify
-            .run_around(img, 0.5 * (min + max), size)
-            .into_iter()
-            .find(|b| b.contains(c))
+        VERIFY_FACE_PX.iter().find_map(|&px| {
+            self.verify
+                .run_around(img, 0.5 * (min + max), size, px)
+                .into_iter()
+                .find(|b| b.contains(c))
+        })
     }
 }
