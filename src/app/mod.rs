@@ -1052,16 +1052,22 @@ pub fn display_available() -> bool {
         .any(|v| std::env::var_os(v).is_some_and(|s| !s.is_empty()))
 }
 
-/// Keeps glibc's allocator to two arenas. Frames are decoded, tracked and dropped on different
-/// threads, and with glibc's default (an arena per thread, up to eight per core) the memory of
-/// dropped frames stays held in the arenas they came from: a dropped folder of 10,000 frames,
-/// tracked and played, held 864 MB above the start, 630 MB with two (`cargo bench --bench
-/// abuse`, one run each). Call it before the app's threads start.
+/// Keeps glibc's allocator to two arenas, and large blocks out of them. Frames are decoded,
+/// tracked and dropped on different threads, and with glibc's default (an arena per thread, up
+/// to eight per core) the memory of dropped frames stays held in the arenas they came from: a
+/// dropped folder of 10,000 frames, tracked and played, held 864 MB above the start, 630 MB with
+/// two (`cargo bench --bench abuse`, one run each). And glibc raises its threshold for mapping a
+/// block on its own as large blocks are freed, so a 4K clip's 25 MB frames came to be carved
+/// from the arenas, whose holes a frame of another size cannot reuse: with the threshold fixed
+/// at 4 MiB every such frame is mapped and handed back whole when dropped (the 4K clip alone:
+/// +840 to +983 MB above the start before, +781 to +788 MB after). Call it before the app's
+/// threads start.
 pub fn limit_heap_arenas() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    // SAFETY: mallopt only changes an allocator setting.
+    // SAFETY: mallopt only changes allocator settings.
     unsafe {
         libc::mallopt(libc::M_ARENA_MAX, 2);
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 4 << 20);
     }
 }
 
