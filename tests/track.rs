@@ -53,8 +53,11 @@ fn mean_face() -> (GrayImage, Shape) {
 #[test]
 fn tracker_follows_a_moving_face_and_redetects_after_it_vanishes() {
     let (face, shape) = mean_face();
+    // Checked every frame: the empty frames' soft background does not raise the search's cost,
+    // so only the detector can tell the face is gone.
     let opts = TrackerOptions {
         verify_every: 1,
+        verify_backoff: 1,
         smoothing: None,
         ..TrackerOptions::default()
     };

@@ -17,8 +17,15 @@ use std::time::Instant;
 #[derive(Clone, Debug, PartialEq)]
 pub struct TrackerOptions {
     pub search: SearchOptions,
-    /// Verify the track with the detector every this many frames (1: every frame).
+    /// Verify the track with the detector every this many frames (1: every frame) after a
+    /// detection or a failed check; each check passed doubles the interval, up to
+    /// `verify_backoff` times this.
     pub verify_every: usize,
+    /// How far the periodic check's interval grows while the track keeps passing it (1: fixed).
+    /// At 4, franck tracks at 856 frames/s instead of 589, the same track (`eval-track`); a face
+    /// that vanishes without the search's cost rising is then reported for up to 4 x
+    /// `verify_every` frames (`--verify-backoff 1` for the fixed interval).
+    pub verify_backoff: usize,
     /// Verify at once when the fit's profile cost exceeds this (a converged face is at about
     /// 1.4, 2.0 for the worst 5 %; a search on background at about 2.5).
     pub verify_above_cost: f32,
@@ -39,6 +46,7 @@ impl Default for TrackerOptions {
             // cascade alone; franck: 2.21 % NME to dlib's track against 2.32 %), on stills not.
             search: SearchOptions::trees(),
             verify_every: 5,
+            verify_backoff: 4,
             verify_above_cost: 1.9,
             verify_above_shape_cost: 1.3,
             smoothing: Some(OneEuroParams::default()),
@@ -88,6 +96,9 @@ pub struct Tracker {
     opts: TrackerOptions,
     previous: Option<Shape>,
     since_verify: usize,
+    /// Frames between periodic checks now: `verify_every` after a detection or a failed check,
+    /// doubled by each check passed, up to `verify_backoff` times that.
+    verify_interval: usize,
     smoother: Option<ShapeSmoother>,
 }
 
@@ -99,6 +110,7 @@ impl Tracker {
             smoother: None,
             previous: None,
             since_verify: 0,
+            verify_interval: opts.verify_every,
             opts,
         }
     }
@@ -131,6 +143,7 @@ impl Tracker {
                 times.detect_ms += ms(t);
                 detected = true;
                 self.smoother = None;
+                self.verify_interval = self.opts.verify_every;
                 face_box.map(|b| self.model.shape_in_box(&b))
             }
         };
@@ -146,11 +159,19 @@ impl Tracker {
         let sane = plausible(&found.shape, img);
         let suspicious = found.profile_cost > self.opts.verify_above_cost
             || found.shape_cost > self.opts.verify_above_shape_cost;
-        if !detected && (!sane || suspicious || self.since_verify >= self.opts.verify_every) {
+        if !detected && (!sane || suspicious || self.since_verify >= self.verify_interval) {
             self.since_verify = 0;
             let t = Instant::now();
             let ok = sane && self.detector.verify(img, &found.shape).is_some();
             times.detect_ms += ms(t);
+            // A track that keeps passing is checked less often (the check was a quarter of
+            // franck's tracking time); a suspicious cost is checked at once whatever the interval.
+            self.verify_interval = if ok && !suspicious {
+                (2 * self.verify_interval)
+                    .min(self.opts.verify_backoff.max(1) * self.opts.verify_every)
+            } else {
+                self.opts.verify_every
+            };
             if !ok {
                 // Lost: re-detect on this same frame rather than drift.
                 let t = Instant::now();
