@@ -602,6 +602,14 @@ fn teaching_views_step_the_search_morph_the_shape_and_show_the_rank_cut() {
         h.state().rms_readout().is_some(),
         "no fit with the new bases"
     );
+    // Texture: the frame's expression ratio pictures are made in the background, then shown.
+    h.state_mut().teach.tab = Tab::Texture;
+    h.step();
+    step_while(&mut h, 30, "the ratio pictures never came", |a| {
+        a.teach.texture_pending()
+    });
+    h.step();
+    assert_eq!(h.get_all_by_label("neutral (the clip's)").count(), 1);
 }
 
 #[test]

@@ -56,10 +56,16 @@ pub struct Teach {
     build_count: usize,
     /// (clip, frame, frames gathered) the texture pictures belong to, and the pictures.
     ratio: Option<([usize; 3], TexturePictures)>,
+    /// The pictures being made in the background (a few ms, too long for a UI frame), and for
+    /// which key; till they come the tab shows the last ones.
+    ratio_task: Option<([usize; 3], RatioTask)>,
 }
 
 /// The teaching view's texture pictures (neutral, current, ratio, result), or why there are none.
 type TexturePictures = Result<Vec<egui::TextureHandle>, String>;
+
+/// Makes the four pictures' images.
+type RatioTask = Task<(), Result<[image::RgbImage; 4], String>>;
 
 impl Default for Teach {
     fn default() -> Self {
@@ -80,6 +86,7 @@ impl Default for Teach {
             builds: [None, None],
             build_count: 0,
             ratio: None,
+            ratio_task: None,
         }
     }
 }
@@ -160,47 +167,80 @@ impl Teach {
                     Tab::Asm => self.asm_ui(ui, clip, clip_id, current),
                     Tab::Modes => self.modes_ui(ui),
                     Tab::Nrsfm => chosen = self.nrsfm_ui(ui, clip, wake),
-                    Tab::Texture => self.texture_ui(ui, clip, clip_id, current),
+                    Tab::Texture => self.texture_ui(ui, clip, clip_id, current, wake),
                 }
             });
         self.open = open;
         chosen
     }
 
+    /// Whether the Texture tab's pictures are still being made.
+    pub fn texture_pending(&self) -> bool {
+        self.ratio_task.is_some()
+    }
+
     /// The expression ratio image of frame `current`: neutral, current, ratio, result.
-    fn texture_ui(&mut self, ui: &mut egui::Ui, clip: &Clip, clip_id: usize, current: usize) {
+    fn texture_ui(
+        &mut self,
+        ui: &mut egui::Ui,
+        clip: &Clip,
+        clip_id: usize,
+        current: usize,
+        wake: &Wake,
+    ) {
         let Some(images) = &clip.texture else {
             ui.label("the clip texture is gathered as the clip is tracked: no frame yet");
             return;
         };
         let key = [clip_id, current, images.frames];
-        if self.ratio.as_ref().is_none_or(|(k, _)| *k != key) {
+        let shown = self.ratio.as_ref().is_some_and(|(k, _)| *k == key);
+        let making = self.ratio_task.as_ref().is_some_and(|(k, _)| *k == key);
+        if !shown && !making {
             let fit = clip.outcome(current).and_then(|o| o.fit.as_ref());
-            let made = match (fit, clip.images.get(current)) {
+            match (fit, clip.images.get(current)) {
                 (Some(fit), Some(image)) => {
-                    let camera = clip.camera();
-                    texture::frame_atlas(&images.layout, &image.full, fit, &camera)
-                        .and_then(|seen| {
-                            texture::expression_ratio(&images.clip, &images.neutral, &seen)
-                        })
-                        .map(|r| {
-                            [&images.neutral, &r.current, &r.ratio, &r.textured]
-                                .into_iter()
-                                .enumerate()
-                                .map(|(i, img)| {
-                                    ui.ctx().load_texture(
-                                        format!("teaching texture {i}"),
-                                        super::video_panel::color_image(img),
-                                        egui::TextureOptions::LINEAR,
-                                    )
-                                })
-                                .collect()
-                        })
-                        .map_err(|e| e.to_string())
+                    let (images, frame) = (images.clone(), image.full.clone());
+                    let (fit, camera) = (fit.clone(), clip.camera());
+                    let task = Task::spawn("teaching ratio image", wake.clone(), move |_| {
+                        texture::frame_atlas(&images.layout, &frame, &fit, &camera)
+                            .and_then(|seen| {
+                                texture::expression_ratio(&images.clip, &images.neutral, &seen)
+                            })
+                            .map(|r| [images.neutral.clone(), r.current, r.ratio, r.textured])
+                            .map_err(|e| e.to_string())
+                    });
+                    self.ratio_task = Some((key, task));
                 }
-                _ => Err("no 3D fit on this frame (or its image is being decoded)".into()),
-            };
-            self.ratio = Some((key, made));
+                _ => {
+                    self.ratio_task = None;
+                    let why = "no 3D fit on this frame (or its image is being decoded)";
+                    self.ratio = Some((key, Err(why.into())));
+                }
+            }
+        }
+        if let Some((k, task)) = self.ratio_task.as_mut() {
+            task.poll();
+            if task.finished() {
+                let k = *k;
+                let made = task
+                    .take_result()
+                    .unwrap_or_else(|| Err("no ratio image".into()))
+                    .and_then(|r| r);
+                self.ratio_task = None;
+                let pictures = made.map(|imgs| {
+                    imgs.iter()
+                        .enumerate()
+                        .map(|(i, img)| {
+                            ui.ctx().load_texture(
+                                format!("teaching texture {i}"),
+                                super::video_panel::color_image(img),
+                                egui::TextureOptions::LINEAR,
+                            )
+                        })
+                        .collect()
+                });
+                self.ratio = Some((k, pictures));
+            }
         }
         ui.label(format!(
             "Liu, Shan & Zhang's expression ratio image over the clip texture ({} frames \
