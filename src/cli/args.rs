@@ -80,11 +80,11 @@ pub struct TrackerArgs {
     /// One-Euro smoothing: how fast the cutoff rises with speed, per px/s.
     #[arg(long, default_value_t = OneEuroParams::default().beta)]
     pub smooth_beta: f32,
-    /// Check the track with the face detector every N frames after a detection, up to 4 N
-    /// apart while the checks pass.
+    /// Check the track with the face detector every N frames after a detection, the interval
+    /// doubling while the checks pass, up to N × `--verify-backoff`.
     #[arg(long, default_value_t = 5)]
     pub verify_every: usize,
-    /// How many times that the interval may grow to while the checks pass (1: fixed).
+    /// How many times `--verify-every` the interval may grow to while the checks pass (1: fixed).
     #[arg(long, default_value_t = TrackerOptions::default().verify_backoff)]
     pub verify_backoff: usize,
     #[command(flatten)]
@@ -115,7 +115,7 @@ impl TrackerArgs {
             p.beta = self.smooth_beta;
         }
         opts.verify_every = self.verify_every.max(1);
-        opts.verify_backoff = self.verify_backoff.max(1);
+        opts.verify_backoff = self.verify_backoff;
         Ok(Tracker::new(self.asm.load()?, opts))
     }
 }

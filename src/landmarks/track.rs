@@ -22,9 +22,9 @@ pub struct TrackerOptions {
     /// `verify_backoff` times this.
     pub verify_every: usize,
     /// How far the periodic check's interval grows while the track keeps passing it (1: fixed).
-    /// At 4, franck tracks at 856 frames/s instead of 589, the same track (`eval-track`); a face
-    /// that vanishes without the search's cost rising is then reported for up to 4 x
-    /// `verify_every` frames (`--verify-backoff 1` for the fixed interval).
+    /// At 4, franck.mp4 tracks at 741-788 frames/s instead of 498-575, the same track
+    /// (`eval-track`); a face that vanishes without the search's cost rising is then reported
+    /// for up to 4 x `verify_every` frames (`--verify-backoff 1` for the fixed interval).
     pub verify_backoff: usize,
     /// Verify at once when the fit's profile cost exceeds this (a converged face is at about
     /// 1.4, 2.0 for the worst 5 %; a search on background at about 2.5).
