@@ -187,9 +187,10 @@ fn search_converges_on_a_moved_mean_face_from_a_displaced_start() {
 
 /// The mean face on the shipped 3D head, turned by `yaw_deg` (the synthetic clip's renderer,
 /// no expression), searched from the mean shape in the landmarks' box: the NME per mode.
-/// The bound on the NME at ±40° yaw. Measured with the shipped model: 4.25 % at +40°, 3.37 % at
-/// −40° (with the trees 4.16 %, 3.40 %); the far contour is hidden there, and the truth keeps its
-/// 3D point where the 300-W annotation (and so the model) puts it on the silhouette.
+/// The bound on the NME at ±40° yaw. Measured with the shipped model: 4.37 % at +40°, 3.46 % at
+/// −40° (with the trees 4.27 %, 3.21 %; before the turned training faces 4.25 %, 3.37 %); the far
+/// contour is hidden there, and the truth keeps its 3D point where the 300-W annotation (and so
+/// the model) puts it on the silhouette.
 const BOUND40: f32 = 0.05;
 
 fn turned_mean_face_nme(yaw_deg: f32, opts: &SearchOptions) -> f32 {
@@ -225,5 +226,125 @@ fn the_shipped_model_finds_a_face_turned_40_degrees_either_way() {
             100.0 * trees
         );
         assert!(cascade < BOUND40 && trees < BOUND40, "yaw {yaw}°");
+    }
+}
+
+// Faces turned in 3D, the training faces of `turn-faces`.
+
+use facetrace::landmarks::asm::turn::{fitted_yaw_deg, turn, TurnOptions};
+
+fn rms_px(a: &Shape, b: &Shape) -> f32 {
+    let s: f32 = (0..N_POINTS).map(|i| (a[i] - b[i]).length_squared()).sum();
+    (s / N_POINTS as f32).sqrt()
+}
+
+#[test]
+fn a_face_turned_to_its_own_yaw_comes_back_as_it_was() {
+    let model = facetrace::face3d::default_model();
+    let (img, shape) = facetrace::eval::meanface::embedded();
+    let yaw = fitted_yaw_deg(&model, img.dimensions(), &shape).unwrap();
+    let same = turn(&model, &img, &shape, yaw, &TurnOptions::default())
+        .unwrap()
+        .unwrap();
+    // The landmarks are the 3D fit's, so they sit within its residual of the annotation.
+    let moved = rms_px(&same.shape, &shape);
+    assert!(moved < 2.0, "landmarks moved {moved} px RMS");
+    assert!(!same.slid.iter().any(|&s| s), "{:?}", same.slid);
+    let diff = mean_abs_diff(&same.image, &img);
+    assert!(
+        diff < 6.0,
+        "picture changed by {diff} grey levels on average"
+    );
+}
+
+fn mean_abs_diff(a: &image::RgbImage, b: &image::RgbImage) -> f32 {
+    let s: u64 = a
+        .as_raw()
+        .iter()
+        .zip(b.as_raw())
+        .map(|(&x, &y)| x.abs_diff(y) as u64)
+        .sum();
+    s as f32 / a.as_raw().len() as f32
+}
+
+#[test]
+fn a_turn_hides_the_far_contour_on_the_silhouette_and_moves_the_surroundings_smoothly() {
+    let model = facetrace::face3d::default_model();
+    let (img, shape) = facetrace::eval::meanface::embedded();
+    let opts = TurnOptions::default();
+    for yaw in [35.0f32, -35.0] {
+        let t = turn(&model, &img, &shape, yaw, &opts).unwrap().unwrap();
+        assert!(t.shape.is_finite());
+        let slid: Vec<usize> = (0..N_POINTS).filter(|&i| t.slid[i]).collect();
+        // Only jaw points slide, and only on one side: the one turned away.
+        assert!(slid.len() >= 2, "yaw {yaw}: slid {slid:?}");
+        assert!(
+            slid.iter().all(|&i| i < 8) || slid.iter().all(|&i| (9..=16).contains(&i)),
+            "yaw {yaw}: slid {slid:?}"
+        );
+        // A point that slid lies nearer the nose (in x) than the jaw point next to it further out.
+        let nose = t.shape[30].x;
+        for &i in &slid {
+            let outer = if i < 8 {
+                i.saturating_sub(1)
+            } else {
+                (i + 1).min(16)
+            };
+            if outer != i && !t.slid[outer] {
+                assert!((t.shape[i].x - nose).abs() <= (t.shape[outer].x - nose).abs() + 1.0);
+            }
+        }
+        // The picture's corners, far from the face, are the photo's.
+        for (x, y) in [(0, 0), (255, 0), (0, 255), (255, 255)] {
+            let (a, b) = (t.image.get_pixel(x, y).0, img.get_pixel(x, y).0);
+            assert!(
+                (0..3).all(|c| a[c].abs_diff(b[c]) <= 12),
+                "yaw {yaw}: corner ({x}, {y}) {a:?} against {b:?}"
+            );
+        }
+    }
+    // Too far from the photo's own yaw: not made.
+    assert!(turn(&model, &img, &shape, 70.0, &opts).unwrap().is_none());
+}
+
+/// The NME of the shipped model on the embedded mean face turned by [`turn`] to `yaw_deg`,
+/// searched from the mean shape in the turned landmarks' box; the truth's contour follows
+/// 300-W's convention (on the silhouette where the turn hides it).
+fn mean_face_turned_in_3d_nme(yaw_deg: f32, opts: &SearchOptions) -> f32 {
+    let model3d = facetrace::face3d::default_model();
+    let (img, shape) = facetrace::eval::meanface::embedded();
+    let opts3d = TurnOptions {
+        max_turn_deg: 45.0,
+        ..TurnOptions::default()
+    };
+    let t = turn(&model3d, &img, &shape, yaw_deg, &opts3d)
+        .unwrap()
+        .unwrap();
+    let gray = GrayImage::from_luma8(&image::DynamicImage::ImageRgb8(t.image).to_luma8());
+    let model = AsmModel::default_model();
+    let (min, max) = t.shape.bbox();
+    let init = model.shape_in_bbox(min, max);
+    nme(&search(&model, &gray, &init, opts).shape, &t.shape)
+}
+
+/// The bound at ±40°. Measured with the shipped model (trained with faces turned to 30° by
+/// `turn-faces`; the mean face is not among them): 2.86 % at +40°, 2.76 % at −40° (with the trees
+/// 2.93 %, 2.47 %); the model trained on the 300-W photos alone: 6.62 %, 4.84 % (6.15 %, 5.38 %).
+const BOUND_TURNED_IN_3D: f32 = 0.04;
+
+#[test]
+fn the_shipped_model_finds_the_mean_face_turned_in_3d_to_40_degrees_either_way() {
+    for yaw in [40.0, -40.0] {
+        let cascade = mean_face_turned_in_3d_nme(yaw, &SearchOptions::default());
+        let trees = mean_face_turned_in_3d_nme(yaw, &SearchOptions::trees());
+        eprintln!(
+            "yaw {yaw}°: NME {:.2} % (with the trees: {:.2} %)",
+            100.0 * cascade,
+            100.0 * trees
+        );
+        assert!(
+            cascade < BOUND_TURNED_IN_3D && trees < BOUND_TURNED_IN_3D,
+            "yaw {yaw}°"
+        );
     }
 }

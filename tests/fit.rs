@@ -3,7 +3,7 @@
 
 use facetrace::camera::Camera;
 use facetrace::face3d::{FaceModel3d, Shape3};
-use facetrace::fit::{self, FitOptions, FrameFit};
+use facetrace::fit::{self, ContourRule, FitOptions, FrameFit};
 use facetrace::pose::Pose;
 use facetrace::shape::{Shape, N_POINTS};
 use facetrace::Error;
@@ -123,6 +123,15 @@ fn add_noise(shape: &Shape, sigma: f64, rng: &mut Rng) -> Shape {
 }
 
 /// The angle of `R_trueᵀ R_est` in degrees (DESIGN.md §3 pose error).
+/// The fit for shapes projected from the model itself: their contour points are fixed on the
+/// face, not on its silhouette.
+fn fixed_contour() -> FitOptions {
+    FitOptions {
+        contour: ContourRule::Fixed,
+        ..FitOptions::default()
+    }
+}
+
 fn rotation_error_deg(a: &Pose, b: &Pose) -> f64 {
     let d: DMat3 = a.rotation_d().transpose() * b.rotation_d();
     let c = ((d.x_axis.x + d.y_axis.y + d.z_axis.z - 1.0) * 0.5).clamp(-1.0, 1.0);
@@ -180,8 +189,7 @@ fn noise_free_shape_is_recovered_exactly() {
             let coeffs = draw_coeffs(&model, k, &mut rng);
             let shape = render(&model, truth, &coeffs);
             let f =
-                fit::pose_and_coeffs(&model, &camera(), &shape, k, &FitOptions::default(), None)
-                    .unwrap();
+                fit::pose_and_coeffs(&model, &camera(), &shape, k, &fixed_contour(), None).unwrap();
             assert!(f.converged && !f.warm_started);
             let rot = rotation_error_deg(truth, &f.pose);
             assert!(rot < 0.1, "case {case}, k {k}: rotation error {rot}°");
@@ -227,8 +235,7 @@ fn error_grows_with_noise_and_stays_bounded() {
             let coeffs = draw_coeffs(&model, k, &mut rng);
             let shape = add_noise(&render(&model, &truth, &coeffs), sigma, &mut noise_rng);
             let f =
-                fit::pose_and_coeffs(&model, &camera(), &shape, k, &FitOptions::default(), None)
-                    .unwrap();
+                fit::pose_and_coeffs(&model, &camera(), &shape, k, &fixed_contour(), None).unwrap();
             rot += rotation_error_deg(&truth, &f.pose) / frames as f64;
             rms += f.rms_px as f64 / frames as f64;
         }

@@ -3,7 +3,7 @@
 //! flattens the groups it takes, so one flag means one thing everywhere.
 
 use facetrace::face3d::FaceModel3d;
-use facetrace::fit::FitOptions;
+use facetrace::fit::{ContourRule, FitOptions};
 use facetrace::landmarks::asm::AsmModel;
 use facetrace::landmarks::track::{OneEuroParams, Tracker, TrackerOptions};
 use facetrace::pipeline::FitStage;
@@ -35,6 +35,27 @@ pub struct FitArgs {
     /// Focal length in pixels (default: a 60° horizontal field of view).
     #[arg(long)]
     pub focal: Option<f32>,
+    /// The jaw contour's points: `silhouette`, where 300-W and the trackers trained on it put
+    /// them (those the head turns away from the camera are left out of the fit); `fixed`, points
+    /// fixed on the face like the others (the paper's fit).
+    #[arg(long, value_enum, default_value = "silhouette")]
+    pub fit_contour: FitContour,
+}
+
+#[derive(Clone, Copy, Debug, Default, clap::ValueEnum)]
+pub enum FitContour {
+    #[default]
+    Silhouette,
+    Fixed,
+}
+
+impl From<FitContour> for ContourRule {
+    fn from(c: FitContour) -> ContourRule {
+        match c {
+            FitContour::Silhouette => ContourRule::Silhouette,
+            FitContour::Fixed => ContourRule::Fixed,
+        }
+    }
 }
 
 impl FitArgs {
@@ -43,6 +64,7 @@ impl FitArgs {
         model.check_k(k)?;
         let options = FitOptions {
             lambda: self.lambda,
+            contour: self.fit_contour.into(),
             ..FitOptions::default()
         };
         Ok(FitStage::new(model, k, options, self.focal))

@@ -8,7 +8,7 @@ use facetrace::bases::Recipe;
 use facetrace::eval::ict::{self, IctModel, Projection, SequenceConfig};
 use facetrace::eval::metrics;
 use facetrace::face3d::FaceModel3d;
-use facetrace::fit::{self, FitOptions};
+use facetrace::fit::{self, ContourRule, FitOptions};
 use glam::Mat3;
 use std::path::PathBuf;
 
@@ -282,8 +282,10 @@ fn score(
     seqs: &[ict::Sequence],
     per_seq: &[(&FaceModel3d, Mat3)],
 ) -> anyhow::Result<Row> {
+    // ICT's landmarks are a scan's vertices, fixed on the face: its contour does not slide.
     let opts = FitOptions {
         lambda,
+        contour: ContourRule::Fixed,
         ..FitOptions::default()
     };
     let mut pose_errs = Vec::new();

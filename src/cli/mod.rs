@@ -28,6 +28,7 @@ mod rms_vs_k;
 mod synth;
 mod track;
 mod train_asm;
+mod turn_faces;
 mod video_info;
 
 #[derive(Parser)]
@@ -59,6 +60,8 @@ pub enum Command {
     BuildMeanFace(build_mean_face::Args),
     /// Train the Active Shape Model on folders of annotated faces (.pts + image).
     TrainAsm(train_asm::Args),
+    /// Turn annotated faces in 3D to larger yaws (training faces for `train-asm`, as 300W-LP).
+    TurnFaces(turn_faces::Args),
     /// Find the 68 landmarks in one image.
     Landmarks(landmarks::Args),
     /// Track the 68 landmarks through a video or a live camera (and fit the 3D face with --k),
@@ -125,6 +128,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Gui(a) => gui::run(a),
         Command::BuildMeanFace(a) => build_mean_face::run(a),
         Command::TrainAsm(a) => train_asm::run(a),
+        Command::TurnFaces(a) => turn_faces::run(a),
         Command::Landmarks(a) => landmarks::run(a),
         Command::EvalLandmarks(a) => eval_landmarks::run(a),
         Command::Track(a) => track::run(a),

@@ -3,7 +3,7 @@
 //! per k), the mean per k, and a held-out error: the fit on 58 points, the error on the 10 left
 //! out ([`facetrace::eval::metrics::HELDOUT_POINTS`]), which tells a better face from mere overfitting.
 
-use super::args::{ModelArgs, TrackerArgs};
+use super::args::{FitContour, ModelArgs, TrackerArgs};
 use anyhow::{bail, Context};
 use facetrace::bases::Recipe;
 use facetrace::camera::Camera;
@@ -36,6 +36,12 @@ pub struct Args {
     /// Tikhonov weights λ (px²), comma-separated; 0 is the paper's fit.
     #[arg(long, value_delimiter = ',', default_value = "0")]
     pub lambda: Vec<f32>,
+    /// The jaw contour's points: `fixed` (the paper's fit, and this figure's) or `silhouette`
+    /// (those the head turns away are left out of the fit, as `track` does by default). Fixed by
+    /// default here: bases factorised from a track learn its contour's slide as a deformation,
+    /// and two of the held-out points are on the contour.
+    #[arg(long, value_enum, default_value = "fixed")]
+    pub fit_contour: FitContour,
     #[command(flatten)]
     pub model: ModelArgs,
     /// Factorise the model (NRSfM by --train-method, max k bases) from this 2D track instead
@@ -123,7 +129,14 @@ pub fn run(args: Args) -> anyhow::Result<()> {
     };
     let m = ks.iter().copied().max().unwrap_or(0);
     let model = load_model(&args, m, &camera)?;
-    let runs = fit_all(&model, &camera, &track.shapes, ks, lambdas)?;
+    let runs = fit_all(
+        &model,
+        &camera,
+        &track.shapes,
+        ks,
+        lambdas,
+        args.fit_contour,
+    )?;
     if let Some(path) = &args.out_csv {
         std::fs::write(path, csv(&track, &runs, lambdas.len() > 1))
             .with_context(|| format!("writing {}", path.display()))?;
@@ -269,6 +282,7 @@ fn fit_all(
     shapes: &[Option<Shape>],
     ks: &[usize],
     lambdas: &[f32],
+    contour: FitContour,
 ) -> anyhow::Result<Vec<Run>> {
     let eval_mask = facetrace::eval::metrics::heldout_eval_mask();
     let mut runs = Vec::new();
@@ -276,6 +290,7 @@ fn fit_all(
         for &k in ks {
             let opts = FitOptions {
                 lambda,
+                contour: contour.into(),
                 ..FitOptions::default()
             };
             let all = fit::sequence(model, camera, shapes, k, &opts)?;

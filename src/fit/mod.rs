@@ -21,7 +21,7 @@ use crate::error::{Error, Result};
 use crate::face3d::{FaceModel3d, Shape3};
 use crate::pose::{rotation, Pose};
 use crate::shape::{Shape, N_POINTS};
-use glam::{DVec3, Vec2};
+use glam::{DMat3, DVec3, Vec2};
 use lm::levenberg_marquardt;
 use problem::{validate, Problem, Rotations};
 use std::time::Instant;
@@ -45,6 +45,24 @@ pub struct FitOptions {
     pub tol: f64,
     /// The points to fit on (`None`: all 68), e.g. [`crate::eval::metrics::heldout_fit_mask`].
     pub mask: Option<[bool; N_POINTS]>,
+    /// How the jaw contour's points are read.
+    pub contour: ContourRule,
+}
+
+/// What the jaw contour's points (0–16) stand for.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum ContourRule {
+    /// Points fixed on the face, like every other landmark: the paper's fit, and right for
+    /// markers or a scan's vertices (ICT's truth, the synthetic head's).
+    Fixed,
+    /// As 300-W annotates them, and so as every tracker trained on it finds them: on the face's
+    /// silhouette. A contour point the head turns away from the camera has slid off its place on
+    /// the face onto the cheek's outline; fitted as a fixed point it drags the pose toward the
+    /// far side. Such points are left out: after a first fit on all points, those that the
+    /// fitted pose turns away (see [`turned_away_contour`]) are dropped and the fit is rerun
+    /// from where it ended.
+    #[default]
+    Silhouette,
 }
 
 impl Default for FitOptions {
@@ -54,6 +72,7 @@ impl Default for FitOptions {
             max_iters: 50,
             tol: 1e-6,
             mask: None,
+            contour: ContourRule::default(),
         }
     }
 }
@@ -157,17 +176,36 @@ pub fn pose_and_coeffs(
         }
         _ => levenberg_marquardt(&problem, problem.initial_params()?, opts).map(|s| (s, false)),
     };
-    let (s, warm_started) = solved?;
+    let (mut s, warm_started) = solved?;
+    let mut problem = problem;
+    if opts.contour == ContourRule::Silhouette {
+        let (r, t) = pose_of(&s.theta);
+        let shape3 = model.shape(&coeffs_of(&s.theta, k));
+        let away = turned_away_contour(&shape3, &r, t);
+        let used = opts.mask.unwrap_or([true; N_POINTS]);
+        if (0..N_POINTS).any(|i| away[i] && used[i]) {
+            let kept = FitOptions {
+                mask: Some(std::array::from_fn(|i| used[i] && !away[i])),
+                ..*opts
+            };
+            let refit = Problem::new(model, camera, shape2d, k, &kept)?;
+            if let Ok(s2) = levenberg_marquardt(&refit, s.theta, &kept) {
+                s = lm::Solved {
+                    iterations: s.iterations + s2.iterations,
+                    ..s2
+                };
+                problem = refit;
+            }
+        }
+    }
     let reproj = problem
         .reprojection_cost(&s.theta)
         .ok_or_else(|| Error::Numeric {
             stage: "fit",
             msg: "the fitted face is not in front of the camera".into(),
         })?;
-    let theta = &s.theta[..6 + k];
-    let r = rotation(theta[0], theta[1], theta[2]);
-    let t = DVec3::new(theta[3], theta[4], theta[5]);
-    let coeffs: Vec<f32> = theta[6..].iter().map(|p| *p as f32).collect();
+    let (r, t) = pose_of(&s.theta);
+    let coeffs = coeffs_of(&s.theta, k);
     Ok(FrameFit {
         pose: Pose::from_rotation(r, t),
         landmarks3d: model.shape(&coeffs),
@@ -178,6 +216,46 @@ pub fn pose_and_coeffs(
         warm_started,
         micros: start.elapsed().as_secs_f32() * 1e6,
     })
+}
+
+fn pose_of(theta: &[f64]) -> (DMat3, DVec3) {
+    (
+        rotation(theta[0], theta[1], theta[2]),
+        DVec3::new(theta[3], theta[4], theta[5]),
+    )
+}
+
+fn coeffs_of(theta: &[f64], k: usize) -> Vec<f32> {
+    theta[6..6 + k].iter().map(|p| *p as f32).collect()
+}
+
+/// How far past facing the camera edge-on (degrees) a contour point must be turned before it
+/// counts as slid onto the silhouette: a point seen at a grazing angle is still about where the
+/// annotators put it.
+const CONTOUR_MARGIN_DEG: f64 = 10.0;
+
+/// The jaw points (0–16) of `shape3` (model space) that the pose `r`, `t` turns away from the
+/// camera: a contour point's outward direction is taken as horizontal in the face, from the
+/// face's midline at the depth of the two ends of the jaw (0 and 16, which 300-W puts on the
+/// frontal silhouette, so they face sideways); a point is turned away once that direction, in
+/// the camera frame, faces the camera less than [`CONTOUR_MARGIN_DEG`] past edge-on, or for a
+/// point about edge-on on the unturned face already (the ends of the jaw), once the turn has
+/// taken it that much further.
+pub fn turned_away_contour(shape3: &Shape3, r: &DMat3, t: DVec3) -> [bool; N_POINTS] {
+    let p = |i: usize| shape3[i].as_dvec3();
+    let mid_x = (27..=30).map(|i| p(i).x).sum::<f64>() / 4.0;
+    let ref_z = 0.5 * (p(0).z + p(16).z);
+    let grazing = CONTOUR_MARGIN_DEG.to_radians().sin();
+    let mut away = [false; N_POINTS];
+    for (i, a) in away.iter_mut().enumerate().take(17) {
+        let q = p(i);
+        let out = DVec3::new(q.x - mid_x, 0.0, q.z - ref_z).normalize_or_zero();
+        let facing = -(*r * out).dot((*r * q + t).normalize_or_zero());
+        // Unturned, as seen from the same place: up close the camera sees less of the sides.
+        let frontal = -out.dot((q + t).normalize_or_zero());
+        *a = facing < grazing.min(frontal - grazing);
+    }
+    away
 }
 
 /// The reprojection residuals `projection − observation`, interleaved `(u₀, v₀, u₁, v₁, ..)` over

@@ -121,6 +121,18 @@ impl Canvas {
         }
     }
 
+    /// The depth (cm) of the nearest surface drawn at output pixel position `p` (0-based
+    /// pixel centres), from the sample under it; None where nothing was drawn or outside.
+    pub fn depth_at(&self, p: Vec2) -> Option<f32> {
+        let f = self.factor as f32;
+        let (x, y) = ((p.x + 0.5) * f, (p.y + 0.5) * f);
+        if !(x >= 0.0 && y >= 0.0 && x < self.width as f32 && y < self.height as f32) {
+            return None;
+        }
+        let d = self.depth[y as usize * self.width as usize + x as usize];
+        d.is_finite().then_some(d)
+    }
+
     /// The picture at output size over `background` (of that size): each pixel the mean of
     /// its samples.
     pub fn finish(&self, background: &RgbImage) -> RgbImage {

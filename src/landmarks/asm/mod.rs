@@ -10,6 +10,7 @@ pub mod shape_model;
 pub mod trace;
 pub mod train;
 pub mod trees;
+pub mod turn;
 
 pub use search::{search, search_traced, SearchOptions, SearchResult};
 pub use shape_model::{ShapeModel, Similarity};
