@@ -58,9 +58,9 @@ pub enum ContourRule {
     /// As 300-W annotates them, and so as every tracker trained on it finds them: on the face's
     /// silhouette. A contour point the head turns away from the camera has slid off its place on
     /// the face onto the cheek's outline; fitted as a fixed point it drags the pose toward the
-    /// far side. Such points are left out: after a first fit on all points, those that the
-    /// fitted pose turns away (see [`turned_away_contour`]) are dropped and the fit is rerun
-    /// from where it ended.
+    /// far side. Such points are left out: the fit solves without those the start's pose turns
+    /// away (see [`turned_away_contour`]; none for a cold start) and solves again, from where it
+    /// ended, when its own pose turns away others.
     #[default]
     Silhouette,
 }
@@ -158,7 +158,6 @@ pub fn pose_and_coeffs(
     warm: Option<&FrameFit>,
 ) -> Result<FrameFit> {
     let start = Instant::now();
-    let problem = Problem::new(model, camera, shape2d, k, opts)?;
     let warm_theta = warm.map(|w| {
         let mut theta = [0.0; MAX_P];
         for (a, v) in w.params().into_iter().take(6 + k).enumerate() {
@@ -166,36 +165,46 @@ pub fn pose_and_coeffs(
         }
         theta
     });
+    // With the silhouette rule the points to fit depend on the pose: a warm start takes the
+    // previous pose's, a cold one all points; the solve is rerun only when its own pose leaves
+    // out other points.
+    let used = opts.mask.unwrap_or([true; N_POINTS]);
+    let fitted_at = |theta: &[f64; MAX_P]| -> [bool; N_POINTS] {
+        if opts.contour == ContourRule::Fixed {
+            return used;
+        }
+        let (r, t) = pose_of(theta);
+        let away = turned_away_contour(&model.shape(&coeffs_of(theta, k)), &r, t);
+        std::array::from_fn(|i| used[i] && !away[i])
+    };
+    let with_mask = |mask: [bool; N_POINTS]| FitOptions {
+        mask: Some(mask),
+        ..*opts
+    };
+    let mask = warm_theta.as_ref().map_or(used, fitted_at);
+    let mut problem = Problem::new(model, camera, shape2d, k, &with_mask(mask))?;
+    let cold = |problem: &Problem| {
+        levenberg_marquardt(problem, problem.initial_params()?, opts).map(|s| (s, false))
+    };
     let solved = match warm_theta {
         Some(theta) if problem.cost(&theta).is_some() => {
             match levenberg_marquardt(&problem, theta, opts) {
                 Ok(s) => Ok((s, true)),
-                Err(_) => levenberg_marquardt(&problem, problem.initial_params()?, opts)
-                    .map(|s| (s, false)),
+                Err(_) => cold(&problem),
             }
         }
-        _ => levenberg_marquardt(&problem, problem.initial_params()?, opts).map(|s| (s, false)),
+        _ => cold(&problem),
     };
     let (mut s, warm_started) = solved?;
-    let mut problem = problem;
-    if opts.contour == ContourRule::Silhouette {
-        let (r, t) = pose_of(&s.theta);
-        let shape3 = model.shape(&coeffs_of(&s.theta, k));
-        let away = turned_away_contour(&shape3, &r, t);
-        let used = opts.mask.unwrap_or([true; N_POINTS]);
-        if (0..N_POINTS).any(|i| away[i] && used[i]) {
-            let kept = FitOptions {
-                mask: Some(std::array::from_fn(|i| used[i] && !away[i])),
-                ..*opts
+    let settled = fitted_at(&s.theta);
+    if settled != mask {
+        let refit = Problem::new(model, camera, shape2d, k, &with_mask(settled))?;
+        if let Ok(s2) = levenberg_marquardt(&refit, s.theta, opts) {
+            s = lm::Solved {
+                iterations: s.iterations + s2.iterations,
+                ..s2
             };
-            let refit = Problem::new(model, camera, shape2d, k, &kept)?;
-            if let Ok(s2) = levenberg_marquardt(&refit, s.theta, &kept) {
-                s = lm::Solved {
-                    iterations: s.iterations + s2.iterations,
-                    ..s2
-                };
-                problem = refit;
-            }
+            problem = refit;
         }
     }
     let reproj = problem
