@@ -27,6 +27,9 @@ pub struct Args {
 const LEAST_TURN_DEG: f32 = 5.0;
 
 pub fn run(a: Args) -> anyhow::Result<()> {
+    if let Some(y) = a.yaws.iter().find(|y| y.is_nan() || y.abs() > 80.0) {
+        anyhow::bail!("--yaws {y}: each yaw must be a number of degrees within ±80");
+    }
     let faces = list_faces(&a.dirs)?;
     std::fs::create_dir_all(&a.out)
         .map_err(|e| anyhow::anyhow!("{}: cannot create the folder: {e}", a.out.display()))?;
