@@ -215,23 +215,28 @@ fn turned_mean_face_nme(yaw_deg: f32, opts: &SearchOptions) -> f32 {
     nme(&search(&model, &frame.gray(), &init, opts).shape, &want)
 }
 
-#[test]
-fn the_shipped_model_finds_a_face_turned_40_degrees_either_way() {
+/// Asserts `nme_at(yaw, mode)` under `bound` at ±40° for the cascade and with the trees.
+fn found_at_40_degrees_either_way(nme_at: fn(f32, &SearchOptions) -> f32, bound: f32) {
     for yaw in [40.0, -40.0] {
-        let cascade = turned_mean_face_nme(yaw, &SearchOptions::default());
-        let trees = turned_mean_face_nme(yaw, &SearchOptions::trees());
+        let cascade = nme_at(yaw, &SearchOptions::default());
+        let trees = nme_at(yaw, &SearchOptions::trees());
         eprintln!(
             "yaw {yaw}°: NME {:.2} % (with the trees: {:.2} %)",
             100.0 * cascade,
             100.0 * trees
         );
-        assert!(cascade < BOUND40 && trees < BOUND40, "yaw {yaw}°");
+        assert!(cascade < bound && trees < bound, "yaw {yaw}°");
     }
+}
+
+#[test]
+fn the_shipped_model_finds_a_face_turned_40_degrees_either_way() {
+    found_at_40_degrees_either_way(turned_mean_face_nme, BOUND40);
 }
 
 // Faces turned in 3D, the training faces of `turn-faces`.
 
-use facetrace::landmarks::asm::turn::{fitted_yaw_deg, turn, TurnOptions};
+use facetrace::landmarks::asm::turn::{fit_photo, turn, TurnOptions};
 
 fn rms_px(a: &Shape, b: &Shape) -> f32 {
     let s: f32 = (0..N_POINTS).map(|i| (a[i] - b[i]).length_squared()).sum();
@@ -242,8 +247,9 @@ fn rms_px(a: &Shape, b: &Shape) -> f32 {
 fn a_face_turned_to_its_own_yaw_comes_back_as_it_was() {
     let model = facetrace::face3d::default_model();
     let (img, shape) = facetrace::eval::meanface::embedded();
-    let yaw = fitted_yaw_deg(&model, img.dimensions(), &shape).unwrap();
-    let same = turn(&model, &img, &shape, yaw, &TurnOptions::default())
+    let opts = TurnOptions::default();
+    let fitted = fit_photo(&model, img.dimensions(), &shape, &opts).unwrap();
+    let same = turn(&fitted, &img, &shape, fitted.yaw_deg(), &opts)
         .unwrap()
         .unwrap();
     // The landmarks are the 3D fit's, so they sit within its residual of the annotation.
@@ -272,8 +278,9 @@ fn a_turn_hides_the_far_contour_on_the_silhouette_and_moves_the_surroundings_smo
     let model = facetrace::face3d::default_model();
     let (img, shape) = facetrace::eval::meanface::embedded();
     let opts = TurnOptions::default();
+    let fitted = fit_photo(&model, img.dimensions(), &shape, &opts).unwrap();
     for yaw in [35.0f32, -35.0] {
-        let t = turn(&model, &img, &shape, yaw, &opts).unwrap().unwrap();
+        let t = turn(&fitted, &img, &shape, yaw, &opts).unwrap().unwrap();
         assert!(t.shape.is_finite());
         let slid: Vec<usize> = (0..N_POINTS).filter(|&i| t.slid[i]).collect();
         // Only jaw points slide, and only on one side: the one turned away.
@@ -304,7 +311,7 @@ fn a_turn_hides_the_far_contour_on_the_silhouette_and_moves_the_surroundings_smo
         }
     }
     // Too far from the photo's own yaw: not made.
-    assert!(turn(&model, &img, &shape, 70.0, &opts).unwrap().is_none());
+    assert!(turn(&fitted, &img, &shape, 70.0, &opts).unwrap().is_none());
 }
 
 /// The NME of the shipped model on the embedded mean face turned by [`turn`] to `yaw_deg`,
@@ -317,7 +324,8 @@ fn mean_face_turned_in_3d_nme(yaw_deg: f32, opts: &SearchOptions) -> f32 {
         max_turn_deg: 45.0,
         ..TurnOptions::default()
     };
-    let t = turn(&model3d, &img, &shape, yaw_deg, &opts3d)
+    let fitted = fit_photo(&model3d, img.dimensions(), &shape, &opts3d).unwrap();
+    let t = turn(&fitted, &img, &shape, yaw_deg, &opts3d)
         .unwrap()
         .unwrap();
     let gray = GrayImage::from_luma8(&image::DynamicImage::ImageRgb8(t.image).to_luma8());
@@ -334,17 +342,5 @@ const BOUND_TURNED_IN_3D: f32 = 0.04;
 
 #[test]
 fn the_shipped_model_finds_the_mean_face_turned_in_3d_to_40_degrees_either_way() {
-    for yaw in [40.0, -40.0] {
-        let cascade = mean_face_turned_in_3d_nme(yaw, &SearchOptions::default());
-        let trees = mean_face_turned_in_3d_nme(yaw, &SearchOptions::trees());
-        eprintln!(
-            "yaw {yaw}°: NME {:.2} % (with the trees: {:.2} %)",
-            100.0 * cascade,
-            100.0 * trees
-        );
-        assert!(
-            cascade < BOUND_TURNED_IN_3D && trees < BOUND_TURNED_IN_3D,
-            "yaw {yaw}°"
-        );
-    }
+    found_at_40_degrees_either_way(mean_face_turned_in_3d_nme, BOUND_TURNED_IN_3D);
 }

@@ -1,6 +1,6 @@
 use facetrace::face3d::FaceModel3d;
 use facetrace::landmarks::asm::train::list_faces;
-use facetrace::landmarks::asm::turn::{turn, TurnOptions};
+use facetrace::landmarks::asm::turn::{fit_photo, turn, TurnOptions};
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
@@ -70,8 +70,8 @@ fn turn_one(
     opts: &TurnOptions,
 ) -> anyhow::Result<usize> {
     let image = image::open(&face.image)?.to_rgb8();
-    let from =
-        facetrace::landmarks::asm::turn::fitted_yaw_deg(model, image.dimensions(), &face.shape)?;
+    let fitted = fit_photo(model, image.dimensions(), &face.shape, opts)?;
+    let from = fitted.yaw_deg();
     // A frontal face turns to either side, alternately.
     let side = if from.abs() >= 3.0 {
         from.signum()
@@ -91,7 +91,7 @@ fn turn_one(
         if target.abs() - from.abs() < LEAST_TURN_DEG {
             continue;
         }
-        let Some(turned) = turn(model, &image, &face.shape, target, opts)? else {
+        let Some(turned) = turn(&fitted, &image, &face.shape, target, opts)? else {
             continue;
         };
         let path = a.out.join(format!("{stem}_yaw{:+.0}.jpg", target));

@@ -27,7 +27,7 @@
 use crate::camera::Camera;
 use crate::error::{Error, Result};
 use crate::eval::synth::raster::{Canvas, Light, Material};
-use crate::face3d::FaceModel3d;
+use crate::face3d::{FaceModel3d, Shape3};
 use crate::fit::{self, ContourRule, FitOptions};
 use crate::pictures::mesh::{self, MeshOptions, N_COARSE};
 use crate::pictures::sampling::bilinear;
@@ -73,21 +73,36 @@ pub struct TurnedFace {
     pub yaw_deg: f32,
 }
 
-/// The photo's yaw (degrees) as the 3D fit reads it from the annotation.
-pub fn fitted_yaw_deg(model: &FaceModel3d, image_size: (u32, u32), shape: &Shape) -> Result<f32> {
-    Ok(
-        fit_annotation(model, image_size, shape, &TurnOptions::default())?
-            .0
-            .angles_deg[1],
-    )
+/// An annotated photo's 3D fit (step 1), made once and turned to as many yaws as wanted.
+#[derive(Clone, Debug)]
+pub struct FittedPhoto {
+    pose: Pose,
+    /// The 3D landmarks (model space) that project exactly onto the annotation.
+    shape3: Shape3,
+    camera: Camera,
+    size: (u32, u32),
 }
 
-fn fit_annotation(
+impl FittedPhoto {
+    /// The photo's yaw (degrees) as the fit reads it.
+    pub fn yaw_deg(&self) -> f32 {
+        self.pose.angles_deg[1]
+    }
+}
+
+/// Fits the 3D model to the annotation `shape` of a photo of `size` (step 1).
+///
+/// Errors: [`Error::Invalid`] for an empty photo; the fit's errors (a degenerate annotation).
+pub fn fit_photo(
     model: &FaceModel3d,
-    (w, h): (u32, u32),
+    size: (u32, u32),
     shape: &Shape,
     opts: &TurnOptions,
-) -> Result<(Pose, crate::face3d::Shape3, Camera)> {
+) -> Result<FittedPhoto> {
+    let (w, h) = size;
+    if w == 0 || h == 0 {
+        return Err(Error::Invalid("turn: empty image".into()));
+    }
     let camera = Camera::from_frame_size(w, h);
     let fit_opts = FitOptions {
         lambda: opts.lambda,
@@ -100,31 +115,45 @@ fn fit_annotation(
     // landmarks keep the annotation's detail instead of the fit's residual (px).
     let r = f.pose.rotation();
     let t = f.pose.translation_cm;
-    let exact = std::array::from_fn(|i| {
+    let shape3 = std::array::from_fn(|i| {
         let z = (r * f.landmarks3d[i] + t).z;
         r.transpose() * (camera.unproject(shape[i], z) - t)
     });
-    Ok((f.pose, exact, camera))
+    Ok(FittedPhoto {
+        pose: f.pose,
+        shape3,
+        camera,
+        size,
+    })
 }
 
-/// Turns the face of `image` (annotated by `shape`) to yaw `yaw_deg` (signed, as
-/// [`Pose::angles_deg`] reads it). None when that is more than [`TurnOptions::max_turn_deg`]
-/// from the photo's own yaw.
+/// Turns the face of `image` (annotated by `shape`, fitted as `fitted`) to yaw `yaw_deg`
+/// (signed, as [`Pose::angles_deg`] reads it). None when that is more than
+/// [`TurnOptions::max_turn_deg`] from the photo's own yaw.
 ///
-/// Errors: [`Error::Invalid`] for an empty image or a degenerate annotation; the fit's errors.
+/// Errors: [`Error::Invalid`] for an image of another size than the fitted photo's; the mesh's
+/// errors; [`Error::Numeric`] for a turned landmark that is not finite.
 pub fn turn(
-    model: &FaceModel3d,
+    fitted: &FittedPhoto,
     image: &RgbImage,
     shape: &Shape,
     yaw_deg: f32,
     opts: &TurnOptions,
 ) -> Result<Option<TurnedFace>> {
     let (w, h) = image.dimensions();
-    if w == 0 || h == 0 {
-        return Err(Error::Invalid("turn: empty image".into()));
+    if (w, h) != fitted.size {
+        return Err(Error::Invalid(format!(
+            "turn: the image is {w} x {h}, the fitted photo {} x {}",
+            fitted.size.0, fitted.size.1
+        )));
     }
-    let (pose, shape3, camera) = fit_annotation(model, (w, h), shape, opts)?;
-    let from_yaw_deg = pose.angles_deg[1];
+    let FittedPhoto {
+        pose,
+        shape3,
+        camera,
+        ..
+    } = fitted;
+    let from_yaw_deg = fitted.yaw_deg();
     let turn_deg = (yaw_deg - from_yaw_deg).abs();
     if turn_deg.is_nan() || turn_deg > opts.max_turn_deg {
         return Ok(None);
@@ -134,7 +163,7 @@ pub fn turn(
         closed_lips: true,
         ..MeshOptions::default()
     };
-    let m = mesh::build(&shape3, shape, (w, h), &mesh_opts)?;
+    let m = mesh::build(shape3, shape, (w, h), &mesh_opts)?;
     let [pitch, _, roll] = pose.angles_deg;
     let turned = Pose {
         angles_deg: [pitch, yaw_deg, roll],
@@ -143,7 +172,7 @@ pub fn turn(
     let r = turned.rotation();
     let positions: Vec<Vec3> = m.positions.iter().map(|&p| turned.apply(p)).collect();
     let normals: Vec<Vec3> = m.normals.iter().map(|&n| r * n).collect();
-    let mut canvas = Canvas::new(w, h, &camera, opts.supersample);
+    let mut canvas = Canvas::new(w, h, camera, opts.supersample);
     let unlit = Light {
         ambient: 1.0,
         diffuse: 0.0,
@@ -160,13 +189,13 @@ pub fn turn(
 
     // The landmarks and the outline (jaw, then the forehead row), where the turned face shows
     // them; a face's x axis in the image says which way "outward" is.
-    let side_of = |p: Vec3| if p.x < 0.0 { -1.0 } else { 1.0 };
     let mid_x = (27..=30).map(|i| shape3[i].x).sum::<f32>() / 4.0;
     let visible_at = |i: usize| {
         let p = m.positions[i];
         let q = positions[i];
         let px = camera.project(q);
-        let outward = camera.project(turned.apply(p + Vec3::X * side_of(p - mid_x * Vec3::X))) - px;
+        let side = if p.x < mid_x { -1.0 } else { 1.0 };
+        let outward = camera.project(turned.apply(p + side * Vec3::X)) - px;
         silhouette(&canvas, px, q.z, outward.normalize_or_zero())
     };
     let mut new_shape = Shape(std::array::from_fn(|i| camera.project(positions[i])));
@@ -175,6 +204,12 @@ pub fn turn(
         let shown = visible_at(i);
         slid[i] = shown != new_shape[i];
         new_shape.0[i] = shown;
+    }
+    if !new_shape.is_finite() {
+        return Err(Error::Numeric {
+            stage: "turn",
+            msg: "a turned landmark is not finite".into(),
+        });
     }
     let old_outline = mesh::coarse_pixels(shape, mesh_opts.forehead);
     let outline: Vec<usize> = (0..=16).chain(N_POINTS..N_COARSE).collect();
@@ -190,15 +225,8 @@ pub fn turn(
         })
         .collect();
     let background = warped_surroundings(image, &moves, 1.5 * shape.rms_radius());
-    let picture = canvas.finish(&background);
-    if !new_shape.is_finite() {
-        return Err(Error::Numeric {
-            stage: "turn",
-            msg: "a turned landmark is not finite".into(),
-        });
-    }
     Ok(Some(TurnedFace {
-        image: picture,
+        image: canvas.finish(&background),
         shape: new_shape,
         slid,
         from_yaw_deg,
