@@ -626,7 +626,7 @@ fn mp4_with_garbage_samples_keeps_every_frame_accounted_for() {
     for (k, (bytes, good)) in variants.into_iter().enumerate() {
         let p = dir.join(format!("g{k}.mp4"));
         std::fs::write(&p, &bytes).unwrap();
-        let mut src = video::open(&p).unwrap();
+        let mut src = video::open_native(&p).unwrap();
         // Every frame is handed out (whole or concealed) or reported lost (drain checks).
         let d = drain(src.as_mut());
         // Frames before the damage decode as they were.
@@ -639,7 +639,7 @@ fn mp4_with_garbage_samples_keeps_every_frame_accounted_for() {
     }
     // Random framing: the samples cannot even be split into NAL units, and every frame is lost.
     let p = dir.join("g0.mp4");
-    let d = drain(video::open(&p).unwrap().as_mut());
+    let d = drain(video::open_native(&p).unwrap().as_mut());
     assert_eq!((d.frames.len(), d.lost().len()), (0, 12));
 }
 
@@ -657,7 +657,7 @@ fn damaged_h264_samples_cost_at_most_the_frames_up_to_the_next_keyframe() {
     bytes[at[17] + 8..at[17] + n].copy_from_slice(&noise);
     let p = dir.join("damaged.mp4");
     std::fs::write(&p, &bytes).unwrap();
-    let mut src = video::open(&p).unwrap();
+    let mut src = video::open_native(&p).unwrap();
     let d = drain(src.as_mut());
     let lost = d.lost();
     assert!(lost.contains(&5), "{lost:?}");
@@ -878,6 +878,39 @@ mod with_ffmpeg {
             check_frames(std::slice::from_ref(f), f.index, 24.0, 4.0);
         }
         assert!(d.frames.len() >= 15, "{} frames", d.frames.len());
+    }
+
+    #[test]
+    fn an_mp4_goes_on_through_ffmpeg_from_the_first_frame_openh264_loses() {
+        // 24 bytes of noise in the middle of the B-frame file's frame data (in the second GOP,
+        // frames 10-19): OpenH264 conceals the damaged picture but loses B-frames predicted
+        // from it; FFmpeg conceals them too.
+        let mut bytes = std::fs::read(HIGH_MP4).unwrap();
+        let data = find(&bytes, b"mdat").unwrap() + 12;
+        let at = data + (bytes.len().min(data + 7992) - data) / 2;
+        bytes[at..at + 24].copy_from_slice(&XorShift(50).bytes(24));
+        let p = tmp("fallback").join("damaged.mp4");
+        std::fs::write(&p, &bytes).unwrap();
+        let native = drain(video::open_native(&p).unwrap().as_mut());
+        let lost = native.lost();
+        assert!(
+            lost.len() >= 3 && lost.iter().all(|i| (10..20).contains(i)),
+            "{lost:?}"
+        );
+        let mut src = video::open(&p).unwrap();
+        assert_eq!(src.info().backend, video::Backend::Native);
+        let d = drain(src.as_mut());
+        assert!(d.clean(), "{:?} {:?}", d.damage, d.end);
+        assert_eq!(src.info().backend, video::Backend::Ffmpeg);
+        // Up to the first frame lost the pictures are OpenH264's; from the next keyframe on
+        // they are whole again.
+        for (a, b) in d.frames.iter().zip(&native.frames).take(lost[0]) {
+            assert_eq!((a.index, &a.rgb), (b.index, &b.rgb));
+        }
+        check_frames(&d.frames[20..], 20, 24.0, 3.0);
+        // Seeking after the switch is FFmpeg's, onto a frame OpenH264 lost.
+        src.seek(lost[0]).unwrap();
+        assert_eq!(src.next_frame().unwrap().unwrap().index, lost[0]);
     }
 
     #[test]

@@ -148,8 +148,13 @@ pub struct DecoderArgs {
     /// Decode through FFmpeg even where a native decoder exists (to compare the two; FFmpeg
     /// conceals damage in H.264 B-frames that OpenH264 cannot).
     #[cfg(feature = "ffmpeg")]
-    #[arg(long)]
+    #[arg(long, conflicts_with = "native")]
     ffmpeg: bool,
+    /// Decode H.264 MP4 with OpenH264 alone, even after damage (by default this build goes on
+    /// through FFmpeg from the first frame OpenH264 loses).
+    #[cfg(feature = "ffmpeg")]
+    #[arg(long)]
+    native: bool,
 }
 
 impl DecoderArgs {
@@ -160,6 +165,8 @@ impl DecoderArgs {
         #[cfg(feature = "ffmpeg")]
         if self.ffmpeg {
             return facetrace::io::video::open_ffmpeg(path);
+        } else if self.native {
+            return facetrace::io::video::open_native(path);
         }
         facetrace::io::video::open(path)
     }

@@ -389,3 +389,82 @@ impl FrameSource for FfmpegSource {
         self.seek_to_pts(key, index)
     }
 }
+
+/// An MP4 read natively until damage costs it frames, then through FFmpeg from the first frame
+/// lost on. OpenH264 loses every B-frame predicted from a concealed picture up to the next IDR
+/// frame (damaged franck.mp4: 1,852 of 4,800 frames); FFmpeg conceals them (20 lost). Frames
+/// lost because the file is cut short are lost to either.
+pub(crate) struct Mp4Fallback {
+    native: super::mp4::Mp4Source,
+    ffmpeg: Option<FfmpegSource>,
+    /// FFmpeg could not take over once: it is not asked again.
+    refused: bool,
+}
+
+impl Mp4Fallback {
+    pub fn new(native: super::mp4::Mp4Source) -> Mp4Fallback {
+        Mp4Fallback {
+            native,
+            ffmpeg: None,
+            refused: false,
+        }
+    }
+
+    /// FFmpeg positioned at frame `index`, if it reads the file with the same frames.
+    fn take_over(&mut self, index: usize) -> Option<&mut FfmpegSource> {
+        if self.ffmpeg.is_none() && !self.refused {
+            let info = self.native.info();
+            let ffmpeg = FfmpegSource::open(&info.path).ok().filter(|f| {
+                (f.frames, f.info.width, f.info.height)
+                    == (info.frame_count.unwrap_or(0), info.width, info.height)
+            });
+            self.ffmpeg = ffmpeg.and_then(|mut f| f.seek(index).is_ok().then_some(f));
+            self.refused = self.ffmpeg.is_none();
+        }
+        self.ffmpeg.as_mut()
+    }
+}
+
+impl FrameSource for Mp4Fallback {
+    fn info(&self) -> &VideoInfo {
+        match &self.ffmpeg {
+            Some(f) => f.info(),
+            None => self.native.info(),
+        }
+    }
+
+    fn timestamp_s(&self, index: usize) -> Option<f64> {
+        self.native.timestamp_s(index)
+    }
+
+    fn position(&self) -> usize {
+        match &self.ffmpeg {
+            Some(f) => f.position(),
+            None => self.native.position(),
+        }
+    }
+
+    fn next_frame(&mut self) -> Result<Option<Frame>> {
+        if let Some(f) = &mut self.ffmpeg {
+            return f.next_frame();
+        }
+        match self.native.next_frame() {
+            Err(crate::Error::Damaged { path, damage })
+                if damage.frames.start < self.native.first_frame_cut_off() =>
+            {
+                match self.take_over(damage.frames.start) {
+                    Some(f) => f.next_frame(),
+                    None => Err(crate::Error::Damaged { path, damage }),
+                }
+            }
+            other => other,
+        }
+    }
+
+    fn seek(&mut self, index: usize) -> Result<()> {
+        match &mut self.ffmpeg {
+            Some(f) => f.seek(index),
+            None => self.native.seek(index),
+        }
+    }
+}

@@ -5,7 +5,8 @@
 //! writer). With the `ffmpeg` feature, everything else the system FFmpeg knows (`io/video/ffmpeg.rs`).
 //!
 //! [`open`] sniffs the file's first bytes, not its extension. Sources stream: one decoded frame
-//! is held at a time (plus the decoder's own reorder buffer), so memory stays flat over a clip.
+//! is held at a time (plus the decoder's own reorder buffer, and after damage the few pictures a
+//! decoder released ahead of one still to come), so memory stays flat over a clip.
 //!
 //! Damage policy, the same for every source: damage is skipped, not fatal. Frames that cannot be
 //! decoded come back as one [`Error::Damaged`] per run of them, naming their display indices and
@@ -271,12 +272,26 @@ pub fn sniff_bytes(h: &[u8]) -> Detected {
     Detected::Unknown
 }
 
-/// Opens any supported video: sniffs the content and picks the source.
+/// Opens any supported video: sniffs the content and picks the source. In an `ffmpeg` build an
+/// H.264 MP4 is read natively until damage costs frames, then through FFmpeg, which conceals
+/// more ([`open_native`] stays native).
 pub fn open(path: impl AsRef<Path>) -> Result<Box<dyn FrameSource>> {
-    let path = path.as_ref();
+    open_with(path.as_ref(), cfg!(feature = "ffmpeg"))
+}
+
+/// [`open`], with H.264 MP4 decoded by OpenH264 alone, damaged or not (as the default build does).
+pub fn open_native(path: impl AsRef<Path>) -> Result<Box<dyn FrameSource>> {
+    open_with(path.as_ref(), false)
+}
+
+// Without FFmpeg there is nothing to go on with.
+#[cfg_attr(not(feature = "ffmpeg"), allow(unused_variables))]
+fn open_with(path: &Path, ffmpeg_after_damage: bool) -> Result<Box<dyn FrameSource>> {
     let detected = sniff(path)?;
     match detected {
         Detected::Mp4 => match mp4::Mp4Source::open_inner(path) {
+            #[cfg(feature = "ffmpeg")]
+            Ok(s) if ffmpeg_after_damage => Ok(Box::new(ffmpeg::Mp4Fallback::new(s))),
             Ok(s) => Ok(Box::new(s)),
             // An MP4 holding another codec (HEVC, AV1, ...) is FFmpeg's, where we have it.
             Err(mp4::OpenError::OtherCodec(codec)) => {
@@ -328,6 +343,11 @@ fn open_other(path: &Path, found: &str) -> Result<Box<dyn FrameSource>> {
     ))
 }
 
+/// Pictures a decoder may release ahead of an earlier one that is still to come. After damage
+/// OpenH264 can release a concealed picture after up to 7 of its successors (damaged franck.mp4);
+/// those that come later than this are reported lost.
+const REORDER_WINDOW: usize = 8;
+
 /// What a decoder that may drop pictures has given, in display order: each picture as a frame,
 /// after one report of the frames missing before it. The MP4 and FFmpeg sources share it; they
 /// know each picture's display index from its timestamp, so a drop shifts nothing.
@@ -336,6 +356,9 @@ pub(crate) struct Output {
     /// Display index of the next frame to hand out: every one before it was handed out,
     /// reported missing, or skipped by a seek.
     next: usize,
+    /// Pictures released after `next` while it has not come, at most [`REORDER_WINDOW`] (only
+    /// after damage: an undamaged stream's pictures come in display order).
+    ahead: std::collections::BTreeMap<usize, Frame>,
     items: std::collections::VecDeque<std::result::Result<Frame, Damage>>,
     /// What went wrong with the input of frames not handed out yet, by display index.
     complaints: Vec<(usize, String)>,
@@ -368,18 +391,42 @@ impl Output {
         self.complaints.push((index, msg));
     }
 
-    /// Takes in a decoded frame.
+    /// Takes in a decoded frame. One ahead of the next frame waits for those before it, until
+    /// [`REORDER_WINDOW`] wait.
     pub fn frame(&mut self, frame: Frame) {
         if self.wants(frame.index) {
-            self.missing_until(frame.index);
-            self.next = frame.index + 1;
-            self.items.push_back(Ok(frame));
+            self.ahead.insert(frame.index, frame);
+            while let Some(&first) = self.ahead.keys().next() {
+                if first != self.next && self.ahead.len() <= REORDER_WINDOW {
+                    break;
+                }
+                self.hand_out_first();
+            }
         }
     }
 
-    /// Reports the frames from the next one up to `end` as lost, with the complaint about one of
-    /// them (or else the first one before: a reference they needed).
+    /// Hands out the first frame held, after the report of the frames missing before it.
+    fn hand_out_first(&mut self) {
+        let Some((_, frame)) = self.ahead.pop_first() else {
+            return;
+        };
+        self.report_missing(frame.index);
+        self.next = frame.index + 1;
+        self.items.push_back(Ok(frame));
+    }
+
+    /// Reports the frames from the next one up to `end` as lost (the frames held ahead of them
+    /// come out first, in order), with the complaint about one of them (or else the first one
+    /// before: a reference they needed).
     pub fn missing_until(&mut self, end: usize) {
+        while self.ahead.keys().next().is_some_and(|&d| d < end) {
+            self.hand_out_first();
+        }
+        self.report_missing(end);
+    }
+
+    /// [`missing_until`](Self::missing_until) for frames none of which is held.
+    fn report_missing(&mut self, end: usize) {
         let start = self.next;
         if start < end {
             let reason = self
@@ -585,6 +632,48 @@ mod tests {
                 assert!((p[k] as i32 - q[k] as i32).abs() <= 2, "{p:?} -> {q:?}");
             }
         }
+    }
+
+    /// What `out` hands out: frames by index, and the frames each damage report names.
+    fn handed_out(out: &mut Output) -> (Vec<usize>, Vec<Range<usize>>) {
+        let (mut frames, mut lost) = (Vec::new(), Vec::new());
+        while let Some((item, _)) = out.pop(Path::new("t.mp4")) {
+            match item {
+                Ok(Some(f)) => frames.push(f.index),
+                Err(Error::Damaged { damage, .. }) => lost.push(damage.frames),
+                other => panic!("{other:?}"),
+            }
+        }
+        (frames, lost)
+    }
+
+    #[test]
+    fn pictures_released_out_of_order_wait_for_those_before_them() {
+        let frame = |index| Frame {
+            index,
+            timestamp_s: index as f64,
+            rgb: image::RgbImage::new(1, 1),
+        };
+        let mut out = Output::default();
+        for d in [0, 2, 3, 1, 4] {
+            out.frame(frame(d));
+        }
+        assert_eq!(handed_out(&mut out), ((0..5).collect(), vec![]));
+        // Frame 5 never comes: it is reported once REORDER_WINDOW frames wait on it, and a
+        // picture of it released later than that is not handed out after its successors.
+        out.complain(5, "sample 5 is damaged".into());
+        for d in 6..7 + REORDER_WINDOW {
+            out.frame(frame(d));
+        }
+        out.frame(frame(5));
+        let (frames, lost) = handed_out(&mut out);
+        assert_eq!(lost, vec![5..6]);
+        assert_eq!(frames, (6..7 + REORDER_WINDOW).collect::<Vec<_>>());
+        // Frames held at the end come out, after the report of those missing before them.
+        out.frame(frame(20));
+        out.missing_until(22);
+        let (frames, lost) = handed_out(&mut out);
+        assert_eq!((frames, lost), (vec![20], vec![15..20, 21..22]));
     }
 
     #[test]

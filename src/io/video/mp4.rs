@@ -238,6 +238,17 @@ impl Mp4Source {
         })
     }
 
+    /// The first frame (display order) whose data, or that of a picture it needs decoded
+    /// before it, lies past the end of the file; the frame count when none does.
+    #[cfg(feature = "ffmpeg")]
+    pub(crate) fn first_frame_cut_off(&self) -> usize {
+        let cut = self
+            .samples
+            .iter()
+            .position(|s| s.offset.saturating_add(s.size) > self.file_len);
+        cut.map_or(self.samples.len(), |i| self.suffix_min_display[i])
+    }
+
     /// Feeds one sample to the decoder, or drains it at the end of the samples.
     fn step(&mut self) {
         let i = self.next_sample;
