@@ -112,6 +112,18 @@ impl GrayImage {
         let w = (self.width / 2).max(1);
         let h = (self.height / 2).max(1);
         let mut out = GrayImage::new(w, h);
+        if self.width >= 2 && self.height >= 2 {
+            // Every 2x2 block lies inside: two source rows at a time, nothing to clamp.
+            for (y, row) in out.data.chunks_exact_mut(w).enumerate() {
+                let top = &self.data[2 * y * self.width..][..2 * w];
+                let bottom = &self.data[(2 * y + 1) * self.width..][..2 * w];
+                let blocks = top.chunks_exact(2).zip(bottom.chunks_exact(2));
+                for (o, (t, b)) in row.iter_mut().zip(blocks) {
+                    *o = 0.25 * (t[0] + t[1] + b[0] + b[1]);
+                }
+            }
+            return out;
+        }
         for y in 0..h {
             for x in 0..w {
                 let (sx, sy) = (2 * x as isize, 2 * y as isize);

@@ -90,32 +90,48 @@ pub struct Cascade {
 }
 
 /// The image and its 2x pyramid, so descriptors sample at about one source pixel per sample.
-pub struct Pyramid {
-    levels: Vec<GrayImage>,
+pub struct Pyramid<'a> {
+    /// The image itself: borrowed for a search, owned by a training set.
+    image: std::borrow::Cow<'a, GrayImage>,
+    /// Half, quarter and eighth size (while at least 32 px).
+    halves: Vec<GrayImage>,
 }
 
-impl Pyramid {
-    pub fn new(img: &GrayImage) -> Pyramid {
-        let mut levels = vec![img.clone()];
-        while levels.len() < 4 {
-            let last = levels.last().expect("non-empty");
+impl<'a> Pyramid<'a> {
+    pub fn new(img: &'a GrayImage) -> Pyramid<'a> {
+        Self::of(std::borrow::Cow::Borrowed(img))
+    }
+
+    /// A pyramid that keeps its image.
+    pub fn owning(img: GrayImage) -> Pyramid<'static> {
+        Pyramid::of(std::borrow::Cow::Owned(img))
+    }
+
+    fn of(image: std::borrow::Cow<'a, GrayImage>) -> Pyramid<'a> {
+        let mut halves: Vec<GrayImage> = Vec::new();
+        while halves.len() < 3 {
+            let last = halves.last().unwrap_or(&image);
             if last.width < 32 || last.height < 32 {
                 break;
             }
             let next = last.half();
-            levels.push(next);
+            halves.push(next);
         }
-        Pyramid { levels }
+        Pyramid { image, halves }
     }
 
     /// The level whose pixels are closest to (not larger than) `px_per_sample` source pixels,
     /// and its downscaling factor.
     pub fn level_for(&self, px_per_sample: f32) -> (&GrayImage, f32) {
         let mut level = 0;
-        while level + 1 < self.levels.len() && (1u32 << (level + 1)) as f32 <= px_per_sample {
+        while level < self.halves.len() && (1u32 << (level + 1)) as f32 <= px_per_sample {
             level += 1;
         }
-        (&self.levels[level], (1u32 << level) as f32)
+        let img = match level {
+            0 => &*self.image,
+            k => &self.halves[k - 1],
+        };
+        (img, (1u32 << level) as f32)
     }
 }
 
@@ -126,6 +142,34 @@ pub fn frame_of(shape: &Shape, reference: &Shape) -> Similarity {
 
 /// Writes the descriptors of every landmark of `shape` into `out` (length FEATURES).
 pub fn features(
+    pyr: &Pyramid,
+    shape: &Shape,
+    to_frame: &Similarity,
+    spacing: f32,
+    out: &mut [f32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked just above.
+        return unsafe { features_avx2(pyr, shape, to_frame, spacing, out) };
+    }
+    features_with(pyr, shape, to_frame, spacing, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn features_avx2(
+    pyr: &Pyramid,
+    shape: &Shape,
+    to_frame: &Similarity,
+    spacing: f32,
+    out: &mut [f32],
+) {
+    features_with(pyr, shape, to_frame, spacing, out)
+}
+
+#[inline(always)]
+fn features_with(
     pyr: &Pyramid,
     shape: &Shape,
     to_frame: &Similarity,
@@ -159,28 +203,35 @@ pub fn features(
                 }
             }
         }
+        // Each gradient's magnitude and signed orientation in bins, a row of the window at a
+        // time (straight-line arithmetic, so it runs several lanes at once), then the votes.
+        let mut mags = [0.0f32; GRID * GRID];
+        let mut bins = [0.0f32; GRID * GRID];
+        for v in 0..GRID {
+            let (mag, pos) = (&mut mags[v * GRID..][..GRID], &mut bins[v * GRID..][..GRID]);
+            let (left, right) = (&grid[(v + 1) * n..][..GRID], &grid[(v + 1) * n + 2..][..GRID]);
+            let (up, down) = (&grid[v * n + 1..][..GRID], &grid[(v + 2) * n + 1..][..GRID]);
+            for u in 0..GRID {
+                let (gx, gy) = (right[u] - left[u], down[u] - up[u]);
+                mag[u] = (gx * gx + gy * gy).sqrt();
+                let p = fast_atan2(gy, gx) * (BINS as f32 / std::f32::consts::TAU);
+                pos[u] = if p < 0.0 { p + BINS as f32 } else { p };
+            }
+        }
         let d = &mut out[i * DESC..(i + 1) * DESC];
         d.fill(0.0);
-        for v in 0..GRID {
-            for u in 0..GRID {
-                let gx = grid[(v + 1) * n + u + 2] - grid[(v + 1) * n + u];
-                let gy = grid[(v + 2) * n + u + 1] - grid[v * n + u + 1];
-                let mag = (gx * gx + gy * gy).sqrt();
-                if mag < 1e-6 {
-                    continue;
-                }
-                // Signed orientation in bins, split linearly between the two nearest.
-                let mut pos = fast_atan2(gy, gx) * (BINS as f32 / std::f32::consts::TAU);
-                if pos < 0.0 {
-                    pos += BINS as f32;
-                }
-                let b0 = (pos as usize).min(BINS - 1);
-                let b1 = (b0 + 1) % BINS;
-                let w1 = pos - b0 as f32;
-                let cell = (v / (GRID / 2)) * 2 + u / (GRID / 2);
-                d[cell * BINS + b0] += mag * (1.0 - w1);
-                d[cell * BINS + b1] += mag * w1;
+        for (k, (&mag, &pos)) in mags.iter().zip(&bins).enumerate() {
+            if mag < 1e-6 {
+                continue;
             }
+            // Split linearly between the two nearest bins.
+            let b0 = (pos as usize).min(BINS - 1);
+            let b1 = (b0 + 1) % BINS;
+            let w1 = pos - b0 as f32;
+            let (v, u) = (k / GRID, k % GRID);
+            let cell = (v / (GRID / 2)) * 2 + u / (GRID / 2);
+            d[cell * BINS + b0] += mag * (1.0 - w1);
+            d[cell * BINS + b1] += mag * w1;
         }
         // Normalise, clip and renormalise (as in SIFT) so lighting and contrast matter little.
         for _ in 0..2 {
@@ -216,6 +267,24 @@ fn fast_atan2(y: f32, x: f32) -> f32 {
 
 /// The shape update of one stage for features `phi`, in frame coordinates (interleaved).
 pub fn predict(stage: &Stage, phi: &[f32], delta: &mut [f32; 2 * N_POINTS]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked just above.
+        return unsafe { predict_avx2(stage, phi, delta) };
+    }
+    predict_with(stage, phi, delta)
+}
+
+/// [`predict`] compiled for AVX2: the 136 columns of each row in 8-lane steps, the same
+/// additions in the same order (no fused multiply-add), so the result is the same.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn predict_avx2(stage: &Stage, phi: &[f32], delta: &mut [f32; 2 * N_POINTS]) {
+    predict_with(stage, phi, delta)
+}
+
+#[inline(always)]
+fn predict_with(stage: &Stage, phi: &[f32], delta: &mut [f32; 2 * N_POINTS]) {
     let mut acc = [0.0f32; 2 * N_POINTS];
     for (r, &x) in phi[..DESCRIPTOR_ROWS].iter().enumerate() {
         if x == 0.0 {
@@ -272,7 +341,7 @@ impl Cascade {
 
 /// One training example: an image, the true shape and the current estimate.
 pub struct Sample<'a> {
-    pub pyramid: &'a Pyramid,
+    pub pyramid: &'a Pyramid<'a>,
     pub truth: Shape,
     pub current: Shape,
 }

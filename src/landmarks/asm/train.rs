@@ -192,7 +192,7 @@ pub fn train(
     let mut profile_buf = vec![0.0; len];
     // Each view (a face or its mirror image) with its pyramid and the detector's box, kept for
     // the regression stage.
-    let mut kept: Vec<(regression::Pyramid, Shape, Option<FaceBox>)> = Vec::new();
+    let mut kept: Vec<(regression::Pyramid<'static>, Shape, Option<FaceBox>)> = Vec::new();
     for (done, face) in faces.iter().enumerate() {
         if !face.shape.is_finite() || face.shape.rms_radius() < 1.0 {
             return Err(Error::Invalid(format!(
@@ -248,7 +248,7 @@ pub fn train(
             }
             shapes.push(*shape);
             if !opts.regression_spacings.is_empty() || opts.trees.is_some() {
-                kept.push((regression::Pyramid::new(&img), *shape, found));
+                kept.push((regression::Pyramid::owning(img), *shape, found));
             }
         }
         progress(done + 1, faces.len());
@@ -382,7 +382,7 @@ fn held_out_cascade_results(
 /// copies of it moved by random similarities.
 fn starts<'a>(
     model: &AsmModel,
-    views: &'a [(regression::Pyramid, Shape, Option<FaceBox>)],
+    views: &'a [(regression::Pyramid<'static>, Shape, Option<FaceBox>)],
     count: usize,
     rng: &mut SplitMix,
 ) -> Vec<regression::Sample<'a>> {
