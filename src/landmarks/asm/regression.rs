@@ -22,12 +22,61 @@ pub const FRAME_RADIUS: f32 = 50.0;
 /// One stage: `Δshape (frame coords, interleaved) = φᵀ R`, `R` of FEATURES x 136.
 #[cfg(test)]
 mod tests {
+    use super::*;
+
+    #[test]
+    fn the_descriptors_are_the_same_on_every_cpu() {
+        // A textured image, and a face whose windows lie inside it, across its edge and outside.
+        let mut img = GrayImage::new(160, 120);
+        for (k, v) in img.data.iter_mut().enumerate() {
+            *v = ((k * 7919) % 251) as f32 + (k % 160) as f32 * 0.37;
+        }
+        let pyr = Pyramid::new(&img);
+        let mut reference = Shape::default();
+        for i in 0..N_POINTS {
+            let a = i as f32 * 0.61;
+            reference[i] = Vec2::new(a.cos(), a.sin()) * (10.0 + i as f32 * 0.6);
+        }
+        for (shift, scale) in [(Vec2::new(80.0, 60.0), 1.0), (Vec2::new(5.0, 60.0), 2.3)] {
+            let mut shape = reference;
+            for p in shape.0.iter_mut() {
+                *p = *p * scale + shift;
+            }
+            let to_frame = frame_of(&shape, &reference);
+            for spacing in [1.5, 4.0, 8.0] {
+                let (mut fast, mut plain) = (vec![0.0; FEATURES], vec![0.0; FEATURES]);
+                features(&pyr, &shape, &to_frame, spacing, &mut fast);
+                features_with(
+                    &pyr,
+                    &shape,
+                    &to_frame,
+                    spacing,
+                    &mut plain,
+                    |i, s, d, c| sample_row_inside(i, s, d, 0, c),
+                );
+                assert_eq!(fast, plain, "spacing {spacing}, scale {scale}");
+                let stage = Stage {
+                    spacing,
+                    weights: (0..DESCRIPTOR_ROWS * 2 * N_POINTS)
+                        .map(|k| (k % 255) as i8)
+                        .collect(),
+                    scales: vec![1e-3; 2 * N_POINTS],
+                    bias: vec![0.5; 2 * N_POINTS],
+                };
+                let (mut a, mut b) = ([0.0; 2 * N_POINTS], [0.0; 2 * N_POINTS]);
+                predict(&stage, &fast, &mut a);
+                predict_with(&stage, &fast, &mut b);
+                assert_eq!(a, b);
+            }
+        }
+    }
+
     #[test]
     fn fast_atan2_matches_atan2() {
         for k in 0..720 {
             let a = (k as f32 * 0.5).to_radians();
             let (y, x) = (a.sin() * 3.0, a.cos() * 3.0);
-            let d = super::fast_atan2(y, x) - y.atan2(x);
+            let d = fast_atan2(y, x) - y.atan2(x);
             let d =
                 (d + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU) - std::f32::consts::PI;
             assert!(d.abs() < 0.006, "{a}: {d}");
@@ -39,7 +88,7 @@ mod tests {
 pub const DESCRIPTOR_ROWS: usize = FEATURES - 1;
 
 /// One stage: `Δshape = Σ_r φ_r W_r + bias`. W is stored as 8-bit integers with one scale per
-/// output column: a quarter of the f32 size, so the four stages (1.2 MB) stay in cache between
+/// output column: a quarter of the f32 size, so the six stages (1.8 MB) stay in cache between
 /// searches; the rounding moves the result by far less than a pixel.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Stage {
@@ -153,9 +202,18 @@ pub fn features(
         // SAFETY: the CPU has AVX2, checked just above.
         return unsafe { features_avx2(pyr, shape, to_frame, spacing, out) };
     }
-    features_with(pyr, shape, to_frame, spacing, out)
+    features_with(
+        pyr,
+        shape,
+        to_frame,
+        spacing,
+        out,
+        |img, start, step, cells| sample_row_inside(img, start, step, 0, cells),
+    )
 }
 
+/// [`features`] compiled for AVX2, reading eight samples of a row at once
+/// ([`sample8_inside`]); the same arithmetic, so the same descriptors.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn features_avx2(
@@ -165,7 +223,69 @@ unsafe fn features_avx2(
     spacing: f32,
     out: &mut [f32],
 ) {
-    features_with(pyr, shape, to_frame, spacing, out)
+    features_with(
+        pyr,
+        shape,
+        to_frame,
+        spacing,
+        out,
+        |img, start, step, cells| {
+            let (eight, rest) = cells.split_at_mut(8);
+            // SAFETY: AVX2 is enabled here, and the caller's row lies inside the image.
+            unsafe { sample8_inside(img, start, step, eight) };
+            sample_row_inside(img, start, step, 8, rest);
+        },
+    )
+}
+
+/// Bilinear samples at `start + step·k` for k = first, first + 1, ... into `cells`, every one
+/// inside the image (where [`GrayImage::sample_inside`] is valid).
+#[inline(always)]
+fn sample_row_inside(img: &GrayImage, start: Vec2, step: Vec2, first: usize, cells: &mut [f32]) {
+    for (u, g) in cells.iter_mut().enumerate() {
+        *g = img.sample_inside(start + step * (first + u) as f32);
+    }
+}
+
+/// [`sample_row_inside`] for eight samples, by AVX2 gathers. The same operations in the same
+/// order (no fused multiply-add), so the same values.
+///
+/// # Safety
+/// The CPU must have AVX2, and every `start + step·k`, k < 8, must lie in
+/// `[0, width−1) x [0, height−1)`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn sample8_inside(img: &GrayImage, start: Vec2, step: Vec2, cells: &mut [f32]) {
+    use std::arch::x86_64::*;
+    assert!(cells.len() >= 8);
+    let k = _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0);
+    let x = _mm256_add_ps(
+        _mm256_set1_ps(start.x),
+        _mm256_mul_ps(_mm256_set1_ps(step.x), k),
+    );
+    let y = _mm256_add_ps(
+        _mm256_set1_ps(start.y),
+        _mm256_mul_ps(_mm256_set1_ps(step.y), k),
+    );
+    // Truncation is the floor: the points are at non-negative coordinates.
+    let (x0, y0) = (_mm256_cvttps_epi32(x), _mm256_cvttps_epi32(y));
+    let fx = _mm256_sub_ps(x, _mm256_cvtepi32_ps(x0));
+    let fy = _mm256_sub_ps(y, _mm256_cvtepi32_ps(y0));
+    let w = img.width;
+    let i = _mm256_add_epi32(_mm256_mullo_epi32(y0, _mm256_set1_epi32(w as i32)), x0);
+    let p = img.data.as_ptr();
+    // SAFETY: each point's 2x2 neighbourhood lies inside the image (the caller's promise), so
+    // every index gathered from p, p + 1, p + w and p + w + 1 is within the data.
+    unsafe {
+        let a = _mm256_i32gather_ps::<4>(p, i);
+        let b = _mm256_i32gather_ps::<4>(p.add(1), i);
+        let c = _mm256_i32gather_ps::<4>(p.add(w), i);
+        let d = _mm256_i32gather_ps::<4>(p.add(w + 1), i);
+        let top = _mm256_add_ps(a, _mm256_mul_ps(_mm256_sub_ps(b, a), fx));
+        let bottom = _mm256_add_ps(c, _mm256_mul_ps(_mm256_sub_ps(d, c), fx));
+        let v = _mm256_add_ps(top, _mm256_mul_ps(_mm256_sub_ps(bottom, top), fy));
+        _mm256_storeu_ps(cells.as_mut_ptr(), v);
+    }
 }
 
 #[inline(always)]
@@ -175,6 +295,7 @@ fn features_with(
     to_frame: &Similarity,
     spacing: f32,
     out: &mut [f32],
+    row_inside: impl Fn(&GrayImage, Vec2, Vec2, &mut [f32]),
 ) {
     debug_assert_eq!(out.len(), FEATURES);
     let to_image = to_frame.inverse();
@@ -194,9 +315,7 @@ fn features_with(
             let row = start + ay * v as f32;
             let cells = &mut grid[v * n..(v + 1) * n];
             if inside {
-                for (u, g) in cells.iter_mut().enumerate() {
-                    *g = img.sample_inside(row + ax * u as f32);
-                }
+                row_inside(img, row, ax, cells);
             } else {
                 for (u, g) in cells.iter_mut().enumerate() {
                     *g = img.sample(row + ax * u as f32);
@@ -209,7 +328,10 @@ fn features_with(
         let mut bins = [0.0f32; GRID * GRID];
         for v in 0..GRID {
             let (mag, pos) = (&mut mags[v * GRID..][..GRID], &mut bins[v * GRID..][..GRID]);
-            let (left, right) = (&grid[(v + 1) * n..][..GRID], &grid[(v + 1) * n + 2..][..GRID]);
+            let (left, right) = (
+                &grid[(v + 1) * n..][..GRID],
+                &grid[(v + 1) * n + 2..][..GRID],
+            );
             let (up, down) = (&grid[v * n + 1..][..GRID], &grid[(v + 2) * n + 1..][..GRID]);
             for u in 0..GRID {
                 let (gx, gy) = (right[u] - left[u], down[u] - up[u]);

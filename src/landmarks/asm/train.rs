@@ -95,7 +95,7 @@ impl Default for TrainOptions {
             mirror: true,
             keep_variance: 0.98,
             ridge: 0.05,
-            regression_spacings: vec![8.0, 5.0, 3.0, 2.0, 1.5],
+            regression_spacings: vec![8.0, 6.0, 4.0, 3.0, 2.0, 1.5],
             regression_starts: 8,
             regression_ridge: 0.5,
             trees: Some(TreeOptions::default()),
