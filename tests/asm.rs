@@ -187,8 +187,9 @@ fn search_converges_on_a_moved_mean_face_from_a_displaced_start() {
 
 /// The mean face on the shipped 3D head, turned by `yaw_deg` (the synthetic clip's renderer,
 /// no expression), searched from the mean shape in the landmarks' box: the NME per mode.
-/// The bound on the NME at ±40° yaw. Measured with the shipped model: 4.37 % at +40°, 3.46 % at
-/// −40° (with the trees 4.27 %, 3.21 %; before the turned training faces 4.25 %, 3.37 %); the far
+/// The bound on the NME at ±40° yaw. Measured with the shipped model: 4.19 % at +40°, 3.11 % at
+/// −40° (with the trees 3.56 %, 2.88 %; five cascade stages 4.37 %, 3.46 %; before the turned
+/// training faces 4.25 %, 3.37 %); the far
 /// contour is hidden there, and the truth keeps its 3D point where the 300-W annotation (and so
 /// the model) puts it on the silhouette.
 const BOUND40: f32 = 0.05;
@@ -336,8 +337,9 @@ fn mean_face_turned_in_3d_nme(yaw_deg: f32, opts: &SearchOptions) -> f32 {
 }
 
 /// The bound at ±40°. Measured with the shipped model (trained with faces turned to 30° by
-/// `turn-faces`; the mean face is not among them): 2.86 % at +40°, 2.76 % at −40° (with the trees
-/// 2.93 %, 2.47 %); the model trained on the 300-W photos alone: 6.62 %, 4.84 % (6.15 %, 5.38 %).
+/// `turn-faces`; the mean face is not among them): 3.40 % at +40°, 2.55 % at −40° (with the trees
+/// 3.27 %, 2.52 %; five cascade stages 2.86 %, 2.76 %); the model trained on the 300-W photos
+/// alone: 6.62 %, 4.84 % (6.15 %, 5.38 %).
 const BOUND_TURNED_IN_3D: f32 = 0.04;
 
 #[test]
