@@ -19,71 +19,6 @@ pub const FEATURES: usize = N_POINTS * DESC + 1;
 /// RMS radius of the shape in the normalised frame, pixels.
 pub const FRAME_RADIUS: f32 = 50.0;
 
-/// One stage: `Δshape (frame coords, interleaved) = φᵀ R`, `R` of FEATURES x 136.
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn the_descriptors_are_the_same_on_every_cpu() {
-        // A textured image, and a face whose windows lie inside it, across its edge and outside.
-        let mut img = GrayImage::new(160, 120);
-        for (k, v) in img.data.iter_mut().enumerate() {
-            *v = ((k * 7919) % 251) as f32 + (k % 160) as f32 * 0.37;
-        }
-        let pyr = Pyramid::new(&img);
-        let mut reference = Shape::default();
-        for i in 0..N_POINTS {
-            let a = i as f32 * 0.61;
-            reference[i] = Vec2::new(a.cos(), a.sin()) * (10.0 + i as f32 * 0.6);
-        }
-        for (shift, scale) in [(Vec2::new(80.0, 60.0), 1.0), (Vec2::new(5.0, 60.0), 2.3)] {
-            let mut shape = reference;
-            for p in shape.0.iter_mut() {
-                *p = *p * scale + shift;
-            }
-            let to_frame = frame_of(&shape, &reference);
-            for spacing in [1.5, 4.0, 8.0] {
-                let (mut fast, mut plain) = (vec![0.0; FEATURES], vec![0.0; FEATURES]);
-                features(&pyr, &shape, &to_frame, spacing, &mut fast);
-                features_with(
-                    &pyr,
-                    &shape,
-                    &to_frame,
-                    spacing,
-                    &mut plain,
-                    |i, s, d, c| sample_row_inside(i, s, d, 0, c),
-                );
-                assert_eq!(fast, plain, "spacing {spacing}, scale {scale}");
-                let stage = Stage {
-                    spacing,
-                    weights: (0..DESCRIPTOR_ROWS * 2 * N_POINTS)
-                        .map(|k| (k % 255) as i8)
-                        .collect(),
-                    scales: vec![1e-3; 2 * N_POINTS],
-                    bias: vec![0.5; 2 * N_POINTS],
-                };
-                let (mut a, mut b) = ([0.0; 2 * N_POINTS], [0.0; 2 * N_POINTS]);
-                predict(&stage, &fast, &mut a);
-                predict_with(&stage, &fast, &mut b);
-                assert_eq!(a, b);
-            }
-        }
-    }
-
-    #[test]
-    fn fast_atan2_matches_atan2() {
-        for k in 0..720 {
-            let a = (k as f32 * 0.5).to_radians();
-            let (y, x) = (a.sin() * 3.0, a.cos() * 3.0);
-            let d = fast_atan2(y, x) - y.atan2(x);
-            let d =
-                (d + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU) - std::f32::consts::PI;
-            assert!(d.abs() < 0.006, "{a}: {d}");
-        }
-    }
-}
-
 /// Descriptor rows of a stage's regression matrix (all but the bias row).
 pub const DESCRIPTOR_ROWS: usize = FEATURES - 1;
 
@@ -230,8 +165,13 @@ unsafe fn features_avx2(
         spacing,
         out,
         |img, start, step, cells| {
+            // The gathers index with 32-bit offsets.
+            if img.data.len() > i32::MAX as usize {
+                return sample_row_inside(img, start, step, 0, cells);
+            }
             let (eight, rest) = cells.split_at_mut(8);
-            // SAFETY: AVX2 is enabled here, and the caller's row lies inside the image.
+            // SAFETY: AVX2 is enabled here, the caller's row lies inside the image, and every
+            // offset into it fits in 32 bits.
             unsafe { sample8_inside(img, start, step, eight) };
             sample_row_inside(img, start, step, 8, rest);
         },
@@ -251,8 +191,8 @@ fn sample_row_inside(img: &GrayImage, start: Vec2, step: Vec2, first: usize, cel
 /// order (no fused multiply-add), so the same values.
 ///
 /// # Safety
-/// The CPU must have AVX2, and every `start + step·k`, k < 8, must lie in
-/// `[0, width−1) x [0, height−1)`.
+/// The CPU must have AVX2, every `start + step·k`, k < 8, must lie in
+/// `[0, width−1) x [0, height−1)`, and the image must hold at most `i32::MAX` pixels.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn sample8_inside(img: &GrayImage, start: Vec2, step: Vec2, cells: &mut [f32]) {
@@ -551,4 +491,68 @@ pub fn mean_error(samples: &[Sample], reference: &Shape) -> f32 {
             .mean_distance(&to_frame.apply_shape(&s.truth));
     }
     err / samples.len().max(1) as f32
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_descriptors_are_the_same_on_every_cpu() {
+        // A textured image, and a face whose windows lie inside it, across its edge and outside.
+        let mut img = GrayImage::new(160, 120);
+        for (k, v) in img.data.iter_mut().enumerate() {
+            *v = ((k * 7919) % 251) as f32 + (k % 160) as f32 * 0.37;
+        }
+        let pyr = Pyramid::new(&img);
+        let mut reference = Shape::default();
+        for i in 0..N_POINTS {
+            let a = i as f32 * 0.61;
+            reference[i] = Vec2::new(a.cos(), a.sin()) * (10.0 + i as f32 * 0.6);
+        }
+        for (shift, scale) in [(Vec2::new(80.0, 60.0), 1.0), (Vec2::new(5.0, 60.0), 2.3)] {
+            let mut shape = reference;
+            for p in shape.0.iter_mut() {
+                *p = *p * scale + shift;
+            }
+            let to_frame = frame_of(&shape, &reference);
+            for spacing in [1.5, 4.0, 8.0] {
+                let (mut fast, mut plain) = (vec![0.0; FEATURES], vec![0.0; FEATURES]);
+                features(&pyr, &shape, &to_frame, spacing, &mut fast);
+                features_with(
+                    &pyr,
+                    &shape,
+                    &to_frame,
+                    spacing,
+                    &mut plain,
+                    |i, s, d, c| sample_row_inside(i, s, d, 0, c),
+                );
+                assert_eq!(fast, plain, "spacing {spacing}, scale {scale}");
+                let stage = Stage {
+                    spacing,
+                    weights: (0..DESCRIPTOR_ROWS * 2 * N_POINTS)
+                        .map(|k| (k % 255) as i8)
+                        .collect(),
+                    scales: vec![1e-3; 2 * N_POINTS],
+                    bias: vec![0.5; 2 * N_POINTS],
+                };
+                let (mut a, mut b) = ([0.0; 2 * N_POINTS], [0.0; 2 * N_POINTS]);
+                predict(&stage, &fast, &mut a);
+                predict_with(&stage, &fast, &mut b);
+                assert_eq!(a, b);
+            }
+        }
+    }
+
+    #[test]
+    fn fast_atan2_matches_atan2() {
+        for k in 0..720 {
+            let a = (k as f32 * 0.5).to_radians();
+            let (y, x) = (a.sin() * 3.0, a.cos() * 3.0);
+            let d = fast_atan2(y, x) - y.atan2(x);
+            let d =
+                (d + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU) - std::f32::consts::PI;
+            assert!(d.abs() < 0.006, "{a}: {d}");
+        }
+    }
 }
