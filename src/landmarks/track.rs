@@ -276,10 +276,12 @@ pub struct OneEuroParams {
 impl Default for OneEuroParams {
     fn default() -> Self {
         OneEuroParams {
-            min_cutoff: 1.5,
-            // Measured on franck.webm: beta 0.02 gives jitter 0.35 px but lags (NME against
-            // dlib 2.57 %); 0.1 gives 0.46 px and 2.36 % (unsmoothed: 0.82 px, 2.27 %).
-            beta: 0.1,
+            // Measured with the six-stage landmarker (franck.webm against dlib: NME, smoothed
+            // jitter; the demo clip: NME at |yaw| 30-40°): 1.5 Hz and beta 0.1 gave 2.28 %,
+            // 0.47 px, 3.47 %; 1.5 and 0.07 2.32 %, 0.44 px, 3.52 % (lag on the head's turns);
+            // these 2.30 %, 0.457 px, 3.49 %. Unsmoothed: 0.85 px.
+            min_cutoff: 2.0,
+            beta: 0.07,
             d_cutoff: 1.0,
         }
     }
