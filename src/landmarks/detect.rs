@@ -22,6 +22,13 @@ const SMALL_FACE_SIDE: usize = 480;
 /// Scale step of the full-frame pyramid (0.8 costs 2.1 times as much on a 640 x 480 frame:
 /// `cargo bench --bench detect`).
 const FRAME_STEP: f32 = 0.75;
+/// Window strides of the full-frame search, pixels, tried in turn until one finds a face. Most
+/// of a search's time goes to the windows its first stage passes on, which cluster around each
+/// face, and a stride of 8 passes a quarter as many as SeetaFace's 4; the few faces only the
+/// finer stride finds (3 of HELEN's 165) still are (`cargo bench --bench detect`).
+const FRAME_STRIDES: [u32; 2] = [8, 4];
+/// Window stride of the verification crop's search, pixels.
+const VERIFY_STRIDE: u32 = 4;
 /// Scale step of the verification crop's pyramid.
 const VERIFY_STEP: f32 = 0.8;
 /// Sizes of the tracked face's landmark box in the verification crop, pixels, tried in turn: a
@@ -69,8 +76,8 @@ impl FaceBox {
 struct Search(Box<dyn rustface::Detector>);
 
 impl Search {
-    /// A search with pyramid step `step`.
-    fn new(step: f32) -> Search {
+    /// A search with pyramid step `step` and window stride `stride` (pixels).
+    fn new(step: f32, stride: u32) -> Search {
         static MODEL: OnceLock<rustface::Model> = OnceLock::new();
         let model = MODEL.get_or_init(|| {
             rustface::read_model(SEETA_MODEL).expect("the embedded SeetaFace model is valid")
@@ -78,8 +85,15 @@ impl Search {
         let mut inner = rustface::create_detector_with_model(model.clone());
         inner.set_score_thresh(2.0);
         inner.set_pyramid_scale_factor(step);
-        inner.set_slide_window_step(4, 4);
-        Search(inner)
+        let mut search = Search(inner);
+        search.stride(stride);
+        search
+    }
+
+    /// Sets the stride of the windows classified, pixels each way.
+    fn stride(&mut self, px: u32) -> &mut Search {
+        self.0.set_slide_window_step(px, px);
+        self
     }
 
     /// Faces in `img` (its own pixels), any order.
@@ -157,18 +171,25 @@ impl Default for Detector {
 impl Detector {
     pub fn new() -> Detector {
         Detector {
-            frame: Search::new(FRAME_STEP),
+            frame: Search::new(FRAME_STEP, FRAME_STRIDES[0]),
             // The crop bounds the face's size.
-            verify: Search::new(VERIFY_STEP),
+            verify: Search::new(VERIFY_STEP, VERIFY_STRIDE),
         }
     }
 
     /// All faces found in the whole frame, best score first. An image too small to hold a face
     /// gives none.
     pub fn detect(&mut self, img: &GrayImage) -> Vec<FaceBox> {
-        let mut faces = self.frame.run_shrunk(img, FRAME_SIDE);
+        let mut faces = Vec::new();
+        for px in FRAME_STRIDES {
+            faces = self.frame.stride(px).run_shrunk(img, FRAME_SIDE);
+            if !faces.is_empty() {
+                break;
+            }
+        }
         if faces.is_empty() && img.width.max(img.height) > FRAME_SIDE {
-            faces = self.frame.run_shrunk(img, SMALL_FACE_SIDE);
+            let finest = FRAME_STRIDES[FRAME_STRIDES.len() - 1];
+            faces = self.frame.stride(finest).run_shrunk(img, SMALL_FACE_SIDE);
         }
         faces.sort_by(|a, b| b.score.total_cmp(&a.score));
         faces
