@@ -51,8 +51,10 @@ pub const DEPTH_SCALE: f32 = 0.5;
 /// fitted outline is a pixel or two off the face's, and the face's edge is anti-aliased).
 pub const SILHOUETTE_PX: f32 = 4.0;
 /// The summed weight below which a texel's own colour gives way to its neighbours' (a frame
-/// that saw it barely, as at the silhouette, may have seen the background).
-pub const FAINT: f32 = 0.05;
+/// that saw it barely, as at the silhouette, may have seen the background). At 0.05 one texel
+/// at the chin's edge showed the background on the demo clip (`facetrace demo --texture`); at
+/// 0.12 none does, and the clip texture's error is the same to a hundredth of a grey level.
+pub const FAINT: f32 = 0.12;
 /// Rings of texels around the seen ones that take the nearest seen colour (within the mesh)
 /// before the rest is filled smoothly.
 pub const EXTEND_TEXELS: usize = 6;
