@@ -69,6 +69,9 @@ pub struct View3d {
     /// long for the UI's frame) for the dressing of that key; meanwhile the view keeps its last
     /// picture (or, with none yet, the face wears the clip's texture).
     ratio: Option<(Vec<u64>, RatioTask)>,
+    /// The last ratio image made and its clip: what a new frame wears until its own comes, so
+    /// that a face played faster than its ratio images are made still follows the frames.
+    last_ratio: Option<(u64, Arc<image::RgbImage>)>,
     /// Time of the last render + read-back, ms.
     pub render_ms: f32,
     /// The mesh, its texture (the full frame when the face wears the frame) and the picture
@@ -112,9 +115,10 @@ impl View3d {
         let made = task.take_result();
         let key = std::mem::take(key);
         self.ratio = None;
-        let image = made.unwrap_or_else(|| Err("no ratio image".into()))??;
+        let image = Arc::new(made.unwrap_or_else(|| Err("no ratio image".into()))??);
+        self.last_ratio = Some((key[0], image.clone()));
         if let Some((_, d)) = self.dressed.as_mut().filter(|(k, _)| *k == key) {
-            d.texture = Arc::new(image);
+            d.texture = image;
             d.choice = TextureChoice::Ratio;
             self.last_key.clear();
         }
@@ -142,7 +146,7 @@ impl View3d {
         }
     }
 
-    /// Draws the view; returns whether it shows the frame's 3D face.
+    /// Draws the view; returns whether it shows this frame's 3D face.
     pub fn ui(
         &mut self,
         ui: &mut egui::Ui,
@@ -218,7 +222,9 @@ impl View3d {
         } else {
             self.error = None;
         }
-        let shown = self.error.is_none() && self.texture.is_some();
+        // The picture kept while the first ratio image is made is of another frame.
+        let of_this_frame = self.last_key.get(..3) == Some(&input.key.map(|k| k as u64)[..]);
+        let shown = self.error.is_none() && self.texture.is_some() && of_this_frame;
         match (&self.texture, &self.error) {
             (_, Some(e)) => {
                 painter.text(
@@ -333,7 +339,13 @@ impl View3d {
             let ratio_images = input
                 .texture
                 .filter(|t| choice == TextureChoice::Ratio && t.frames > 0);
-            // The ratio image comes from the background; till then, the clip's texture.
+            // The ratio image comes from the background; till then, the last one made for
+            // this clip, or the clip's texture.
+            let interim = self
+                .last_ratio
+                .as_ref()
+                .filter(|(clip, _)| ratio_images.is_some() && *clip == dress_key[0])
+                .map(|(_, image)| image.clone());
             let worn = if ratio_images.is_some() {
                 TextureChoice::Clip
             } else {
@@ -367,19 +379,27 @@ impl View3d {
                 Cow::Borrowed(_) => input.image.shown.clone(),
                 Cow::Owned(t) => Arc::new(t),
             };
+            let (texture, choice) = match interim {
+                Some(image) => (image, TextureChoice::Ratio),
+                None => (texture, d.choice),
+            };
             let owned = Worn {
                 mesh: d.mesh,
                 texture,
-                choice: d.choice,
+                choice,
             };
             self.dressed = Some((dress_key.clone(), owned));
         }
-        // One render per frame: while its ratio image is being made the view keeps its last
-        // picture (a UI frame or so) rather than drawing the clip's texture first.
-        if self.texture.is_some() && self.ratio.as_ref().is_some_and(|(k, _)| *k == dress_key) {
+        // While the first ratio image is being made the view keeps its last picture (a UI
+        // frame or so) rather than drawing the clip's texture first; later frames wear the
+        // last ratio image meanwhile.
+        let (_, dressed) = self.dressed.as_ref().expect("made above");
+        if self.texture.is_some()
+            && dressed.choice != TextureChoice::Ratio
+            && self.ratio.as_ref().is_some_and(|(k, _)| *k == dress_key)
+        {
             return Ok(());
         }
-        let (_, dressed) = self.dressed.as_ref().expect("made above");
         let m = &dressed.mesh;
         let view = if s.camera_view {
             View::Camera {
