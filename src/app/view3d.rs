@@ -66,8 +66,8 @@ pub struct View3d {
     /// only moves the camera: the ratio image is not made again).
     dressed: Option<(Vec<u64>, Worn)>,
     /// The expression ratio image of the frame shown, made in the background (a few ms, too
-    /// long for the UI's frame) for the dressing of that key; meanwhile the view keeps its last
-    /// picture (or, with none yet, the face wears the clip's texture).
+    /// long for the UI's frame) for the dressing of that key; meanwhile the face wears
+    /// `last_ratio` (or, with none yet, the view keeps its last picture).
     ratio: Option<(Vec<u64>, RatioTask)>,
     /// The last ratio image made and its clip: what a new frame wears until its own comes, so
     /// that a face played faster than its ratio images are made still follows the frames.
