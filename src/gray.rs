@@ -107,6 +107,23 @@ impl GrayImage {
             .all(|c| c.x >= 0.0 && c.y >= 0.0 && c.x < w && c.y < h)
     }
 
+    /// The left-right mirror image: pixel x becomes `width − 1 − x`, so a point mirrors about
+    /// `x = (width − 1) / 2` ([`crate::shape::Shape::mirrored`]).
+    pub fn mirrored(&self) -> GrayImage {
+        let mut out = self.clone();
+        if self.width > 0 {
+            for row in out.data.chunks_exact_mut(self.width) {
+                row.reverse();
+            }
+        }
+        out
+    }
+
+    /// The axis [`GrayImage::mirrored`] mirrors about.
+    pub fn mirror_axis(&self) -> f32 {
+        0.5 * (self.width as f32 - 1.0)
+    }
+
     /// Half-size image, each pixel the mean of a 2x2 block (the next pyramid level).
     pub fn half(&self) -> GrayImage {
         let w = (self.width / 2).max(1);

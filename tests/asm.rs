@@ -185,6 +185,38 @@ fn search_converges_on_a_moved_mean_face_from_a_displaced_start() {
     }
 }
 
+#[test]
+fn a_mirror_averaged_search_gives_the_mirror_image_of_its_result_on_the_mirror_image() {
+    let model = AsmModel::default_model();
+    let (img, truth) = moved_mean_face(0.9, 0.12, Vec2::new(6.0, -4.0));
+    let (min, max) = truth.bbox();
+    let init = model.shape_in_bbox(min, max);
+    let (axis, flipped) = (img.mirror_axis(), img.mirrored());
+    let in_mirror = |opts: &SearchOptions| {
+        search(&model, &flipped, &init.mirrored(axis), opts)
+            .shape
+            .mirrored(axis)
+    };
+    for plain in [SearchOptions::default(), SearchOptions::trees()] {
+        let averaged = SearchOptions {
+            mirror_average: true,
+            ..plain.clone()
+        };
+        // A single search leans one way: its result on the mirror image, mirrored back, is
+        // not its result (measured: 0.91 px apart with the cascade, 0.88 px with the trees).
+        let leaning = search(&model, &img, &init, &plain)
+            .shape
+            .mean_distance(&in_mirror(&plain));
+        let found = search(&model, &img, &init, &averaged);
+        let apart = found.shape.mean_distance(&in_mirror(&averaged));
+        eprintln!("a single search {leaning:.4} px, mirror-averaged {apart:.6} px apart");
+        assert!(leaning > 0.3, "{leaning}");
+        assert!(apart < 1e-3, "{apart}");
+        assert!(nme(&found.shape, &truth) < 0.05);
+        assert!(found.profile_cost.is_finite() && found.shape_cost.is_finite());
+    }
+}
+
 /// The mean face on the shipped 3D head, turned by `yaw_deg` (the synthetic clip's renderer,
 /// no expression), searched from the mean shape in the landmarks' box: the NME per mode.
 /// The bound on the NME at ±40° yaw. Measured with the shipped model: 4.19 % at +40°, 3.11 % at

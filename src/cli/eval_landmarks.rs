@@ -94,6 +94,9 @@ pub struct Args {
     /// Override the pyramid levels searched.
     #[arg(long)]
     levels: Option<usize>,
+    /// Search each face's mirror image too and average the two (twice the search's time).
+    #[arg(long)]
+    mirror_average: bool,
     /// Search each face this many times and time the fastest (the others absorb the noise of
     /// a busy machine).
     #[arg(long, default_value_t = 1)]
@@ -121,6 +124,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     opts.search_half = a.search_half.unwrap_or(opts.search_half);
     opts.max_iters_per_level = a.iters.unwrap_or(opts.max_iters_per_level);
     opts.levels = a.levels.unwrap_or(opts.levels);
+    opts.mirror_average = a.mirror_average;
     let faces = list_faces(&a.dirs)?;
     let mut detector = Detector::new();
     let mut errors = Vec::with_capacity(faces.len());
@@ -190,7 +194,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         std::fs::write(p, text).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
     }
     if let Some(p) = &a.ced_png {
-        let mut curves = vec![(format!("facetrace ({:?})", a.mode), errors.clone())];
+        let name = if a.mirror_average {
+            format!("facetrace ({:?}, mirror-averaged)", a.mode)
+        } else {
+            format!("facetrace ({:?})", a.mode)
+        };
+        let mut curves = vec![(name, errors.clone())];
         curves.extend(a.ced_with.iter().cloned());
         super::plots::cumulative_error_png(p, &curves)?;
     }
@@ -198,7 +207,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&summary)?);
     } else {
         println!(
-            "faces {}  detected {}  NME mean {:.2}%  median {:.2}%  failure(>8%) {:.1}%  AUC0.08 {:.3}  search {:.2} ms/face  detect+search {:.2} ms/face  ({:?} mode)",
+            "faces {}  detected {}  NME mean {:.2}%  median {:.2}%  failure(>8%) {:.1}%  AUC0.08 {:.3}  search {:.2} ms/face  detect+search {:.2} ms/face  ({:?} mode{})",
             summary.faces,
             summary.detected,
             100.0 * summary.nme_mean,
@@ -207,7 +216,12 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             summary.auc_08,
             summary.ms_search,
             summary.ms_detect_search,
-            a.mode
+            a.mode,
+            if a.mirror_average {
+                ", mirror-averaged"
+            } else {
+                ""
+            }
         );
     }
     Ok(())

@@ -18,9 +18,14 @@ pub struct Args {
     /// `paper`: the paper's edge-weighted search; `default`: facetrace's.
     #[arg(long, default_value = "default")]
     mode: super::eval_landmarks::Mode,
-    /// Write the search's trace (every level, iteration and landmark) as JSON.
+    /// Write the search's trace (every level, iteration and landmark) as JSON (the first
+    /// search's, with --mirror-average).
     #[arg(long)]
     trace: Option<PathBuf>,
+    /// Search the mirror image too and average the two (more accurate on stills, twice the
+    /// search's time).
+    #[arg(long)]
+    mirror_average: bool,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
@@ -34,7 +39,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let Some(face) = faces.first() else {
         anyhow::bail!("{}: no face found", a.image.display());
     };
-    let opts: SearchOptions = a.mode.options();
+    let opts = SearchOptions {
+        mirror_average: a.mirror_average,
+        ..a.mode.options()
+    };
     let init = model.shape_in_box(face);
     let t = std::time::Instant::now();
     let found = facetrace::landmarks::asm::search(&model, &gray, &init, &opts);

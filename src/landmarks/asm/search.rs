@@ -29,6 +29,9 @@ pub struct SearchOptions {
     pub levels: usize,
     /// A level has converged when this fraction of points moved at most half the search range.
     pub converged_fraction: f32,
+    /// Search the mirror image too, from the mirrored start, and average the two results (the
+    /// second mirrored back): the search's own left-right leanings cancel, at twice its cost.
+    pub mirror_average: bool,
 }
 
 impl SearchOptions {
@@ -44,6 +47,7 @@ impl SearchOptions {
             levels: 3,
             regression: false,
             trees: false,
+            mirror_average: false,
         }
     }
 
@@ -134,6 +138,44 @@ fn run_search(
     img: &GrayImage,
     init: &Shape,
     opts: &SearchOptions,
+    trace: Option<&mut SearchTrace>,
+) -> SearchResult {
+    let found = search_once(model, img, init, opts, trace);
+    if !opts.mirror_average || !found.profile_cost.is_finite() {
+        return found;
+    }
+    let axis = img.mirror_axis();
+    let other = search_once(model, &img.mirrored(), &init.mirrored(axis), opts, None);
+    let mut shape = found.shape;
+    for (p, q) in shape.0.iter_mut().zip(other.shape.mirrored(axis).0) {
+        *p = 0.5 * (*p + q);
+    }
+    scored(model, img, shape, found.iterations + other.iterations, opts)
+}
+
+/// `shape` found after `iterations`, with its costs.
+fn scored(
+    model: &AsmModel,
+    img: &GrayImage,
+    shape: Shape,
+    iterations: usize,
+    opts: &SearchOptions,
+) -> SearchResult {
+    let proj = model.shape.project(&shape, None, opts.b_limit);
+    SearchResult {
+        shape,
+        profile_cost: profile_cost(model, img, &shape),
+        shape_cost: shape_cost(model, &proj.b),
+        iterations,
+        clamped: proj.clamped,
+    }
+}
+
+fn search_once(
+    model: &AsmModel,
+    img: &GrayImage,
+    init: &Shape,
+    opts: &SearchOptions,
     mut trace: Option<&mut SearchTrace>,
 ) -> SearchResult {
     if !init.is_finite() || !init.rms_radius().is_finite() {
@@ -178,14 +220,7 @@ fn run_search(
         });
         iterations += f.stages.len();
     }
-    let proj = model.shape.project(&shape, None, opts.b_limit);
-    SearchResult {
-        shape,
-        profile_cost: profile_cost(model, img, &shape),
-        shape_cost: shape_cost(model, &proj.b),
-        iterations,
-        clamped: proj.clamped,
-    }
+    scored(model, img, shape, iterations, opts)
 }
 
 /// Mean Mahalanobis distance per profile value of the finest level's profiles at `shape`.

@@ -59,16 +59,6 @@ pub fn load_gray(path: &Path) -> Result<GrayImage> {
     Ok(GrayImage::from_luma8(&img.to_luma8()))
 }
 
-/// The left-right mirror of an image.
-pub fn mirror_image(img: &GrayImage) -> GrayImage {
-    let mut out = img.clone();
-    for y in 0..img.height {
-        let row = &mut out.data[y * img.width..(y + 1) * img.width];
-        row.reverse();
-    }
-    out
-}
-
 #[derive(Clone, Debug)]
 pub struct TrainOptions {
     pub config: AsmConfig,
@@ -214,9 +204,9 @@ pub fn train(
         }
         let mut views = vec![(img, face.shape, found)];
         if opts.mirror {
-            let m = mirror_image(&views[0].0);
+            let m = views[0].0.mirrored();
             let w = views[0].0.width as f32;
-            let axis = 0.5 * (w - 1.0);
+            let axis = views[0].0.mirror_axis();
             let mirrored_box = found.map(|b| FaceBox {
                 x: w - 1.0 - b.x - b.width,
                 ..b
