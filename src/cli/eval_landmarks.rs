@@ -193,13 +193,17 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let text: String = errors.iter().map(|e| format!("{e}\n")).collect();
         std::fs::write(p, text).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
     }
-    if let Some(p) = &a.ced_png {
-        let name = if a.mirror_average {
-            format!("facetrace ({:?}, mirror-averaged)", a.mode)
+    let label = format!(
+        "{:?}{}",
+        a.mode,
+        if a.mirror_average {
+            ", mirror-averaged"
         } else {
-            format!("facetrace ({:?})", a.mode)
-        };
-        let mut curves = vec![(name, errors.clone())];
+            ""
+        }
+    );
+    if let Some(p) = &a.ced_png {
+        let mut curves = vec![(format!("facetrace ({label})"), errors.clone())];
         curves.extend(a.ced_with.iter().cloned());
         super::plots::cumulative_error_png(p, &curves)?;
     }
@@ -207,7 +211,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&summary)?);
     } else {
         println!(
-            "faces {}  detected {}  NME mean {:.2}%  median {:.2}%  failure(>8%) {:.1}%  AUC0.08 {:.3}  search {:.2} ms/face  detect+search {:.2} ms/face  ({:?} mode{})",
+            "faces {}  detected {}  NME mean {:.2}%  median {:.2}%  failure(>8%) {:.1}%  AUC0.08 {:.3}  search {:.2} ms/face  detect+search {:.2} ms/face  ({label} mode)",
             summary.faces,
             summary.detected,
             100.0 * summary.nme_mean,
@@ -216,12 +220,6 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             summary.auc_08,
             summary.ms_search,
             summary.ms_detect_search,
-            a.mode,
-            if a.mirror_average {
-                ", mirror-averaged"
-            } else {
-                ""
-            }
         );
     }
     Ok(())

@@ -141,7 +141,7 @@ fn run_search(
     trace: Option<&mut SearchTrace>,
 ) -> SearchResult {
     let found = search_once(model, img, init, opts, trace);
-    if !opts.mirror_average || !found.profile_cost.is_finite() {
+    if !opts.mirror_average || !searchable(init) {
         return found;
     }
     let axis = img.mirror_axis();
@@ -151,6 +151,11 @@ fn run_search(
         *p = 0.5 * (*p + q);
     }
     scored(model, img, shape, found.iterations + other.iterations, opts)
+}
+
+/// Whether a search can start from `init` (see [`search`]).
+fn searchable(init: &Shape) -> bool {
+    init.is_finite() && init.rms_radius().is_finite()
 }
 
 /// `shape` found after `iterations`, with its costs.
@@ -178,7 +183,7 @@ fn search_once(
     opts: &SearchOptions,
     mut trace: Option<&mut SearchTrace>,
 ) -> SearchResult {
-    if !init.is_finite() || !init.rms_radius().is_finite() {
+    if !searchable(init) {
         return SearchResult {
             shape: *init,
             profile_cost: f32::INFINITY,

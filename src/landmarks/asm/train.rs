@@ -205,10 +205,9 @@ pub fn train(
         let mut views = vec![(img, face.shape, found)];
         if opts.mirror {
             let m = views[0].0.mirrored();
-            let w = views[0].0.width as f32;
             let axis = views[0].0.mirror_axis();
             let mirrored_box = found.map(|b| FaceBox {
-                x: w - 1.0 - b.x - b.width,
+                x: 2.0 * axis - b.x - b.width,
                 ..b
             });
             views.push((m, face.shape.mirrored(axis), mirrored_box));
