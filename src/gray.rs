@@ -164,11 +164,31 @@ impl GrayImage {
                 .resampled(origin * 0.5, scale * 2.0, width, height);
         }
         let mut out = GrayImage::new(width, height);
+        if self.width == 0 || self.height == 0 {
+            return out;
+        }
+        // The grid is axis-aligned, so each column's x taps and each row's y taps are worked
+        // out once (the same arithmetic as `sample`, so the same values).
         let inv = 1.0 / scale;
-        for v in 0..height {
-            for u in 0..width {
-                let p = origin + Vec2::new(u as f32, v as f32) * inv;
-                out.data[v * width + u] = self.sample(p);
+        let taps = |start: f32, n: usize, len: usize| -> Vec<(usize, usize, f32)> {
+            (0..n)
+                .map(|i| {
+                    let t = (start + i as f32 * inv).clamp(0.0, (len - 1) as f32);
+                    let t0 = t.floor() as usize;
+                    (t0, (t0 + 1).min(len - 1), t - t0 as f32)
+                })
+                .collect()
+        };
+        let columns = taps(origin.x, width, self.width);
+        for ((y0, y1, fy), row) in taps(origin.y, height, self.height)
+            .into_iter()
+            .zip(out.data.chunks_exact_mut(width.max(1)))
+        {
+            let (r0, r1) = (&self.data[y0 * self.width..], &self.data[y1 * self.width..]);
+            for (o, &(x0, x1, fx)) in row.iter_mut().zip(&columns) {
+                let top = r0[x0] * (1.0 - fx) + r0[x1] * fx;
+                let bottom = r1[x0] * (1.0 - fx) + r1[x1] * fx;
+                *o = top * (1.0 - fy) + bottom * fy;
             }
         }
         out
@@ -198,6 +218,23 @@ pub fn pyramid(base: GrayImage, levels: usize) -> Vec<GrayImage> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_resampled_crop_is_the_image_sampled_at_each_of_its_pixels() {
+        let mut img = GrayImage::new(13, 9);
+        for (i, v) in img.data.iter_mut().enumerate() {
+            *v = ((i * 37) % 251) as f32;
+        }
+        // Off the image's edges on every side (clamped), and at a scale between 0.5 and 1.
+        let (origin, scale) = (Vec2::new(-2.3, -1.7), 0.7);
+        let crop = img.resampled(origin, scale, 15, 11);
+        for v in 0..11 {
+            for u in 0..15 {
+                let p = origin + Vec2::new(u as f32, v as f32) * (1.0 / scale);
+                assert_eq!(crop.at(u, v), img.sample(p), "pixel ({u}, {v})");
+            }
+        }
+    }
 
     #[test]
     fn bilinear_sampling_reproduces_a_linear_ramp() {
