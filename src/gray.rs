@@ -23,8 +23,10 @@ impl GrayImage {
     /// Luma (Rec. 601) of an RGB image.
     pub fn from_rgb(img: &::image::RgbImage) -> GrayImage {
         let (w, h) = img.dimensions();
+        // Over the raw bytes: the pixel iterator costs several times the arithmetic.
         let data = img
-            .pixels()
+            .as_raw()
+            .chunks_exact(3)
             .map(|p| 0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32)
             .collect();
         GrayImage {
