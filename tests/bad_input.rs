@@ -757,6 +757,22 @@ fn the_cli_reports_bad_files_without_panicking() {
     }
 }
 
+#[test]
+fn a_missing_file_is_named_with_its_reason_once() {
+    let dir = tmp("cli-missing");
+    let (missing, out) = (dir.join("no such clip.mp4"), dir.join("out.csv"));
+    let (code, _, stderr) = facetrace(&[
+        "track".as_ref(),
+        missing.as_os_str(),
+        "--out".as_ref(),
+        out.as_os_str(),
+    ]);
+    assert!(code.is_some_and(|c| c != 0), "exit {code:?}");
+    assert!(stderr.contains("no such clip.mp4"), "{stderr}");
+    // The system's words for it ("No such file or directory (os error 2)"), not twice.
+    assert_eq!(stderr.matches("os error").count(), 1, "{stderr}");
+}
+
 // ---------- damaged clips, tracked past the damage ----------
 
 /// Frames of a synthetic talking head, and a copy of each clip damaged at fixed places: an
