@@ -23,7 +23,7 @@ impl GrayImage {
     /// Luma (Rec. 601) of an RGB image.
     pub fn from_rgb(img: &::image::RgbImage) -> GrayImage {
         let (w, h) = img.dimensions();
-        // Over the raw bytes: the pixel iterator costs several times the arithmetic.
+        // Over the raw bytes: through the pixel iterator it took half as many instructions again.
         let data = img
             .as_raw()
             .chunks_exact(3)
