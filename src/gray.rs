@@ -72,14 +72,8 @@ impl GrayImage {
     /// clamped to the border so that search near the edge stays defined.
     #[inline]
     pub fn sample(&self, p: Vec2) -> f32 {
-        let x = p.x.clamp(0.0, (self.width - 1) as f32);
-        let y = p.y.clamp(0.0, (self.height - 1) as f32);
-        let x0 = x.floor() as usize;
-        let y0 = y.floor() as usize;
-        let x1 = (x0 + 1).min(self.width - 1);
-        let y1 = (y0 + 1).min(self.height - 1);
-        let fx = x - x0 as f32;
-        let fy = y - y0 as f32;
+        let (x0, x1, fx) = tap(p.x, self.width);
+        let (y0, y1, fy) = tap(p.y, self.height);
         let top = self.at(x0, y0) * (1.0 - fx) + self.at(x1, y0) * fx;
         let bottom = self.at(x0, y1) * (1.0 - fx) + self.at(x1, y1) * fx;
         top * (1.0 - fy) + bottom * fy
@@ -173,13 +167,7 @@ impl GrayImage {
         // out once (the same arithmetic as `sample`, so the same values).
         let inv = 1.0 / scale;
         let taps = |start: f32, n: usize, len: usize| -> Vec<(usize, usize, f32)> {
-            (0..n)
-                .map(|i| {
-                    let t = (start + i as f32 * inv).clamp(0.0, (len - 1) as f32);
-                    let t0 = t.floor() as usize;
-                    (t0, (t0 + 1).min(len - 1), t - t0 as f32)
-                })
-                .collect()
+            (0..n).map(|i| tap(start + i as f32 * inv, len)).collect()
         };
         let columns = taps(origin.x, width, self.width);
         for ((y0, y1, fy), row) in taps(origin.y, height, self.height)
@@ -205,6 +193,15 @@ impl GrayImage {
         let gy = (p(-1, 1) + 2.0 * p(0, 1) + p(1, 1)) - (p(-1, -1) + 2.0 * p(0, -1) + p(1, -1));
         (gx * gx + gy * gy).sqrt()
     }
+}
+
+/// The two pixels along one axis (of `len`, at least 1) that a bilinear sample at `t` blends, and
+/// the weight of the second: `t` clamped to the image, so the border is repeated beyond it.
+#[inline]
+fn tap(t: f32, len: usize) -> (usize, usize, f32) {
+    let t = t.clamp(0.0, (len - 1) as f32);
+    let t0 = t.floor() as usize;
+    (t0, (t0 + 1).min(len - 1), t - t0 as f32)
 }
 
 /// Coarse-to-fine levels: `levels[0]` is the full-resolution image, each next one half the size.
