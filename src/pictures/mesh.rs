@@ -18,7 +18,10 @@
 //!    midpoint, or with [`MeshOptions::curved`] the midpoint of the cubic edge curve that the two
 //!    end normals define (PN triangles), so the surface rounds between landmarks and still passes
 //!    through them.
-//! 4. Area-weighted per-vertex normals.
+//! 4. Area-weighted per-vertex normals, averaged over their neighbours [`NORMAL_SMOOTHING`]
+//!    times: the 68-landmark geometry creases where no landmark lies (from the eyes' inner
+//!    corners down beside the nose), and a light would show every crease as a streak, as would
+//!    the clip texture's weights (by other frames than their neighbours').
 //!
 //! [`FrontalTexture`] accumulates a frontal texture atlas over frames, weighted by how squarely
 //! and how unoccluded each frame sees each texel, for when the current frame does not see the
@@ -48,6 +51,8 @@ pub const N_FOREHEAD: usize = 10;
 pub const N_COARSE: usize = N_POINTS + N_FOREHEAD;
 /// The chin landmark (bottom of the jaw), used for the face height.
 const CHIN: usize = 8;
+/// Rounds of averaging the mesh's vertex normals get (see the module's step 4).
+pub const NORMAL_SMOOTHING: usize = 4;
 
 /// The frontal layout the triangulation is chosen on: x, y (cm, y down) of the shipped 3D mean
 /// shape S₀, symmetrised and rounded. Fixed here so that the mesh's topology does not change
@@ -180,7 +185,8 @@ pub struct Mesh {
     /// Vertex positions in the 3D shape's frame (cm). The first [`N_POINTS`] are the landmarks,
     /// the next [`N_FOREHEAD`] the forehead row, the rest subdivision vertices.
     pub positions: Vec<Vec3>,
-    /// Unit normals, pointing out of the face (toward the camera on a frontal face).
+    /// Unit normals, pointing out of the face (toward the camera on a frontal face), smoothed
+    /// over [`NORMAL_SMOOTHING`] rounds.
     pub normals: Vec<Vec3>,
     /// Texture coordinates in the frame: (0, 0) is the frame's top-left corner and (1, 1) its
     /// bottom-right, so a pixel-centre point (x, y) has `((x + 0.5) / w, (y + 0.5) / h)`.
@@ -250,7 +256,11 @@ pub fn build(
             opts.curved,
         );
     }
-    let normals = vertex_normals(&positions, &triangles);
+    let normals = smoothed_normals(
+        &vertex_normals(&positions, &triangles),
+        &triangles,
+        NORMAL_SMOOTHING,
+    );
     // Finite landmarks can still overflow f32 on the way (coordinates beyond about 1e18).
     if !positions.iter().all(|p| p.is_finite()) || !uvs.iter().all(|p| p.is_finite()) {
         return Err(Error::Numeric {
@@ -331,9 +341,8 @@ fn subdivide(
     *triangles = out;
 }
 
-/// Vertex normals averaged over their triangles' vertices `rounds` times: the 68-landmark
-/// geometry creases where no landmark lies (beside the nose), and light would show every crease.
-pub fn smoothed_normals(normals: &[Vec3], triangles: &[[u32; 3]], rounds: usize) -> Vec<Vec3> {
+/// Vertex normals averaged over their triangles' vertices `rounds` times.
+fn smoothed_normals(normals: &[Vec3], triangles: &[[u32; 3]], rounds: usize) -> Vec<Vec3> {
     let mut n = normals.to_vec();
     for _ in 0..rounds {
         let mut acc = vec![Vec3::ZERO; n.len()];

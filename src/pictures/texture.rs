@@ -24,7 +24,9 @@ use crate::camera::Camera;
 use crate::error::{Error, Result};
 use crate::face3d::Shape3;
 use crate::fit::FrameFit;
+use crate::gray::GrayImage;
 use crate::pictures::mesh::{self, AtlasLayout, FrameAtlas, FrontalTexture, Mesh, MeshOptions};
+use glam::Vec2;
 use image::{Rgb, RgbImage};
 
 /// The atlas size the app and the exports use (texels along each side).
@@ -45,6 +47,10 @@ pub const MOUTH_NEUTRAL: f32 = 0.015;
 /// A frame's texels count fully in the ratio image from this visibility up (how well the frame
 /// sees them, [`AtlasLayout::sample`]); below it, the ratio fades toward 1.
 pub const RATIO_SEEN: f32 = 0.15;
+/// Texels over which a frame's share of the ratio image fades in from the edge of what it sees:
+/// an occlusion edge (the far cheek behind the nose) or a triangle turned away ends the seen
+/// region at once, and the light the ratio still carries showed there as a seam.
+pub const RATIO_FADE_TEXELS: usize = 6;
 
 /// Which texture the 3D face wears.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -235,7 +241,7 @@ pub fn frame_mesh(
             "clip texture: the fitted face reaches behind the camera".into(),
         ));
     }
-    let size = glam::Vec2::new(frame_size.0 as f32, frame_size.1 as f32);
+    let size = Vec2::new(frame_size.0 as f32, frame_size.1 as f32);
     for (uv, p) in m.uvs.iter_mut().zip(&m.positions) {
         *uv = (camera.project(*p) + 0.5) / size;
     }
@@ -349,6 +355,7 @@ pub fn expression_ratio(
         })
         .collect();
     let light = fit_illumination(&log_ratio, &frame.seen, n);
+    let share = ratio_share(&frame.seen, n as usize);
     let mut current = RgbImage::new(n, n);
     let mut ratio = RgbImage::from_pixel(n, n, Rgb([128; 3]));
     let mut textured = clip.clone();
@@ -362,7 +369,7 @@ pub fn expression_ratio(
             let gain = (-light(x, y)).exp();
             let a = texel(neutral, k);
             let b = texel(clip, k);
-            let t = (seen / RATIO_SEEN).min(1.0);
+            let t = share.sample(Vec2::new(x as f32 - 0.5, y as f32 - 0.5) * 0.5);
             let mut cur = [0u8; 3];
             let mut vis = [0u8; 3];
             let mut out = [0u8; 3];
@@ -383,6 +390,107 @@ pub fn expression_ratio(
         ratio,
         textured,
     })
+}
+
+/// Per texel, how much of the frame's ratio it takes (sample at `(x − 0.5) / 2`, `(y − 0.5) / 2`
+/// for texel x, y): its visibility over [`RATIO_SEEN`] (at most 1), eroded and then averaged
+/// over squares [`RATIO_FADE_TEXELS`] either way, so that it falls to 0 smoothly, inside the
+/// seen region, wherever that region ends. At half the atlas's resolution: it is smooth, and
+/// this runs per frame shown.
+fn ratio_share(seen: &[f32], n: usize) -> GrayImage {
+    let full = GrayImage {
+        width: n,
+        height: n,
+        data: seen.iter().map(|&s| (s / RATIO_SEEN).min(1.0)).collect(),
+    };
+    let mut share = full.half();
+    let m = share.width;
+    let eroded = along_rows_and_columns(&share.data, m, min_along);
+    share.data = along_rows_and_columns(&eroded, m, mean_along);
+    share
+}
+
+/// `f` along every row of an n x n image, then along every column of the result.
+fn along_rows_and_columns(v: &[f32], n: usize, f: fn(&[f32], &mut [f32])) -> Vec<f32> {
+    let along_rows = |v: &[f32]| {
+        let mut out = vec![0.0f32; n * n];
+        for (o, line) in out.chunks_exact_mut(n).zip(v.chunks_exact(n)) {
+            f(line, o);
+        }
+        out
+    };
+    transposed(&along_rows(&transposed(&along_rows(v), n)), n)
+}
+
+fn transposed(v: &[f32], n: usize) -> Vec<f32> {
+    let mut out = vec![0.0f32; n * n];
+    for (y, row) in v.chunks_exact(n).enumerate() {
+        for (x, &value) in row.iter().enumerate() {
+            out[x * n + y] = value;
+        }
+    }
+    out
+}
+
+/// The lesser of two numbers that are not NaN (plain comparisons, which `f32::min`'s NaN rules
+/// would cost several times over).
+fn lesser(a: f32, b: f32) -> f32 {
+    if b < a {
+        b
+    } else {
+        a
+    }
+}
+
+/// Each value's minimum over the half [`RATIO_FADE_TEXELS`] either side of it (cut at the
+/// line's ends), in three passes whatever the width (van Herk, Gil & Werman): over blocks as long as
+/// the window, the running minimum from each block's start and from its end, of which a window
+/// straddling two blocks takes one each.
+fn min_along(line: &[f32], out: &mut [f32]) {
+    let (n, r) = (line.len(), RATIO_FADE_TEXELS / 2);
+    // The line padded with +∞ by r either side, so that every window is whole.
+    let len = n + 2 * r;
+    let at = |p: usize| {
+        if (r..r + n).contains(&p) {
+            line[p - r]
+        } else {
+            f32::INFINITY
+        }
+    };
+    let (mut from_start, mut from_end) = (vec![0.0f32; len], vec![0.0f32; len]);
+    for start in (0..len).step_by(2 * r + 1) {
+        let block = start..(start + 2 * r + 1).min(len);
+        let mut m = f32::INFINITY;
+        for p in block.clone() {
+            m = lesser(m, at(p));
+            from_start[p] = m;
+        }
+        m = f32::INFINITY;
+        for p in block.rev() {
+            m = lesser(m, at(p));
+            from_end[p] = m;
+        }
+    }
+    for (i, o) in out.iter_mut().enumerate() {
+        *o = lesser(from_end[i], from_start[i + 2 * r]);
+    }
+}
+
+/// Each value's mean over the half [`RATIO_FADE_TEXELS`] either side of it (cut at the line's
+/// ends), by a running sum.
+fn mean_along(line: &[f32], out: &mut [f32]) {
+    let (n, r) = (line.len(), RATIO_FADE_TEXELS / 2);
+    let mut sum: f32 = line[..(r + 1).min(n)].iter().sum();
+    for (i, o) in out.iter_mut().enumerate() {
+        let (lo, hi) = (i.saturating_sub(r), (i + r + 1).min(n));
+        *o = sum / (hi - lo) as f32;
+        if hi < n {
+            sum += line[hi];
+        }
+        if i >= r {
+            sum -= line[lo];
+        }
+    }
 }
 
 /// The smooth part of a log ratio over the atlas: a quadratic in the texel's position, fitted by
@@ -488,4 +596,27 @@ pub fn dress<'a>(
         texture: std::borrow::Cow::Owned(texture),
         choice,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_running_minimum_and_mean_are_those_of_each_window() {
+        let r = RATIO_FADE_TEXELS / 2;
+        for n in [1, 5, 2 * r + 1, 2 * r + 2, 40] {
+            let line: Vec<f32> = (0..n).map(|k| ((k * 7919) % 23) as f32 / 23.0).collect();
+            let (mut min, mut mean) = (vec![0.0; n], vec![0.0; n]);
+            min_along(&line, &mut min);
+            mean_along(&line, &mut mean);
+            for i in 0..n {
+                let window = &line[i.saturating_sub(r)..(i + r + 1).min(n)];
+                let lowest = window.iter().copied().fold(f32::INFINITY, f32::min);
+                assert_eq!(min[i], lowest, "n {n}, at {i}");
+                let average = window.iter().sum::<f32>() / window.len() as f32;
+                assert!((mean[i] - average).abs() < 1e-5, "n {n}, at {i}");
+            }
+        }
+    }
 }

@@ -371,10 +371,9 @@ impl Synth {
             Material::Flat([70.0, 28.0, 32.0]),
             light,
         );
-        let normals = mesh::smoothed_normals(&m.normals, &m.triangles, 4);
         canvas.draw(
             &m.positions,
-            &normals,
+            &m.normals,
             &m.uvs,
             &m.triangles,
             Material::Texture(&self.texture),

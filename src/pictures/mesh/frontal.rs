@@ -6,8 +6,7 @@
 //! ([`AtlasLayout::sample`]): texel by texel, through the mesh (a piecewise-affine warp), its
 //! colour and how well the frame sees that texel, `seen = t⁴ · visible · inside` with
 //! `t = (cos θ − MIN_COSINE) / (1 − MIN_COSINE)`, θ the angle between the surface normal
-//! (interpolated from the vertex normals, smoothed over [`NORMAL_SMOOTHING`] rounds, so it
-//! varies smoothly) and the ray to the camera, `visible` 1 where the texel is the nearest
+//! (interpolated from the mesh's smoothed vertex normals, so it varies smoothly) and the ray to the camera, `visible` 1 where the texel is the nearest
 //! surface along its ray, falling to 0 over [`DEPTH_RAMP_CM`] behind it (a depth buffer of the
 //! mesh in the frame: the cheek behind the nose), and `inside` 0 within [`SILHOUETTE_PX`] of
 //! the mesh's silhouette in the frame, rising to 1 over as much again (the outline, where the
@@ -25,7 +24,7 @@
 //! `facetrace demo --texture --texture-out DIR` writes the atlases of the demo clip (the clip
 //! texture, the truth, the error and weight per texel, where background shows).
 
-use super::{build, coarse_vertices, smoothed_normals, Mesh, MeshOptions, REFERENCE_LAYOUT};
+use super::{build, coarse_vertices, Mesh, MeshOptions, REFERENCE_LAYOUT};
 use crate::error::{Error, Result};
 use crate::face3d::Shape3;
 use crate::pictures::sampling::{bilinear, scan_triangle};
@@ -33,11 +32,6 @@ use crate::shape::{Shape, N_POINTS};
 use glam::{Vec2, Vec3};
 use image::{Rgb, RgbImage};
 
-/// Rounds of normal smoothing before the viewing angle is taken: the 68-landmark mesh creases
-/// where no landmark lies (from the eyes' inner corners down beside the nose), and a creased
-/// normal would weigh its thin triangles by other frames than their neighbours (seen as a
-/// streak of another lighting).
-pub const NORMAL_SMOOTHING: usize = 4;
 /// Surfaces seen at a cosine below this add nothing.
 pub const MIN_COSINE: f32 = 0.2;
 /// How far behind the nearest surface (cm) a texel's visibility falls from 1 to 0, after the
@@ -416,12 +410,11 @@ impl FrontalTexture {
 }
 
 /// Per vertex of a mesh in the camera frame (camera at the origin), the cosine between its
-/// normal, smoothed over [`NORMAL_SMOOTHING`] rounds, and the ray toward the camera.
+/// (smoothed) normal and the ray toward the camera.
 fn view_cosines(mesh: &Mesh) -> Vec<f32> {
-    let normals = smoothed_normals(&mesh.normals, &mesh.triangles, NORMAL_SMOOTHING);
     mesh.positions
         .iter()
-        .zip(&normals)
+        .zip(&mesh.normals)
         .map(|(p, n)| n.dot(-p.normalize_or(Vec3::Z)))
         .collect()
 }
