@@ -28,6 +28,9 @@ pub struct Args {
     /// Training starts per face view for the cascade (the detector's box, then moved copies).
     #[arg(long, default_value_t = TrainOptions::default().regression_starts)]
     cascade_starts: usize,
+    /// Ridge penalty of the cascade's regressions, relative to the mean feature energy.
+    #[arg(long, default_value_t = TrainOptions::default().regression_ridge)]
+    cascade_ridge: f32,
     /// Stages of the ensemble of regression trees (0: no trees).
     #[arg(long, default_value_t = TreeOptions::default().stages)]
     tree_stages: usize,
@@ -47,6 +50,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         keep_variance: a.keep_variance,
         regression_spacings: a.cascade_spacings.clone(),
         regression_starts: a.cascade_starts.max(1),
+        regression_ridge: a.cascade_ridge,
         trees: (a.tree_stages > 0).then(|| TreeOptions {
             stages: a.tree_stages,
             trees_per_stage: a.trees,
