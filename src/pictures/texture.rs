@@ -405,17 +405,22 @@ fn ratio_share(seen: &[f32], n: usize) -> GrayImage {
     };
     let mut share = full.half();
     let m = share.width;
-    let eroded = along_rows_and_columns(&share.data, m, min_along);
-    share.data = along_rows_and_columns(&eroded, m, mean_along);
+    let least = |w: &[f32]| w.iter().copied().fold(1.0, f32::min);
+    let mean = |w: &[f32]| w.iter().sum::<f32>() / w.len() as f32;
+    share.data = over_squares(&over_squares(&share.data, m, least), m, mean);
     share
 }
 
-/// `f` along every row of an n x n image, then along every column of the result.
-fn along_rows_and_columns(v: &[f32], n: usize, f: fn(&[f32], &mut [f32])) -> Vec<f32> {
+/// `reduce` of each value's neighbours up to half [`RATIO_FADE_TEXELS`] away in an n x n image,
+/// along its row, then the same along the columns of the result (windows cut at the edges).
+fn over_squares(v: &[f32], n: usize, reduce: impl Fn(&[f32]) -> f32) -> Vec<f32> {
+    let r = RATIO_FADE_TEXELS / 2;
     let along_rows = |v: &[f32]| {
         let mut out = vec![0.0f32; n * n];
         for (o, line) in out.chunks_exact_mut(n).zip(v.chunks_exact(n)) {
-            f(line, o);
+            for (i, value) in o.iter_mut().enumerate() {
+                *value = reduce(&line[i.saturating_sub(r)..(i + r + 1).min(n)]);
+            }
         }
         out
     };
@@ -430,67 +435,6 @@ fn transposed(v: &[f32], n: usize) -> Vec<f32> {
         }
     }
     out
-}
-
-/// The lesser of two numbers that are not NaN (plain comparisons, which `f32::min`'s NaN rules
-/// would cost several times over).
-fn lesser(a: f32, b: f32) -> f32 {
-    if b < a {
-        b
-    } else {
-        a
-    }
-}
-
-/// Each value's minimum over the half [`RATIO_FADE_TEXELS`] either side of it (cut at the
-/// line's ends), in three passes whatever the width (van Herk, Gil & Werman): over blocks as long as
-/// the window, the running minimum from each block's start and from its end, of which a window
-/// straddling two blocks takes one each.
-fn min_along(line: &[f32], out: &mut [f32]) {
-    let (n, r) = (line.len(), RATIO_FADE_TEXELS / 2);
-    // The line padded with +∞ by r either side, so that every window is whole.
-    let len = n + 2 * r;
-    let at = |p: usize| {
-        if (r..r + n).contains(&p) {
-            line[p - r]
-        } else {
-            f32::INFINITY
-        }
-    };
-    let (mut from_start, mut from_end) = (vec![0.0f32; len], vec![0.0f32; len]);
-    for start in (0..len).step_by(2 * r + 1) {
-        let block = start..(start + 2 * r + 1).min(len);
-        let mut m = f32::INFINITY;
-        for p in block.clone() {
-            m = lesser(m, at(p));
-            from_start[p] = m;
-        }
-        m = f32::INFINITY;
-        for p in block.rev() {
-            m = lesser(m, at(p));
-            from_end[p] = m;
-        }
-    }
-    for (i, o) in out.iter_mut().enumerate() {
-        *o = lesser(from_end[i], from_start[i + 2 * r]);
-    }
-}
-
-/// Each value's mean over the half [`RATIO_FADE_TEXELS`] either side of it (cut at the line's
-/// ends), by a running sum.
-fn mean_along(line: &[f32], out: &mut [f32]) {
-    let (n, r) = (line.len(), RATIO_FADE_TEXELS / 2);
-    let mut sum: f32 = line[..(r + 1).min(n)].iter().sum();
-    for (i, o) in out.iter_mut().enumerate() {
-        let (lo, hi) = (i.saturating_sub(r), (i + r + 1).min(n));
-        *o = sum / (hi - lo) as f32;
-        if hi < n {
-            sum += line[hi];
-        }
-        if i >= r {
-            sum -= line[lo];
-        }
-    }
 }
 
 /// The smooth part of a log ratio over the atlas: a quadratic in the texel's position, fitted by
@@ -596,27 +540,4 @@ pub fn dress<'a>(
         texture: std::borrow::Cow::Owned(texture),
         choice,
     })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn the_running_minimum_and_mean_are_those_of_each_window() {
-        let r = RATIO_FADE_TEXELS / 2;
-        for n in [1, 5, 2 * r + 1, 2 * r + 2, 40] {
-            let line: Vec<f32> = (0..n).map(|k| ((k * 7919) % 23) as f32 / 23.0).collect();
-            let (mut min, mut mean) = (vec![0.0; n], vec![0.0; n]);
-            min_along(&line, &mut min);
-            mean_along(&line, &mut mean);
-            for i in 0..n {
-                let window = &line[i.saturating_sub(r)..(i + r + 1).min(n)];
-                let lowest = window.iter().copied().fold(f32::INFINITY, f32::min);
-                assert_eq!(min[i], lowest, "n {n}, at {i}");
-                let average = window.iter().sum::<f32>() / window.len() as f32;
-                assert!((mean[i] - average).abs() < 1e-5, "n {n}, at {i}");
-            }
-        }
-    }
 }

@@ -6,14 +6,14 @@
 //! ([`AtlasLayout::sample`]): texel by texel, through the mesh (a piecewise-affine warp), its
 //! colour and how well the frame sees that texel, `seen = t⁴ · visible · inside` with
 //! `t = (cos θ − MIN_COSINE) / (1 − MIN_COSINE)`, θ the angle between the surface normal
-//! (interpolated from the mesh's smoothed vertex normals, so it varies smoothly) and the ray to the camera, `visible` 1 where the texel is the nearest
-//! surface along its ray, falling to 0 over [`DEPTH_RAMP_CM`] behind it (a depth buffer of the
-//! mesh in the frame: the cheek behind the nose), and `inside` 0 within [`SILHOUETTE_PX`] of
-//! the mesh's silhouette in the frame, rising to 1 over as much again (the outline, where the
-//! background shows). Triangles facing away add nothing. Frontal views dominate; turned-away
-//! or hidden texels add nothing; and as every weight falls smoothly to zero, frames blend
-//! without seams. [`FrontalTexture::add_sample`] adds it
-//! with a weight of the whole frame (focus, fit).
+//! (interpolated from the mesh's smoothed vertex normals, so it varies smoothly) and the ray
+//! to the camera, `visible` 1 where the texel is the nearest surface along its ray, falling to
+//! 0 over [`DEPTH_RAMP_CM`] behind it (a depth buffer of the mesh in the frame: the cheek behind
+//! the nose), and `inside` 0 within [`SILHOUETTE_PX`] of the mesh's silhouette in the frame,
+//! rising to 1 over as much again (the outline, where the background shows). Triangles facing
+//! away add nothing. Frontal views dominate; turned-away or hidden texels add nothing; and as
+//! every weight falls smoothly to zero, frames blend without seams.
+//! [`FrontalTexture::add_sample`] adds it with a weight of the whole frame (focus, fit).
 //!
 //! [`FrontalTexture::composite`] makes the picture: each texel the weighted mean of what the
 //! frames saw, with a share of its mirror texel's that grows as its own weight shrinks (so a
