@@ -2,6 +2,7 @@
 
 use facetrace::eval::metrics::nme;
 use facetrace::gray::GrayImage;
+use facetrace::landmarks::asm::regression::Descriptor;
 use facetrace::landmarks::asm::shape_model::{align, procrustes, ShapeModel};
 use facetrace::landmarks::asm::{search, AsmModel, SearchOptions};
 use facetrace::shape::{parse_pts, Shape, N_POINTS};
@@ -101,6 +102,56 @@ fn shipped_model_loads_and_round_trips() {
     let bytes = model.to_bytes();
     let back = AsmModel::from_bytes(&bytes, Path::new("copy.ftasm")).unwrap();
     assert_eq!(back, model);
+}
+
+/// Where the shipped model's cascade begins in its file: its length without the cascade and the
+/// trees, less their two zero counts.
+fn cascade_offset(model: &AsmModel) -> usize {
+    let bare = AsmModel {
+        cascade: None,
+        forest: None,
+        ..model.clone()
+    };
+    bare.to_bytes().len() - 8
+}
+
+#[test]
+fn version_3_models_read_as_two_by_two_cells_and_odd_layouts_are_rejected() {
+    let model = AsmModel::default_model();
+    let bytes = model.to_bytes();
+    // The cascade's stage count, then (since version 4) its cells.
+    let at = cascade_offset(&model) + 4;
+    let cells = u32::from_le_bytes(bytes[at..at + 4].try_into().unwrap());
+    assert_eq!(
+        cells as usize,
+        model.cascade.as_ref().unwrap().descriptor.cells
+    );
+
+    // A version-3 file of a 2 x 2 cascade of full rank: the same bytes without the cells and
+    // rank fields.
+    let mut quarters = model.clone();
+    let c = quarters.cascade.as_mut().unwrap();
+    c.descriptor = Descriptor::QUARTERS;
+    for st in &mut c.stages {
+        st.weights.resize(Descriptor::QUARTERS.rows() * 136, 3);
+        st.scales = vec![1e-3; 136];
+        st.basis = None;
+    }
+    let v4 = quarters.to_bytes();
+    let mut v3 = [&v4[..at], &v4[at + 8..]].concat();
+    v3[8..12].copy_from_slice(&3u32.to_le_bytes());
+    let back = AsmModel::from_bytes(&v3, Path::new("old.ftasm")).unwrap();
+    assert_eq!(back, quarters);
+
+    let mut odd = bytes.clone();
+    odd[at..at + 4].copy_from_slice(&7u32.to_le_bytes());
+    let err = AsmModel::from_bytes(&odd, Path::new("odd.ftasm")).unwrap_err();
+    assert!(err.to_string().contains("7 x 7 cells"), "{err}");
+
+    let mut wide = bytes.clone();
+    wide[at + 4..at + 8].copy_from_slice(&137u32.to_le_bytes());
+    let err = AsmModel::from_bytes(&wide, Path::new("wide.ftasm")).unwrap_err();
+    assert!(err.to_string().contains("regression rank 137"), "{err}");
 }
 
 #[test]

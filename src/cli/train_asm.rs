@@ -1,3 +1,4 @@
+use facetrace::landmarks::asm::regression::Descriptor;
 use facetrace::landmarks::asm::train::{list_faces, train, TrainOptions};
 use facetrace::landmarks::asm::trees::TreeOptions;
 use std::path::PathBuf;
@@ -31,6 +32,16 @@ pub struct Args {
     /// Ridge penalty of the cascade's regressions, relative to the mean feature energy.
     #[arg(long, default_value_t = TrainOptions::default().regression_ridge)]
     cascade_ridge: f32,
+    /// Cells per side of each landmark's descriptor window in the cascade (2 to 4; 2 was the
+    /// cascade's layout before issue 18's step to 3).
+    #[arg(long, default_value_t = TrainOptions::default().regression_descriptor.cells as u64,
+          value_parser = clap::value_parser!(u64)
+              .range(*Descriptor::CELLS.start() as u64..=*Descriptor::CELLS.end() as u64))]
+    cascade_cells: u64,
+    /// Directions each of the cascade's regressions is reduced to (1 to 136; 136: full rank).
+    #[arg(long, default_value_t = TrainOptions::default().regression_rank as u64,
+          value_parser = clap::value_parser!(u64).range(1..=136))]
+    cascade_rank: u64,
     /// Stages of the ensemble of regression trees (0: no trees).
     #[arg(long, default_value_t = TreeOptions::default().stages)]
     tree_stages: usize,
@@ -51,6 +62,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         regression_spacings: a.cascade_spacings.clone(),
         regression_starts: a.cascade_starts.max(1),
         regression_ridge: a.cascade_ridge,
+        regression_descriptor: Descriptor {
+            cells: a.cascade_cells as usize,
+        },
+        regression_rank: a.cascade_rank as usize,
         trees: (a.tree_stages > 0).then(|| TreeOptions {
             stages: a.tree_stages,
             trees_per_stage: a.trees,

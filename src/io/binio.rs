@@ -48,6 +48,16 @@ pub struct Reader<'a> {
 impl<'a> Reader<'a> {
     /// Checks the magic and the version; returns the reader positioned after them.
     pub fn open(bytes: &'a [u8], magic: &[u8; 8], version: u32) -> Result<Reader<'a>, String> {
+        Self::open_versions(bytes, magic, version..=version).map(|(r, _)| r)
+    }
+
+    /// [`Reader::open`] for a format whose versions in `versions` are all read; also returns
+    /// the file's.
+    pub fn open_versions(
+        bytes: &'a [u8],
+        magic: &[u8; 8],
+        versions: std::ops::RangeInclusive<u32>,
+    ) -> Result<(Reader<'a>, u32), String> {
         if bytes.is_empty() {
             return Err("empty file (0 bytes)".into());
         }
@@ -66,12 +76,15 @@ impl<'a> Reader<'a> {
         }
         let mut r = Reader { bytes, pos: 8 };
         let v = r.u32()?;
-        if v != version {
-            return Err(format!(
-                "format version {v}, this build reads version {version}"
-            ));
+        if !versions.contains(&v) {
+            let reads = if versions.start() == versions.end() {
+                format!("version {}", versions.start())
+            } else {
+                format!("versions {} to {}", versions.start(), versions.end())
+            };
+            return Err(format!("format version {v}, this build reads {reads}"));
         }
-        Ok(r)
+        Ok((r, v))
     }
 
     fn take(&mut self, n: usize) -> Result<&'a [u8], String> {

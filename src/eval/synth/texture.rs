@@ -9,6 +9,8 @@
 //!   clip texture as it stands then that are closer to the background the single-frame texture
 //!   would show there than to the true skin under any light the clip has ([`SHADES`]: the
 //!   gathered texture is lit, the truth is not), where the two differ by [`DISTINCT`] or more.
+//!   The true skin is the texel's own or its mirror texel's: a texel no frame saw well takes
+//!   its mirror's colour, as it should, and the face is not quite symmetric.
 
 use super::{FrameTruth, Synth};
 use crate::error::Result;
@@ -141,6 +143,7 @@ impl TextureScore {
         if yaw.abs() >= BACKGROUND_YAW_DEG {
             let clip = self.texture.clip().composite();
             let bg = layout.warp(&self.background_image, &tracked)?;
+            let n = layout.size() as usize;
             for k in 0..bg.seen.len() {
                 if !self.face[k] || bg.seen[k] <= 0.0 {
                     continue;
@@ -151,7 +154,11 @@ impl TextureScore {
                 }
                 let c = clip.as_raw();
                 let c = [c[3 * k], c[3 * k + 1], c[3 * k + 2]].map(f32::from);
-                if distance(c, wall) < distance_to_skin(c, skin) {
+                // A texel may wear its mirror's skin: that is where the gather takes what
+                // no frame saw well from.
+                let mirror = self.truth.rgb[k - k % n + n - 1 - k % n];
+                let to_skin = distance_to_skin(c, skin).min(distance_to_skin(c, mirror));
+                if distance(c, wall) < to_skin {
                     behind += 1;
                     self.background_at[k] += 1;
                 }

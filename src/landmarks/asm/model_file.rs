@@ -2,7 +2,7 @@
 //! the box placement, every profile model, the linear regression cascade and the regression
 //! trees, all little-endian f32/u32 (8-bit integers for the learned weights).
 
-use super::regression::{Cascade, Stage, DESCRIPTOR_ROWS};
+use super::regression::{Cascade, Descriptor, Stage};
 use super::trees::{Forest, Split, Tree, TreeStage, LEAVES, SPLITS};
 use super::{AsmConfig, AsmModel, BoxPlacement, ProfileModel, ShapeModel};
 use crate::error::{Error, Result};
@@ -12,7 +12,10 @@ use glam::Vec2;
 use std::path::Path;
 
 const MAGIC: &[u8; 8] = b"FTASM\0\0\0";
-const VERSION: u32 = 3;
+/// Version 4 stores the cascade's descriptor layout and the rank of its regressions; version 3
+/// files (2 x 2 cells, full rank, before issue 18's step to 3 x 3) are still read.
+const VERSION: u32 = 4;
+const OLDEST_VERSION: u32 = 3;
 
 impl AsmModel {
     pub fn to_bytes(&self) -> Vec<u8> {
@@ -42,11 +45,16 @@ impl AsmModel {
             None => w.u32(0),
             Some(c) => {
                 w.u32(c.stages.len() as u32);
+                w.u32(c.descriptor.cells as u32);
+                w.u32(c.stages[0].rank() as u32);
                 w.f32s(&c.reference.to_flat());
                 for st in &c.stages {
                     w.f32(st.spacing);
                     w.f32s(&st.scales);
                     w.f32s(&st.bias);
+                    if let Some(b) = &st.basis {
+                        w.f32s(b);
+                    }
                     w.i8s(&st.weights);
                 }
             }
@@ -103,7 +111,7 @@ impl AsmModel {
 }
 
 fn parse(bytes: &[u8]) -> std::result::Result<AsmModel, String> {
-    let mut r = Reader::open(bytes, MAGIC, VERSION)?;
+    let (mut r, version) = Reader::open_versions(bytes, MAGIC, OLDEST_VERSION..=VERSION)?;
     let provenance = r.str()?;
     let levels = r.count("levels", 8, false)?;
     let profile_half = r.count("profile half-length", 15, false)?;
@@ -155,6 +163,26 @@ fn parse(bytes: &[u8]) -> std::result::Result<AsmModel, String> {
     let cascade = if n_stages == 0 {
         None
     } else {
+        let (descriptor, rank) = if version == OLDEST_VERSION {
+            (Descriptor::QUARTERS, 2 * N_POINTS)
+        } else {
+            let cells = r.u32()? as usize;
+            if !Descriptor::CELLS.contains(&cells) {
+                return Err(format!(
+                    "regression descriptor of {cells} x {cells} cells (this build reads {} to {})",
+                    Descriptor::CELLS.start(),
+                    Descriptor::CELLS.end()
+                ));
+            }
+            let rank = r.u32()? as usize;
+            if !(1..=2 * N_POINTS).contains(&rank) {
+                return Err(format!(
+                    "regression rank {rank} (1 to {} are read)",
+                    2 * N_POINTS
+                ));
+            }
+            (Descriptor { cells }, rank)
+        };
         let reference = Shape::from_flat(&r.f32s(2 * N_POINTS)?);
         check_extent(&reference, "the regression reference shape")?;
         let mut stages = Vec::with_capacity(n_stages);
@@ -165,14 +193,30 @@ fn parse(bytes: &[u8]) -> std::result::Result<AsmModel, String> {
                     "regression stage spacing {spacing} is not positive"
                 ));
             }
+            let scales = r.f32s(rank)?;
+            let bias = r.f32s(2 * N_POINTS)?;
+            let basis = if rank < 2 * N_POINTS {
+                let b = r.f32s(rank * 2 * N_POINTS)?;
+                if b.iter().any(|v| !v.is_finite() || v.abs() > 1.0) {
+                    return Err("a regression basis holds values outside [-1, 1]".into());
+                }
+                Some(b)
+            } else {
+                None
+            };
             stages.push(Stage {
                 spacing,
-                scales: r.f32s(2 * N_POINTS)?,
-                bias: r.f32s(2 * N_POINTS)?,
-                weights: r.i8s(DESCRIPTOR_ROWS * 2 * N_POINTS)?,
+                scales,
+                bias,
+                basis,
+                weights: r.i8s(descriptor.rows() * rank)?,
             });
         }
-        Some(Cascade { reference, stages })
+        Some(Cascade {
+            reference,
+            descriptor,
+            stages,
+        })
     };
     let forest = parse_forest(&mut r)?;
     r.finish()?;

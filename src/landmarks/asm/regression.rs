@@ -8,46 +8,86 @@ use crate::gray::GrayImage;
 use crate::shape::{Shape, N_POINTS};
 use glam::Vec2;
 
-/// Samples per side of each landmark's descriptor window.
-const GRID: usize = 8;
 /// Orientation bins of the gradient histogram (signed, over 360°).
 const BINS: usize = 8;
-/// Descriptor length per landmark: 2 x 2 cells of BINS bins.
-pub const DESC: usize = 4 * BINS;
-/// Feature length: every landmark's descriptor plus a constant for the bias.
-pub const FEATURES: usize = N_POINTS * DESC + 1;
+/// Samples per side of the largest descriptor window ([`Descriptor::grid`]).
+const MAX_GRID: usize = 9;
 /// RMS radius of the shape in the normalised frame, pixels.
 pub const FRAME_RADIUS: f32 = 50.0;
 
-/// Descriptor rows of a stage's regression matrix (all but the bias row).
-pub const DESCRIPTOR_ROWS: usize = FEATURES - 1;
+/// How a landmark's descriptor is laid out: a window of about 8 x 8 samples cut into
+/// `cells` x `cells` cells, each a histogram of BINS gradient orientations.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Descriptor {
+    pub cells: usize,
+}
 
-/// One stage: `Δshape = Σ_r φ_r W_r + bias`. W is stored as 8-bit integers with one scale per
-/// output column: a quarter of the f32 size, so the six stages (1.8 MB) stay in cache between
-/// searches; the rounding moves the result by far less than a pixel.
+impl Descriptor {
+    /// 2 x 2 cells: the cascade's first descriptor (models of format version 3).
+    pub const QUARTERS: Descriptor = Descriptor { cells: 2 };
+    /// 3 x 3 cells of 3 x 3 samples: more of the window's layout kept, the default since issue
+    /// 18's step to it (with the regressions reduced to rank 40, HELEN 3.93 → 3.78 %, franck's
+    /// agreement with dlib and the demo's pose better; the search 0.46 → 0.62 ms).
+    pub const NINTHS: Descriptor = Descriptor { cells: 3 };
+    /// The cell counts a model may have.
+    pub const CELLS: std::ops::RangeInclusive<usize> = 2..=4;
+
+    /// Samples per side of the window: a whole number per cell, at least 8 in all.
+    fn grid(self) -> usize {
+        self.cells * 8usize.div_ceil(self.cells)
+    }
+
+    /// Values per landmark.
+    pub fn per_landmark(self) -> usize {
+        self.cells * self.cells * BINS
+    }
+
+    /// Feature length: every landmark's descriptor plus a constant for the bias.
+    pub fn features(self) -> usize {
+        N_POINTS * self.per_landmark() + 1
+    }
+
+    /// Descriptor rows of a stage's regression matrix (all but the bias row).
+    pub fn rows(self) -> usize {
+        N_POINTS * self.per_landmark()
+    }
+}
+
+/// One stage: `Δshape = (Σ_r φ_r W_r) B + bias`. W is stored as 8-bit integers with one scale
+/// per column: a quarter of the f32 size, so the stages stay in cache between searches; the
+/// rounding moves the result by far less than a pixel. B, where there is one, maps W's `rank`
+/// columns to the 136 coordinates: the regression reduced to the directions its updates take
+/// (without it, W has the 136 columns itself).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Stage {
     /// Distance between descriptor samples, in frame pixels.
     pub spacing: f32,
-    /// Row-major DESCRIPTOR_ROWS x 136; weight = q · scales[column].
+    /// Row-major (descriptor rows) x rank; weight = q · scales[column].
     pub weights: Vec<i8>,
+    /// One per column of W (its rank).
     pub scales: Vec<f32>,
+    /// Row-major rank x 136, orthonormal rows; None: W's columns are the coordinates.
+    pub basis: Option<Vec<f32>>,
     /// The constant row (136).
     pub bias: Vec<f32>,
 }
 
 impl Stage {
-    /// Quantises a row-major FEATURES x 136 f32 matrix whose last row is the bias.
-    pub fn from_f32(spacing: f32, w: &[f32]) -> Stage {
-        let cols = 2 * N_POINTS;
+    /// Quantises a row-major (descriptor rows) x rank f32 matrix, rank being 136 without a
+    /// basis and the basis's rows with one.
+    pub fn quantised(spacing: f32, w: &[f32], basis: Option<Vec<f32>>, bias: Vec<f32>) -> Stage {
+        let cols = basis
+            .as_ref()
+            .map_or(2 * N_POINTS, |b| b.len() / (2 * N_POINTS));
+        let rows = w.len() / cols;
         let mut scales = vec![0.0f32; cols];
-        for r in 0..DESCRIPTOR_ROWS {
+        for r in 0..rows {
             for c in 0..cols {
                 scales[c] = scales[c].max(w[r * cols + c].abs() / 127.0);
             }
         }
-        let mut weights = vec![0i8; DESCRIPTOR_ROWS * cols];
-        for r in 0..DESCRIPTOR_ROWS {
+        let mut weights = vec![0i8; rows * cols];
+        for r in 0..rows {
             for c in 0..cols {
                 let s = scales[c];
                 weights[r * cols + c] = if s > 0.0 {
@@ -61,8 +101,14 @@ impl Stage {
             spacing,
             weights,
             scales,
-            bias: w[DESCRIPTOR_ROWS * cols..].to_vec(),
+            basis,
+            bias,
         }
+    }
+
+    /// Columns of W.
+    pub fn rank(&self) -> usize {
+        self.scales.len()
     }
 }
 
@@ -70,6 +116,7 @@ impl Stage {
 pub struct Cascade {
     /// The frame's reference: the shape model's mean scaled to RMS radius FRAME_RADIUS.
     pub reference: Shape,
+    pub descriptor: Descriptor,
     pub stages: Vec<Stage>,
 }
 
@@ -124,24 +171,27 @@ pub fn frame_of(shape: &Shape, reference: &Shape) -> Similarity {
     align(shape, reference, None)
 }
 
-/// Writes the descriptors of every landmark of `shape` into `out` (length FEATURES).
+/// Writes the descriptors of every landmark of `shape` into `out` (length
+/// [`Descriptor::features`]).
 pub fn features(
     pyr: &Pyramid,
     shape: &Shape,
     to_frame: &Similarity,
     spacing: f32,
+    desc: Descriptor,
     out: &mut [f32],
 ) {
     #[cfg(target_arch = "x86_64")]
     if std::arch::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU has AVX2, checked just above.
-        return unsafe { features_avx2(pyr, shape, to_frame, spacing, out) };
+        return unsafe { features_avx2(pyr, shape, to_frame, spacing, desc, out) };
     }
     features_with(
         pyr,
         shape,
         to_frame,
         spacing,
+        desc,
         out,
         |img, start, step, cells| sample_row_inside(img, start, step, 0, cells),
     )
@@ -156,6 +206,7 @@ unsafe fn features_avx2(
     shape: &Shape,
     to_frame: &Similarity,
     spacing: f32,
+    desc: Descriptor,
     out: &mut [f32],
 ) {
     features_with(
@@ -163,6 +214,7 @@ unsafe fn features_avx2(
         shape,
         to_frame,
         spacing,
+        desc,
         out,
         |img, start, step, cells| {
             // The gathers index with 32-bit offsets.
@@ -234,18 +286,20 @@ fn features_with(
     shape: &Shape,
     to_frame: &Similarity,
     spacing: f32,
+    desc: Descriptor,
     out: &mut [f32],
     row_inside: impl Fn(&GrayImage, Vec2, Vec2, &mut [f32]),
 ) {
-    debug_assert_eq!(out.len(), FEATURES);
+    debug_assert_eq!(out.len(), desc.features());
+    let (grid, per_cell, len) = (desc.grid(), desc.grid() / desc.cells, desc.per_landmark());
     let to_image = to_frame.inverse();
     let (img, f) = pyr.level_for(spacing / to_frame.scale());
     let offset = Vec2::splat(0.5 * (f - 1.0));
     // Frame axes in level pixels: one grid step along frame x and frame y.
     let ax = to_image.a.rotate(Vec2::X) * spacing / f;
     let ay = to_image.a.rotate(Vec2::Y) * spacing / f;
-    let n = GRID + 2;
-    let mut grid = [0.0f32; (GRID + 2) * (GRID + 2)];
+    let n = grid + 2;
+    let mut window = [0.0f32; (MAX_GRID + 2) * (MAX_GRID + 2)];
     for i in 0..N_POINTS {
         let centre = (shape[i] - offset) / f;
         let start = centre - ax * (0.5 * (n - 1) as f32) - ay * (0.5 * (n - 1) as f32);
@@ -253,7 +307,7 @@ fn features_with(
         let inside = img.contains_parallelogram(start, ax * span, ay * span);
         for v in 0..n {
             let row = start + ay * v as f32;
-            let cells = &mut grid[v * n..(v + 1) * n];
+            let cells = &mut window[v * n..(v + 1) * n];
             if inside {
                 row_inside(img, row, ax, cells);
             } else {
@@ -264,25 +318,28 @@ fn features_with(
         }
         // Each gradient's magnitude and signed orientation in bins, a row of the window at a
         // time (straight-line arithmetic, so it runs several lanes at once), then the votes.
-        let mut mags = [0.0f32; GRID * GRID];
-        let mut bins = [0.0f32; GRID * GRID];
-        for v in 0..GRID {
-            let (mag, pos) = (&mut mags[v * GRID..][..GRID], &mut bins[v * GRID..][..GRID]);
+        let mut mags = [0.0f32; MAX_GRID * MAX_GRID];
+        let mut bins = [0.0f32; MAX_GRID * MAX_GRID];
+        for v in 0..grid {
+            let (mag, pos) = (&mut mags[v * grid..][..grid], &mut bins[v * grid..][..grid]);
             let (left, right) = (
-                &grid[(v + 1) * n..][..GRID],
-                &grid[(v + 1) * n + 2..][..GRID],
+                &window[(v + 1) * n..][..grid],
+                &window[(v + 1) * n + 2..][..grid],
             );
-            let (up, down) = (&grid[v * n + 1..][..GRID], &grid[(v + 2) * n + 1..][..GRID]);
-            for u in 0..GRID {
+            let (up, down) = (
+                &window[v * n + 1..][..grid],
+                &window[(v + 2) * n + 1..][..grid],
+            );
+            for u in 0..grid {
                 let (gx, gy) = (right[u] - left[u], down[u] - up[u]);
                 mag[u] = (gx * gx + gy * gy).sqrt();
                 let p = fast_atan2(gy, gx) * (BINS as f32 / std::f32::consts::TAU);
                 pos[u] = if p < 0.0 { p + BINS as f32 } else { p };
             }
         }
-        let d = &mut out[i * DESC..(i + 1) * DESC];
+        let d = &mut out[i * len..(i + 1) * len];
         d.fill(0.0);
-        for (k, (&mag, &pos)) in mags.iter().zip(&bins).enumerate() {
+        for (k, (&mag, &pos)) in mags[..grid * grid].iter().zip(&bins).enumerate() {
             if mag < 1e-6 {
                 continue;
             }
@@ -290,8 +347,8 @@ fn features_with(
             let b0 = (pos as usize).min(BINS - 1);
             let b1 = (b0 + 1) % BINS;
             let w1 = pos - b0 as f32;
-            let (v, u) = (k / GRID, k % GRID);
-            let cell = (v / (GRID / 2)) * 2 + u / (GRID / 2);
+            let (v, u) = (k / grid, k % grid);
+            let cell = (v / per_cell) * desc.cells + u / per_cell;
             d[cell * BINS + b0] += mag * (1.0 - w1);
             d[cell * BINS + b1] += mag * w1;
         }
@@ -303,7 +360,7 @@ fn features_with(
             }
         }
     }
-    out[FEATURES - 1] = 1.0;
+    out[len * N_POINTS] = 1.0;
 }
 
 /// atan2 to within about 0.3°, several times faster than the libm one; the histogram bins are
@@ -347,19 +404,39 @@ unsafe fn predict_avx2(stage: &Stage, phi: &[f32], delta: &mut [f32; 2 * N_POINT
 
 #[inline(always)]
 fn predict_with(stage: &Stage, phi: &[f32], delta: &mut [f32; 2 * N_POINTS]) {
+    let cols = stage.rank();
     let mut acc = [0.0f32; 2 * N_POINTS];
-    for (r, &x) in phi[..DESCRIPTOR_ROWS].iter().enumerate() {
+    let acc = &mut acc[..cols];
+    let rows = phi.len() - 1;
+    for (r, &x) in phi[..rows].iter().enumerate() {
         if x == 0.0 {
             continue;
         }
-        let row = &stage.weights[r * 2 * N_POINTS..(r + 1) * 2 * N_POINTS];
+        let row = &stage.weights[r * cols..(r + 1) * cols];
         for (a, &w) in acc.iter_mut().zip(row) {
             *a += x * w as f32;
         }
     }
-    let constant = phi[DESCRIPTOR_ROWS];
-    for c in 0..2 * N_POINTS {
-        delta[c] = acc[c] * stage.scales[c] + constant * stage.bias[c];
+    for (a, s) in acc.iter_mut().zip(&stage.scales) {
+        *a *= s;
+    }
+    let constant = phi[rows];
+    for (d, b) in delta.iter_mut().zip(&stage.bias) {
+        *d = constant * b;
+    }
+    match &stage.basis {
+        None => {
+            for (d, a) in delta.iter_mut().zip(acc.iter()) {
+                *d += a;
+            }
+        }
+        Some(basis) => {
+            for (&a, b) in acc.iter().zip(basis.chunks_exact(2 * N_POINTS)) {
+                for (d, &v) in delta.iter_mut().zip(b) {
+                    *d += a * v;
+                }
+            }
+        }
     }
 }
 
@@ -387,12 +464,19 @@ impl Cascade {
         on_stage: &mut dyn FnMut(usize, &Shape, &Shape),
     ) -> Shape {
         let mut shape = *init;
-        let mut phi = vec![0.0f32; FEATURES];
+        let mut phi = vec![0.0f32; self.descriptor.features()];
         let mut delta = [0.0f32; 2 * N_POINTS];
         for (k, stage) in self.stages.iter().enumerate() {
             let before = shape;
             let to_frame = frame_of(&shape, &self.reference);
-            features(pyr, &shape, &to_frame, stage.spacing, &mut phi);
+            features(
+                pyr,
+                &shape,
+                &to_frame,
+                stage.spacing,
+                self.descriptor,
+                &mut phi,
+            );
             predict(stage, &phi, &mut delta);
             apply(&mut shape, &to_frame, &delta);
             on_stage(k, &before, &shape);
@@ -410,26 +494,32 @@ pub struct Sample<'a> {
 
 /// Learns the cascade stage by stage by ridge regression, updating every sample's estimate
 /// with each learned stage before the next (supervised descent). `ridge` scales the penalty
-/// relative to the mean feature energy. Returns the cascade and the mean error (frame pixels)
+/// relative to the mean feature energy; a `rank` under 136 reduces each stage's regression to
+/// that many directions ([`reduced_rank`]). Returns the cascade and the mean error (frame pixels)
 /// before and after each stage.
 pub fn train(
     reference: Shape,
+    descriptor: Descriptor,
+    rank: usize,
     samples: &mut [Sample],
     spacings: &[f32],
     ridge: f32,
     progress: &mut dyn FnMut(usize, usize),
 ) -> (Cascade, Vec<f32>) {
     let n = samples.len();
+    let features_len = descriptor.features();
     let mut stages = Vec::new();
     let mut errors = Vec::new();
-    let mut x = nalgebra::DMatrix::<f32>::zeros(n, FEATURES);
+    let mut x = nalgebra::DMatrix::<f32>::zeros(n, features_len);
     let mut y = nalgebra::DMatrix::<f32>::zeros(n, 2 * N_POINTS);
-    let mut phi = vec![0.0f32; FEATURES];
+    let mut phi = vec![0.0f32; features_len];
     for (si, &spacing) in spacings.iter().enumerate() {
         let mut err = 0.0;
         for (r, s) in samples.iter().enumerate() {
             let to_frame = frame_of(&s.current, &reference);
-            features(s.pyramid, &s.current, &to_frame, spacing, &mut phi);
+            features(
+                s.pyramid, &s.current, &to_frame, spacing, descriptor, &mut phi,
+            );
             for (c, &v) in phi.iter().enumerate() {
                 x[(r, c)] = v;
             }
@@ -446,25 +536,21 @@ pub fn train(
         // An explicit transpose so the products go through the blocked matrix multiply
         // (`tr_mul` takes one dot product per entry: 10x slower here).
         let xt = x.transpose();
-        let mut gram: nalgebra::DMatrix<f64> = (&xt * &x).cast();
+        let mut gram = gram_matrix(&xt, &x);
         let rhs: nalgebra::DMatrix<f64> = (&xt * &y).cast();
-        let penalty = ridge as f64 * gram.trace() / FEATURES as f64;
-        for d in 0..FEATURES - 1 {
+        let penalty = ridge as f64 * gram.trace() / features_len as f64;
+        for d in 0..features_len - 1 {
             gram[(d, d)] += penalty;
         }
-        gram[(FEATURES - 1, FEATURES - 1)] += 1e-6 * penalty;
-        let weights = match gram.cholesky() {
-            Some(ch) => ch.solve(&rhs),
-            None => nalgebra::DMatrix::zeros(FEATURES, 2 * N_POINTS),
+        gram[(features_len - 1, features_len - 1)] += 1e-6 * penalty;
+        let weights = solve_positive_definite(gram, rhs)
+            .unwrap_or_else(|| nalgebra::DMatrix::zeros(features_len, 2 * N_POINTS));
+        let stage = if rank < 2 * N_POINTS {
+            reduced_rank(spacing, &x, &weights, rank)
+        } else {
+            let rows = weights.rows(0, features_len - 1);
+            Stage::quantised(spacing, &row_major(&rows), None, bias_row(&weights))
         };
-        // Row-major FEATURES x 136.
-        let mut w = vec![0.0f32; FEATURES * 2 * N_POINTS];
-        for r in 0..FEATURES {
-            for c in 0..2 * N_POINTS {
-                w[r * 2 * N_POINTS + c] = weights[(r, c)] as f32;
-            }
-        }
-        let stage = Stage::from_f32(spacing, &w);
         let mut delta = [0.0f32; 2 * N_POINTS];
         for (r, s) in samples.iter_mut().enumerate() {
             let to_frame = frame_of(&s.current, &reference);
@@ -478,7 +564,157 @@ pub fn train(
         progress(si + 1, spacings.len());
     }
     errors.push(mean_error(samples, &reference));
-    (Cascade { reference, stages }, errors)
+    (
+        Cascade {
+            reference,
+            descriptor,
+            stages,
+        },
+        errors,
+    )
+}
+
+/// A row-major copy of `m` in f32.
+fn row_major<S: nalgebra::storage::Storage<f64, nalgebra::Dyn, nalgebra::Dyn>>(
+    m: &nalgebra::Matrix<f64, nalgebra::Dyn, nalgebra::Dyn, S>,
+) -> Vec<f32> {
+    let mut out = Vec::with_capacity(m.nrows() * m.ncols());
+    for r in 0..m.nrows() {
+        out.extend(m.row(r).iter().map(|&v| v as f32));
+    }
+    out
+}
+
+/// The regression's last (constant) row.
+fn bias_row(weights: &nalgebra::DMatrix<f64>) -> Vec<f32> {
+    weights
+        .row(weights.nrows() - 1)
+        .iter()
+        .map(|&v| v as f32)
+        .collect()
+}
+
+/// The stage `weights` (features x 136) reduced to the `rank` directions that carry most of
+/// its updates on the training features `x` (reduced-rank regression: the leading
+/// eigenvectors of the fitted updates' scatter). The shape's updates move it mostly in a few
+/// ways (its pose and main modes), so a low rank loses little, and the search reads a matrix
+/// that much narrower. The bias keeps all 136 coordinates.
+fn reduced_rank(
+    spacing: f32,
+    x: &nalgebra::DMatrix<f32>,
+    weights: &nalgebra::DMatrix<f64>,
+    rank: usize,
+) -> Stage {
+    let fitted = x * weights.clone().cast::<f32>();
+    let scatter: nalgebra::DMatrix<f64> = (fitted.transpose() * &fitted).cast();
+    let eig = nalgebra::SymmetricEigen::new(scatter);
+    let mut order: Vec<usize> = (0..eig.eigenvalues.len()).collect();
+    order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
+    let directions =
+        nalgebra::DMatrix::from_fn(2 * N_POINTS, rank, |r, c| eig.eigenvectors[(r, order[c])]);
+    let reduced = weights.rows(0, weights.nrows() - 1) * &directions;
+    let basis = row_major(&directions.transpose());
+    Stage::quantised(
+        spacing,
+        &row_major(&reduced),
+        Some(basis),
+        bias_row(weights),
+    )
+}
+
+/// `xt * x` in f64, its column blocks computed on every core: the product is nearly all of
+/// the training's time (2 n F^2 operations a stage, 9 minutes on one core for the shipped model).
+fn gram_matrix(xt: &nalgebra::DMatrix<f32>, x: &nalgebra::DMatrix<f32>) -> nalgebra::DMatrix<f64> {
+    let cols = x.ncols();
+    let threads = std::thread::available_parallelism().map_or(1, |t| t.get());
+    let block = cols.div_ceil(threads.clamp(1, cols.max(1)));
+    let parts: Vec<(usize, nalgebra::DMatrix<f32>)> = std::thread::scope(|scope| {
+        let handles: Vec<_> = (0..cols)
+            .step_by(block.max(1))
+            .map(|start| {
+                let width = block.min(cols - start);
+                scope.spawn(move || (start, xt * x.columns(start, width)))
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().expect("a gram block's thread panicked"))
+            .collect()
+    });
+    let mut gram = nalgebra::DMatrix::<f64>::zeros(xt.nrows(), cols);
+    for (start, part) in parts {
+        gram.columns_mut(start, part.ncols())
+            .copy_from(&part.cast::<f64>());
+    }
+    gram
+}
+
+/// Solves `a x = b` for a symmetric positive definite `a` by a Cholesky factorisation done in
+/// blocks, so that nearly all of its work is matrix products (nalgebra's own factorisation goes
+/// an entry at a time: 21 s for the 4,897 features of 3 x 3 cells on this project's 2-core
+/// machines, 1.6 s this way).
+/// None if `a` is not positive definite. Reads only `a`'s lower triangle.
+fn solve_positive_definite(
+    mut a: nalgebra::DMatrix<f64>,
+    mut b: nalgebra::DMatrix<f64>,
+) -> Option<nalgebra::DMatrix<f64>> {
+    const BLOCK: usize = 96;
+    let n = a.nrows();
+    let starts: Vec<usize> = (0..n).step_by(BLOCK).collect();
+    let width = |k: usize| BLOCK.min(n - k);
+    // Right-looking: factor a diagonal block, solve the panel below it, update the lower
+    // triangle of what remains.
+    let mut diagonal = Vec::with_capacity(starts.len());
+    for &k in &starts {
+        let kb = width(k);
+        let l = a.view((k, k), (kb, kb)).into_owned().cholesky()?.unpack();
+        let below = n - k - kb;
+        if below > 0 {
+            // The panel P becomes P L^-T: solve L X = P^T.
+            let mut panel_t = a.view((k + kb, k), (below, kb)).transpose();
+            if !l.solve_lower_triangular_mut(&mut panel_t) {
+                return None;
+            }
+            let panel = panel_t.transpose();
+            for j in (0..below).step_by(BLOCK) {
+                let jb = BLOCK.min(below - j);
+                let rows = below - j;
+                a.view_mut((k + kb + j, k + kb + j), (rows, jb)).gemm(
+                    -1.0,
+                    &panel.rows(j, rows),
+                    &panel_t.columns(j, jb),
+                    1.0,
+                );
+            }
+            a.view_mut((k + kb, k), (below, kb)).copy_from(&panel);
+        }
+        diagonal.push(l);
+    }
+    // L y = b, then L^T x = y, a block row at a time.
+    for (&k, l) in starts.iter().zip(&diagonal) {
+        let kb = width(k);
+        if k > 0 {
+            let done = b.rows(0, k).into_owned();
+            b.rows_mut(k, kb)
+                .gemm(-1.0, &a.view((k, 0), (kb, k)), &done, 1.0);
+        }
+        let mut part = b.rows(k, kb).into_owned();
+        l.solve_lower_triangular_mut(&mut part);
+        b.rows_mut(k, kb).copy_from(&part);
+    }
+    for (&k, l) in starts.iter().zip(&diagonal).rev() {
+        let kb = width(k);
+        let below = n - k - kb;
+        if below > 0 {
+            let done = b.rows(k + kb, below).into_owned();
+            b.rows_mut(k, kb)
+                .gemm_tr(-1.0, &a.view((k + kb, k), (below, kb)), &done, 1.0);
+        }
+        let mut part = b.rows(k, kb).into_owned();
+        l.tr_solve_lower_triangular_mut(&mut part);
+        b.rows_mut(k, kb).copy_from(&part);
+    }
+    Some(b)
 }
 
 /// The mean landmark error of the samples' estimates, in frame pixels.
@@ -516,30 +752,71 @@ mod tests {
                 *p = *p * scale + shift;
             }
             let to_frame = frame_of(&shape, &reference);
-            for spacing in [1.5, 4.0, 8.0] {
-                let (mut fast, mut plain) = (vec![0.0; FEATURES], vec![0.0; FEATURES]);
-                features(&pyr, &shape, &to_frame, spacing, &mut fast);
+            let layouts = Descriptor::CELLS.map(|cells| Descriptor { cells });
+            for (spacing, desc) in [1.5, 4.0, 8.0]
+                .into_iter()
+                .flat_map(|s| layouts.clone().map(move |d| (s, d)))
+            {
+                let len = desc.features();
+                let (mut fast, mut plain) = (vec![0.0; len], vec![0.0; len]);
+                features(&pyr, &shape, &to_frame, spacing, desc, &mut fast);
                 features_with(
                     &pyr,
                     &shape,
                     &to_frame,
                     spacing,
+                    desc,
                     &mut plain,
                     |i, s, d, c| sample_row_inside(i, s, d, 0, c),
                 );
-                assert_eq!(fast, plain, "spacing {spacing}, scale {scale}");
+                assert_eq!(fast, plain, "spacing {spacing}, scale {scale}, {desc:?}");
+                assert!(fast.iter().all(|v| v.is_finite()) && fast[len - 1] == 1.0);
                 let stage = Stage {
                     spacing,
-                    weights: (0..DESCRIPTOR_ROWS * 2 * N_POINTS)
+                    weights: (0..desc.rows() * 2 * N_POINTS)
                         .map(|k| (k % 255) as i8)
                         .collect(),
                     scales: vec![1e-3; 2 * N_POINTS],
+                    basis: None,
                     bias: vec![0.5; 2 * N_POINTS],
                 };
                 let (mut a, mut b) = ([0.0; 2 * N_POINTS], [0.0; 2 * N_POINTS]);
                 predict(&stage, &fast, &mut a);
                 predict_with(&stage, &fast, &mut b);
                 assert_eq!(a, b);
+                // Through a basis: the identity's gives the same; a low rank's the same on
+                // every CPU.
+                let identity = Stage {
+                    basis: Some(
+                        (0..4 * N_POINTS * N_POINTS)
+                            .map(|k| {
+                                if k % (2 * N_POINTS + 1) == 0 {
+                                    1.0
+                                } else {
+                                    0.0
+                                }
+                            })
+                            .collect(),
+                    ),
+                    ..stage.clone()
+                };
+                predict(&identity, &fast, &mut b);
+                assert_eq!(a, b);
+                let rank = 40;
+                let low = Stage {
+                    weights: stage.weights[..desc.rows() * rank].to_vec(),
+                    scales: vec![1e-3; rank],
+                    basis: Some(
+                        (0..rank * 2 * N_POINTS)
+                            .map(|k| (k as f32 * 0.37).sin())
+                            .collect(),
+                    ),
+                    ..stage.clone()
+                };
+                predict(&low, &fast, &mut a);
+                predict_with(&low, &fast, &mut b);
+                assert_eq!(a, b);
+                assert!(a.iter().all(|v| v.is_finite()));
             }
         }
     }
@@ -554,5 +831,35 @@ mod tests {
                 (d + std::f32::consts::PI).rem_euclid(std::f32::consts::TAU) - std::f32::consts::PI;
             assert!(d.abs() < 0.006, "{a}: {d}");
         }
+    }
+
+    #[test]
+    fn the_gram_matrix_in_blocks_is_the_product() {
+        // Odd sizes, so the last column block is narrower than the others.
+        let x =
+            nalgebra::DMatrix::<f32>::from_fn(37, 13, |r, c| ((r * 31 + c * 17) % 11) as f32 - 5.0);
+        let xt = x.transpose();
+        let whole: nalgebra::DMatrix<f64> = (&xt * &x).cast();
+        assert_eq!(gram_matrix(&xt, &x), whole);
+    }
+
+    #[test]
+    fn the_blocked_solve_matches_nalgebras_cholesky() {
+        // Not a multiple of the block, so the last blocks are narrower.
+        let m = nalgebra::DMatrix::<f64>::from_fn(260, 250, |r, c| {
+            ((r * 7 + c * 13) % 17) as f64 - 8.0 + (r == c) as u8 as f64
+        });
+        let a = m.transpose() * &m + nalgebra::DMatrix::identity(250, 250);
+        let b = nalgebra::DMatrix::<f64>::from_fn(250, 3, |r, c| (r + c) as f64 * 0.1);
+        let x = solve_positive_definite(a.clone(), b.clone()).unwrap();
+        let expected = a.clone().cholesky().unwrap().solve(&b);
+        assert!(
+            (&x - &expected).amax() < 1e-9 * expected.amax(),
+            "{}",
+            (&x - &expected).amax()
+        );
+        assert!((&a * &x - &b).amax() < 1e-8);
+        // Not positive definite: no solution.
+        assert!(solve_positive_definite(-a, b).is_none());
     }
 }

@@ -74,6 +74,10 @@ pub struct TrainOptions {
     pub regression_starts: usize,
     /// Ridge penalty of the regression, relative to the mean feature energy.
     pub regression_ridge: f32,
+    /// The layout of the regression's descriptors.
+    pub regression_descriptor: regression::Descriptor,
+    /// Directions each regression is reduced to (136: none left out).
+    pub regression_rank: usize,
     /// The ensemble of regression trees, trained to refine the cascade's result; None: none.
     pub trees: Option<TreeOptions>,
 }
@@ -87,7 +91,13 @@ impl Default for TrainOptions {
             ridge: 0.05,
             regression_spacings: vec![8.0, 6.0, 4.0, 3.0, 2.0, 1.5],
             regression_starts: 8,
-            regression_ridge: 0.5,
+            // With 3 x 3 cells the penalty that fits the training views best generalises worst
+            // (HELEN's NME with the cascade alone at full rank: 0.5: 3.88 %, 1: 3.81 %, 2: 3.80 %).
+            regression_ridge: 2.0,
+            regression_descriptor: regression::Descriptor::NINTHS,
+            // Rank 40 of 136: HELEN 3.78 % (full rank 3.80 %, 24: 3.80 %), the model 2.4 MB
+            // instead of 5.1 MB and its search 0.62 ms instead of 0.76 ms.
+            regression_rank: 40,
             trees: Some(TreeOptions::default()),
         }
     }
@@ -282,6 +292,8 @@ pub fn train(
     if !opts.regression_spacings.is_empty() {
         let (cascade, errors) = regression::train(
             reference,
+            opts.regression_descriptor,
+            opts.regression_rank,
             &mut samples,
             &opts.regression_spacings,
             opts.regression_ridge,
@@ -352,6 +364,8 @@ fn held_out_cascade_results(
             .collect();
         let (cascade, _) = regression::train(
             reference,
+            opts.regression_descriptor,
+            opts.regression_rank,
             &mut learn,
             &opts.regression_spacings,
             opts.regression_ridge,
