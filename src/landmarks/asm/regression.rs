@@ -300,6 +300,11 @@ fn features_with(
     let ay = to_image.a.rotate(Vec2::Y) * spacing / f;
     let n = grid + 2;
     let mut window = [0.0f32; (MAX_GRID + 2) * (MAX_GRID + 2)];
+    // Each sample's cell, worked out once rather than by two divisions per sample and landmark.
+    let mut cell_of = [0u8; MAX_GRID * MAX_GRID];
+    for (k, c) in cell_of[..grid * grid].iter_mut().enumerate() {
+        *c = ((k / grid / per_cell) * desc.cells + (k % grid) / per_cell) as u8;
+    }
     for i in 0..N_POINTS {
         let centre = (shape[i] - offset) / f;
         let start = centre - ax * (0.5 * (n - 1) as f32) - ay * (0.5 * (n - 1) as f32);
@@ -339,7 +344,7 @@ fn features_with(
         }
         let d = &mut out[i * len..(i + 1) * len];
         d.fill(0.0);
-        for (k, (&mag, &pos)) in mags[..grid * grid].iter().zip(&bins).enumerate() {
+        for ((&mag, &pos), &cell) in mags[..grid * grid].iter().zip(&bins).zip(&cell_of) {
             if mag < 1e-6 {
                 continue;
             }
@@ -347,8 +352,7 @@ fn features_with(
             let b0 = (pos as usize).min(BINS - 1);
             let b1 = (b0 + 1) % BINS;
             let w1 = pos - b0 as f32;
-            let (v, u) = (k / grid, k % grid);
-            let cell = (v / per_cell) * desc.cells + u / per_cell;
+            let cell = cell as usize;
             d[cell * BINS + b0] += mag * (1.0 - w1);
             d[cell * BINS + b1] += mag * w1;
         }
