@@ -143,7 +143,6 @@ impl TextureScore {
         if yaw.abs() >= BACKGROUND_YAW_DEG {
             let clip = self.texture.clip().composite();
             let bg = layout.warp(&self.background_image, &tracked)?;
-            let n = layout.size() as usize;
             for k in 0..bg.seen.len() {
                 if !self.face[k] || bg.seen[k] <= 0.0 {
                     continue;
@@ -156,7 +155,7 @@ impl TextureScore {
                 let c = [c[3 * k], c[3 * k + 1], c[3 * k + 2]].map(f32::from);
                 // A texel may wear its mirror's skin: that is where the gather takes what
                 // no frame saw well from.
-                let mirror = self.truth.rgb[k - k % n + n - 1 - k % n];
+                let mirror = self.truth.rgb[layout.mirror(k)];
                 let to_skin = distance_to_skin(c, skin).min(distance_to_skin(c, mirror));
                 if distance(c, wall) < to_skin {
                     behind += 1;

@@ -46,7 +46,13 @@ impl AsmModel {
             Some(c) => {
                 w.u32(c.stages.len() as u32);
                 w.u32(c.descriptor.cells as u32);
-                w.u32(c.stages[0].rank() as u32);
+                // One rank for the whole cascade, as `regression::train` makes it.
+                let rank = c.stages[0].rank();
+                assert!(
+                    c.stages.iter().all(|st| st.rank() == rank),
+                    "a cascade's stages differ in rank"
+                );
+                w.u32(rank as u32);
                 w.f32s(&c.reference.to_flat());
                 for st in &c.stages {
                     w.f32(st.spacing);

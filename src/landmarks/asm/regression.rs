@@ -609,7 +609,7 @@ fn reduced_rank(
     weights: &nalgebra::DMatrix<f64>,
     rank: usize,
 ) -> Stage {
-    let fitted = x * weights.clone().cast::<f32>();
+    let fitted = x * weights.map(|v| v as f32);
     let scatter: nalgebra::DMatrix<f64> = (fitted.transpose() * &fitted).cast();
     let eig = nalgebra::SymmetricEigen::new(scatter);
     let mut order: Vec<usize> = (0..eig.eigenvalues.len()).collect();

@@ -173,6 +173,13 @@ impl AtlasLayout {
         self.size
     }
 
+    /// The texel mirroring texel `k` across the face's middle column.
+    pub fn mirror(&self, k: usize) -> usize {
+        let n = self.size as usize;
+        let (x, y) = (k % n, k / n);
+        y * n + (n - 1 - x)
+    }
+
     /// The options meshes must be built with.
     pub fn options(&self) -> &MeshOptions {
         &self.opts
@@ -371,7 +378,7 @@ impl FrontalTexture {
         for y in 0..n {
             for x in 0..n {
                 let k = y * n + x;
-                let m = y * n + (n - 1 - x);
+                let m = self.layout.mirror(k);
                 let own = self.weight[k];
                 let lack = (1.0 - own / WELL_SEEN).max(0.0);
                 let share = lack * lack;
