@@ -12,6 +12,8 @@ use glam::Vec2;
 const BINS: usize = 8;
 /// Samples per side of the largest descriptor window ([`Descriptor::grid`]).
 const MAX_GRID: usize = 9;
+/// Descriptor rows of the largest layout (4 x 4 cells).
+const MAX_ROWS: usize = N_POINTS * Descriptor::CELLS.end().pow(2) * BINS;
 /// RMS radius of the shape in the normalised frame, pixels.
 pub const FRAME_RADIUS: f32 = 50.0;
 
@@ -221,11 +223,15 @@ unsafe fn features_avx2(
             if img.data.len() > i32::MAX as usize {
                 return sample_row_inside(img, start, step, 0, cells);
             }
-            let (eight, rest) = cells.split_at_mut(8);
+            // The first eight and the last eight (a window row is 10 or 11 samples, so they
+            // overlap): the overlap is sampled twice, to the same values.
+            let last = cells.len() - 8;
             // SAFETY: AVX2 is enabled here, the caller's row lies inside the image, and every
             // offset into it fits in 32 bits.
-            unsafe { sample8_inside(img, start, step, eight) };
-            sample_row_inside(img, start, step, 8, rest);
+            unsafe {
+                sample8_inside(img, start, step, 0, &mut cells[..8]);
+                sample8_inside(img, start, step, last, &mut cells[last..]);
+            }
         },
     )
 }
@@ -239,18 +245,27 @@ fn sample_row_inside(img: &GrayImage, start: Vec2, step: Vec2, first: usize, cel
     }
 }
 
-/// [`sample_row_inside`] for eight samples, by AVX2 gathers. The same operations in the same
-/// order (no fused multiply-add), so the same values.
+/// [`sample_row_inside`] for eight samples, k = first .. first + 7, by AVX2 gathers. The same
+/// operations in the same order (no fused multiply-add), so the same values.
 ///
 /// # Safety
-/// The CPU must have AVX2, every `start + step·k`, k < 8, must lie in
+/// The CPU must have AVX2, every `start + step·k` must lie in
 /// `[0, width−1) x [0, height−1)`, and the image must hold at most `i32::MAX` pixels.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn sample8_inside(img: &GrayImage, start: Vec2, step: Vec2, cells: &mut [f32]) {
+unsafe fn sample8_inside(
+    img: &GrayImage,
+    start: Vec2,
+    step: Vec2,
+    first: usize,
+    cells: &mut [f32],
+) {
     use std::arch::x86_64::*;
     assert!(cells.len() >= 8);
-    let k = _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0);
+    let k = _mm256_add_ps(
+        _mm256_set1_ps(first as f32),
+        _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0),
+    );
     let x = _mm256_add_ps(
         _mm256_set1_ps(start.x),
         _mm256_mul_ps(_mm256_set1_ps(step.x), k),
@@ -300,11 +315,6 @@ fn features_with(
     let ay = to_image.a.rotate(Vec2::Y) * spacing / f;
     let n = grid + 2;
     let mut window = [0.0f32; (MAX_GRID + 2) * (MAX_GRID + 2)];
-    // Each sample's cell, worked out once rather than by two divisions per sample and landmark.
-    let mut cell_of = [0u8; MAX_GRID * MAX_GRID];
-    for (k, c) in cell_of[..grid * grid].iter_mut().enumerate() {
-        *c = ((k / grid / per_cell) * desc.cells + (k % grid) / per_cell) as u8;
-    }
     for i in 0..N_POINTS {
         let centre = (shape[i] - offset) / f;
         let start = centre - ax * (0.5 * (n - 1) as f32) - ay * (0.5 * (n - 1) as f32);
@@ -337,34 +347,52 @@ fn features_with(
             );
             for u in 0..grid {
                 let (gx, gy) = (right[u] - left[u], down[u] - up[u]);
-                mag[u] = (gx * gx + gy * gy).sqrt();
+                let m = (gx * gx + gy * gy).sqrt();
+                mag[u] = if m < 1e-6 { 0.0 } else { m };
                 let p = fast_atan2(gy, gx) * (BINS as f32 / std::f32::consts::TAU);
                 pos[u] = if p < 0.0 { p + BINS as f32 } else { p };
             }
         }
         let d = &mut out[i * len..(i + 1) * len];
-        d.fill(0.0);
-        for ((&mag, &pos), &cell) in mags[..grid * grid].iter().zip(&bins).zip(&cell_of) {
-            if mag < 1e-6 {
-                continue;
+        for (c, hist) in d.chunks_exact_mut(BINS).enumerate() {
+            let (rows, cols) = (c / desc.cells * per_cell, c % desc.cells * per_cell);
+            // Each sample votes into the two bins nearest its orientation, split linearly: as
+            // one 8-lane step over all the bins (weight 1 − circular distance, floored at 0)
+            // rather than two scattered additions, which waited on each other in memory.
+            let mut h = [0.0f32; BINS];
+            for v in rows..rows + per_cell {
+                for k in v * grid + cols..v * grid + cols + per_cell {
+                    let (mag, pos) = (mags[k], bins[k]);
+                    for (b, hb) in h.iter_mut().enumerate() {
+                        let dist = (pos - b as f32).abs();
+                        *hb += mag * (1.0 - dist.min(BINS as f32 - dist)).max(0.0);
+                    }
+                }
             }
-            // Split linearly between the two nearest bins.
-            let b0 = (pos as usize).min(BINS - 1);
-            let b1 = (b0 + 1) % BINS;
-            let w1 = pos - b0 as f32;
-            let cell = cell as usize;
-            d[cell * BINS + b0] += mag * (1.0 - w1);
-            d[cell * BINS + b1] += mag * w1;
+            hist.copy_from_slice(&h);
         }
         // Normalise, clip and renormalise (as in SIFT) so lighting and contrast matter little.
         for _ in 0..2 {
-            let norm = d.iter().map(|v| v * v).sum::<f32>().sqrt() + 1e-3;
+            let norm = sum_of_squares(d).sqrt() + 1e-3;
             for v in d.iter_mut() {
                 *v = (*v / norm).min(0.25);
             }
         }
     }
     out[len * N_POINTS] = 1.0;
+}
+
+/// Σ v² in eight running sums (one vector lane each) instead of one long chain of additions;
+/// `values` is whole histograms, so a multiple of eight long.
+#[inline(always)]
+fn sum_of_squares(values: &[f32]) -> f32 {
+    let mut lanes = [0.0f32; BINS];
+    for chunk in values.chunks_exact(BINS) {
+        for (l, &v) in lanes.iter_mut().zip(chunk) {
+            *l += v * v;
+        }
+    }
+    lanes.iter().sum()
 }
 
 /// atan2 to within about 0.3°, several times faster than the libm one; the histogram bins are
@@ -409,17 +437,32 @@ unsafe fn predict_avx2(stage: &Stage, phi: &[f32], delta: &mut [f32; 2 * N_POINT
 #[inline(always)]
 fn predict_with(stage: &Stage, phi: &[f32], delta: &mut [f32; 2 * N_POINTS]) {
     let cols = stage.rank();
+    let rows = phi.len() - 1;
+    // The rows whose feature is non-zero (a descriptor's empty bins add nothing), listed
+    // without a branch, so the product below has none to mispredict.
+    let mut listed = [0u16; MAX_ROWS];
+    let mut count = 0;
+    for (r, &x) in phi[..rows].iter().enumerate() {
+        listed[count] = r as u16;
+        count += (x != 0.0) as usize;
+    }
+    let listed = &listed[..count];
     let mut acc = [0.0f32; 2 * N_POINTS];
     let acc = &mut acc[..cols];
-    let rows = phi.len() - 1;
-    for (r, &x) in phi[..rows].iter().enumerate() {
-        if x == 0.0 {
-            continue;
-        }
-        let row = &stage.weights[r * cols..(r + 1) * cols];
-        for (a, &w) in acc.iter_mut().zip(row) {
-            *a += x * w as f32;
-        }
+    // Columns in tiles held in registers across all the rows: 40 (the shipped rank), then 8s,
+    // then singles. Each column adds its rows in order whatever the tiling.
+    let mut col = 0;
+    while col + 40 <= cols {
+        accumulate::<40>(&stage.weights, cols, col, phi, listed, acc);
+        col += 40;
+    }
+    while col + 8 <= cols {
+        accumulate::<8>(&stage.weights, cols, col, phi, listed, acc);
+        col += 8;
+    }
+    while col < cols {
+        accumulate::<1>(&stage.weights, cols, col, phi, listed, acc);
+        col += 1;
     }
     for (a, s) in acc.iter_mut().zip(&stage.scales) {
         *a *= s;
@@ -442,6 +485,28 @@ fn predict_with(stage: &Stage, phi: &[f32], delta: &mut [f32; 2 * N_POINTS]) {
             }
         }
     }
+}
+
+/// `acc[col0..col0 + N] = Σ_r phi[r] · W[r, col0..col0 + N]` over the listed rows, in their order.
+#[inline(always)]
+fn accumulate<const N: usize>(
+    weights: &[i8],
+    cols: usize,
+    col0: usize,
+    phi: &[f32],
+    listed: &[u16],
+    acc: &mut [f32],
+) {
+    let mut tile = [0.0f32; N];
+    for &r in listed {
+        let r = r as usize;
+        let x = phi[r];
+        let w: &[i8; N] = weights[r * cols + col0..][..N].try_into().unwrap();
+        for (t, &w) in tile.iter_mut().zip(w) {
+            *t += x * w as f32;
+        }
+    }
+    acc[col0..col0 + N].copy_from_slice(&tile);
 }
 
 /// Moves `shape` (image pixels) by a frame-coordinate update.
@@ -821,6 +886,23 @@ mod tests {
                 predict_with(&low, &fast, &mut b);
                 assert_eq!(a, b);
                 assert!(a.iter().all(|v| v.is_finite()));
+                // Every tiling of the columns (40s, 8s, singles) gives the plain product.
+                for rank in [136, 40, 27, 3] {
+                    let s = Stage {
+                        scales: vec![1e-3; rank],
+                        weights: stage.weights[..desc.rows() * rank].to_vec(),
+                        basis: None,
+                        ..stage.clone()
+                    };
+                    predict(&s, &fast, &mut a);
+                    for (c, &got) in a[..rank].iter().enumerate() {
+                        let mut sum = 0.0f32;
+                        for (r, &x) in fast[..desc.rows()].iter().enumerate() {
+                            sum += x * s.weights[r * rank + c] as f32;
+                        }
+                        assert_eq!(got, sum * 1e-3 + 0.5, "rank {rank}, column {c}");
+                    }
+                }
             }
         }
     }
