@@ -284,15 +284,43 @@ unsafe fn sample8_inside(
     // SAFETY: each point's 2x2 neighbourhood lies inside the image (the caller's promise), so
     // every index gathered from p, p + 1, p + w and p + w + 1 is within the data.
     unsafe {
-        let a = _mm256_i32gather_ps::<4>(p, i);
-        let b = _mm256_i32gather_ps::<4>(p.add(1), i);
-        let c = _mm256_i32gather_ps::<4>(p.add(w), i);
-        let d = _mm256_i32gather_ps::<4>(p.add(w + 1), i);
+        let (a, b) = gather_pairs(p, i);
+        let (c, d) = gather_pairs(p.add(w), i);
         let top = _mm256_add_ps(a, _mm256_mul_ps(_mm256_sub_ps(b, a), fx));
         let bottom = _mm256_add_ps(c, _mm256_mul_ps(_mm256_sub_ps(d, c), fx));
         let v = _mm256_add_ps(top, _mm256_mul_ps(_mm256_sub_ps(bottom, top), fy));
         _mm256_storeu_ps(cells.as_mut_ptr(), v);
     }
+}
+
+/// `(p[i], p[i + 1])` for eight indices: each pair by one 64-bit gather (half the gathered
+/// elements of two 32-bit gathers), then the pairs split into two vectors in index order.
+///
+/// # Safety
+/// The CPU must have AVX2, and every `p + i` and `p + i + 1` must be readable.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn gather_pairs(
+    p: *const f32,
+    i: std::arch::x86_64::__m256i,
+) -> (std::arch::x86_64::__m256, std::arch::x86_64::__m256) {
+    use std::arch::x86_64::*;
+    // SAFETY: the caller's promise.
+    let (low, high) = unsafe {
+        (
+            _mm256_i32gather_pd::<4>(p.cast(), _mm256_castsi256_si128(i)),
+            _mm256_i32gather_pd::<4>(p.cast(), _mm256_extracti128_si256::<1>(i)),
+        )
+    };
+    let (low, high) = (_mm256_castpd_ps(low), _mm256_castpd_ps(high));
+    // Within each 128-bit lane: firsts 0 1 4 5 | 2 3 6 7, seconds likewise; then the 64-bit
+    // quarters reordered to 0 1 2 3 | 4 5 6 7.
+    let order =
+        |v: __m256| _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(v)));
+    (
+        order(_mm256_shuffle_ps::<0b10_00_10_00>(low, high)),
+        order(_mm256_shuffle_ps::<0b11_01_11_01>(low, high)),
+    )
 }
 
 #[inline(always)]
