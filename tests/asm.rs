@@ -270,12 +270,12 @@ fn a_mirror_averaged_search_gives_the_mirror_image_of_its_result_on_the_mirror_i
 
 /// The mean face on the shipped 3D head, turned by `yaw_deg` (the synthetic clip's renderer,
 /// no expression), searched from the mean shape in the landmarks' box: the NME per mode.
-/// The bound on the NME at ±40° yaw. Measured with the shipped model: 3.57 % at +40°, 3.36 % at
-/// −40° (with the trees 3.49 %, 3.07 %; the 2 x 2 cells before 4.19 %, 3.11 %; five cascade
+/// The bound on the NME at ±40° yaw. Measured with the shipped model: 3.23 % at +40°, 3.20 % at
+/// −40° (with the trees 3.27 %, 3.26 %; six stages before 3.57 %, 3.36 %; the 2 x 2 cells 4.19 %, 3.11 %; five cascade
 /// stages 4.37 %, 3.46 %; before the turned training faces 4.25 %, 3.37 %); the far
 /// contour is hidden there, and the truth keeps its 3D point where the 300-W annotation (and so
 /// the model) puts it on the silhouette.
-const BOUND40: f32 = 0.045;
+const BOUND40: f32 = 0.04;
 
 fn turned_mean_face_nme(yaw_deg: f32, opts: &SearchOptions) -> f32 {
     use facetrace::eval::synth::{Synth, SynthOptions};
@@ -420,10 +420,10 @@ fn mean_face_turned_in_3d_nme(yaw_deg: f32, opts: &SearchOptions) -> f32 {
 }
 
 /// The bound at ±40°. Measured with the shipped model (trained with faces turned to 30° by
-/// `turn-faces`; the mean face is not among them): 2.56 % at +40°, 2.57 % at −40° (with the trees
-/// 2.63 %, 2.63 %; the 2 x 2 cells before 3.40 %, 2.55 %; five cascade stages 2.86 %, 2.76 %);
+/// `turn-faces`; the mean face is not among them): 2.31 % at +40°, 2.08 % at −40° (with the trees
+/// 2.30 %, 2.20 %; six stages before 2.56 %, 2.57 %; the 2 x 2 cells 3.40 %, 2.55 %; five cascade stages 2.86 %, 2.76 %);
 /// the model trained on the 300-W photos alone: 6.62 %, 4.84 % (6.15 %, 5.38 %).
-const BOUND_TURNED_IN_3D: f32 = 0.035;
+const BOUND_TURNED_IN_3D: f32 = 0.03;
 
 #[test]
 fn the_shipped_model_finds_the_mean_face_turned_in_3d_to_40_degrees_either_way() {

@@ -89,7 +89,10 @@ impl Default for TrainOptions {
             mirror: true,
             keep_variance: 0.98,
             ridge: 0.05,
-            regression_spacings: vec![8.0, 6.0, 4.0, 3.0, 2.0, 1.5],
+            // A seventh, finest stage: HELEN 3.78 → 3.67 %, the demo's NME 3.03 → 2.86 %, franck's
+            // agreement with dlib 2.24 → 2.22 % (jitter 0.418 → 0.427 px); affordable since the
+            // descriptors and the product were made faster (search 0.37-0.48 ms).
+            regression_spacings: vec![8.0, 6.0, 4.0, 3.0, 2.0, 1.5, 1.0],
             regression_starts: 8,
             // With 3 x 3 cells the penalty that fits the training views best generalises worst
             // (HELEN's NME with the cascade alone at full rank: 0.5: 3.88 %, 1: 3.81 %, 2: 3.80 %).
