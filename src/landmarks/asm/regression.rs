@@ -935,6 +935,93 @@ mod tests {
         }
     }
 
+    /// One landmark's descriptor worked out plainly: every window sample by
+    /// [`GrayImage::sample`], each gradient's orientation by the library's atan2, its vote split
+    /// between the two nearest bins of its own cell by scattered additions, then normalised,
+    /// clipped and renormalised.
+    fn plain_descriptor(
+        img: &GrayImage,
+        centre: Vec2,
+        ax: Vec2,
+        ay: Vec2,
+        desc: Descriptor,
+    ) -> Vec<f32> {
+        let grid = desc.grid();
+        let per_cell = grid / desc.cells;
+        let n = grid + 2;
+        let start = centre - (ax + ay) * (0.5 * (n - 1) as f32);
+        let at = |u: usize, v: usize| img.sample(start + ax * u as f32 + ay * v as f32);
+        let mut d = vec![0.0f32; desc.per_landmark()];
+        for v in 0..grid {
+            for u in 0..grid {
+                let gx = at(u + 2, v + 1) - at(u, v + 1);
+                let gy = at(u + 1, v + 2) - at(u + 1, v);
+                let mag = (gx * gx + gy * gy).sqrt();
+                let pos = gy.atan2(gx).rem_euclid(std::f32::consts::TAU) / std::f32::consts::TAU
+                    * BINS as f32;
+                let b0 = (pos as usize).min(BINS - 1);
+                let w1 = pos - b0 as f32;
+                let cell = (v / per_cell) * desc.cells + u / per_cell;
+                d[cell * BINS + b0] += mag * (1.0 - w1);
+                d[cell * BINS + (b0 + 1) % BINS] += mag * w1;
+            }
+        }
+        for _ in 0..2 {
+            let norm = d.iter().map(|v| v * v).sum::<f32>().sqrt() + 1e-3;
+            for v in d.iter_mut() {
+                *v = (*v / norm).min(0.25);
+            }
+        }
+        d
+    }
+
+    #[test]
+    fn the_descriptors_are_the_plainly_worked_out_ones() {
+        let mut img = GrayImage::new(200, 160);
+        for (k, v) in img.data.iter_mut().enumerate() {
+            let (x, y) = ((k % 200) as f32, (k / 200) as f32);
+            *v = 100.0
+                + 60.0 * (0.21 * x + 0.05 * y).sin() * (0.13 * y - 0.02 * x).cos()
+                + ((k * 7919) % 13) as f32;
+        }
+        let pyr = Pyramid::new(&img);
+        let mut reference = Shape::default();
+        for i in 0..N_POINTS {
+            let a = i as f32 * 0.61;
+            reference[i] = Vec2::new(a.cos(), a.sin()) * (10.0 + i as f32 * 0.6);
+        }
+        // Turned by 0.4 rad, so the windows cut across the pixel grid.
+        let turn = glam::Mat2::from_angle(0.4);
+        let mut shape = reference;
+        for p in shape.0.iter_mut() {
+            *p = turn * *p * 0.8 + Vec2::new(100.0, 80.0);
+        }
+        let to_frame = frame_of(&shape, &reference);
+        let to_image = to_frame.inverse();
+        for desc in Descriptor::CELLS.map(|cells| Descriptor { cells }) {
+            // A spacing under one source pixel per sample, so the search reads the image itself.
+            let spacing = 0.9 * to_frame.scale();
+            let mut fast = vec![0.0; desc.features()];
+            features(&pyr, &shape, &to_frame, spacing, desc, &mut fast);
+            let (ax, ay) = (
+                to_image.a.rotate(Vec2::X) * spacing,
+                to_image.a.rotate(Vec2::Y) * spacing,
+            );
+            let len = desc.per_landmark();
+            for i in 0..N_POINTS {
+                let plain = plain_descriptor(&img, shape[i], ax, ay, desc);
+                let got = &fast[i * len..(i + 1) * len];
+                let worst = got
+                    .iter()
+                    .zip(&plain)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0.0f32, f32::max);
+                // fast_atan2 is within 0.3° of atan2: a vote's split moves by under 1 % of it.
+                assert!(worst < 0.01, "{desc:?}, landmark {i}: off by {worst}");
+            }
+        }
+    }
+
     #[test]
     fn fast_atan2_matches_atan2() {
         for k in 0..720 {
