@@ -414,6 +414,7 @@ fn features_with(
 /// `values` is whole histograms, so a multiple of eight long.
 #[inline(always)]
 fn sum_of_squares(values: &[f32]) -> f32 {
+    debug_assert_eq!(values.len() % BINS, 0);
     let mut lanes = [0.0f32; BINS];
     for chunk in values.chunks_exact(BINS) {
         for (l, &v) in lanes.iter_mut().zip(chunk) {
@@ -466,6 +467,7 @@ unsafe fn predict_avx2(stage: &Stage, phi: &[f32], delta: &mut [f32; 2 * N_POINT
 fn predict_with(stage: &Stage, phi: &[f32], delta: &mut [f32; 2 * N_POINTS]) {
     let cols = stage.rank();
     let rows = phi.len() - 1;
+    debug_assert!(rows <= MAX_ROWS);
     // The rows whose feature is non-zero (a descriptor's empty bins add nothing), listed
     // without a branch, so the product below has none to mispredict.
     let mut listed = [0u16; MAX_ROWS];
