@@ -4,7 +4,7 @@ use facetrace::eval::metrics::nme;
 use facetrace::gray::GrayImage;
 use facetrace::landmarks::asm::regression::Descriptor;
 use facetrace::landmarks::asm::shape_model::{align, procrustes, ShapeModel};
-use facetrace::landmarks::asm::{search, AsmModel, SearchOptions};
+use facetrace::landmarks::asm::{search, AsmModel, Mirror, SearchOptions};
 use facetrace::shape::{parse_pts, Shape, N_POINTS};
 use facetrace::Error;
 use glam::Vec2;
@@ -248,20 +248,34 @@ fn a_mirror_averaged_search_gives_the_mirror_image_of_its_result_on_the_mirror_i
             .shape
             .mirrored(axis)
     };
-    for plain in [SearchOptions::default(), SearchOptions::trees()] {
-        let averaged = SearchOptions {
-            mirror_average: true,
-            ..plain.clone()
+    for mode in [SearchOptions::default(), SearchOptions::trees()] {
+        let with = |mirror| SearchOptions {
+            mirror,
+            ..mode.clone()
         };
+        let (plain, first, averaged) = (
+            with(Mirror::Off),
+            with(Mirror::FirstStage),
+            with(Mirror::Whole),
+        );
         // A single search leans one way: its result on the mirror image, mirrored back, is
-        // not its result (measured: 0.91 px apart with the cascade, 0.88 px with the trees).
+        // not its result (measured: 0.64 px apart with the cascade, 0.64 px with the trees; with
+        // the first stage averaged 0.42 and 0.47 px).
         let leaning = search(&model, &img, &init, &plain)
             .shape
             .mean_distance(&in_mirror(&plain));
         let found = search(&model, &img, &init, &averaged);
         let apart = found.shape.mean_distance(&in_mirror(&averaged));
-        eprintln!("a single search {leaning:.4} px, mirror-averaged {apart:.6} px apart");
+        // The first stage averaged (the default) takes out part of the leaning.
+        let first_apart = search(&model, &img, &init, &first)
+            .shape
+            .mean_distance(&in_mirror(&first));
+        eprintln!(
+            "a single search {leaning:.4} px, first stage averaged {first_apart:.4} px, \
+             mirror-averaged {apart:.6} px apart"
+        );
         assert!(leaning > 0.3, "{leaning}");
+        assert!(first_apart < leaning, "{first_apart} {leaning}");
         assert!(apart < 1e-3, "{apart}");
         assert!(nme(&found.shape, &truth) < 0.05);
         assert!(found.profile_cost.is_finite() && found.shape_cost.is_finite());
@@ -270,8 +284,9 @@ fn a_mirror_averaged_search_gives_the_mirror_image_of_its_result_on_the_mirror_i
 
 /// The mean face on the shipped 3D head, turned by `yaw_deg` (the synthetic clip's renderer,
 /// no expression), searched from the mean shape in the landmarks' box: the NME per mode.
-/// The bound on the NME at ±40° yaw. Measured with the shipped model: 3.23 % at +40°, 3.20 % at
-/// −40° (with the trees 3.27 %, 3.26 %; six stages before 3.57 %, 3.36 %; the 2 x 2 cells 4.19 %, 3.11 %; five cascade
+/// The bound on the NME at ±40° yaw. Measured with the shipped model, the first stage averaged
+/// with the mirror image's: 3.13 % at +40°, 3.25 % at −40° (with the trees 3.23 %, 3.24 %; a
+/// single search 3.23 %, 3.20 %; six stages before 3.57 %, 3.36 %; the 2 x 2 cells 4.19 %, 3.11 %; five cascade
 /// stages 4.37 %, 3.46 %; before the turned training faces 4.25 %, 3.37 %); the far
 /// contour is hidden there, and the truth keeps its 3D point where the 300-W annotation (and so
 /// the model) puts it on the silhouette.
@@ -420,8 +435,9 @@ fn mean_face_turned_in_3d_nme(yaw_deg: f32, opts: &SearchOptions) -> f32 {
 }
 
 /// The bound at ±40°. Measured with the shipped model (trained with faces turned to 30° by
-/// `turn-faces`; the mean face is not among them): 2.31 % at +40°, 2.08 % at −40° (with the trees
-/// 2.30 %, 2.20 %; six stages before 2.56 %, 2.57 %; the 2 x 2 cells 3.40 %, 2.55 %; five cascade stages 2.86 %, 2.76 %);
+/// `turn-faces`; the mean face is not among them), the first stage averaged with the mirror
+/// image's: 2.37 % at +40°, 2.07 % at −40° (with the trees 2.36 %, 2.20 %; a single search
+/// 2.31 %, 2.08 %; six stages before 2.56 %, 2.57 %; the 2 x 2 cells 3.40 %, 2.55 %; five cascade stages 2.86 %, 2.76 %);
 /// the model trained on the 300-W photos alone: 6.62 %, 4.84 % (6.15 %, 5.38 %).
 const BOUND_TURNED_IN_3D: f32 = 0.03;
 

@@ -1,6 +1,6 @@
 use facetrace::eval::metrics::{nme, summarise};
 use facetrace::landmarks::asm::train::{list_faces, load_gray};
-use facetrace::landmarks::asm::SearchOptions;
+use facetrace::landmarks::asm::{Mirror, SearchOptions};
 use facetrace::landmarks::detect::Detector;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -25,6 +25,27 @@ impl Mode {
             Mode::Profiles => SearchOptions::profiles(),
             Mode::Default => SearchOptions::default(),
             Mode::Trees => SearchOptions::trees(),
+        }
+    }
+}
+
+/// How much of each search is averaged with the mirror image's ([`Mirror`]).
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum MirrorArg {
+    /// One search.
+    Off,
+    /// The cascade's first stage (the default of the cascade's modes).
+    FirstStage,
+    /// The whole search, at twice its time.
+    Whole,
+}
+
+impl MirrorArg {
+    pub fn mirror(self) -> Mirror {
+        match self {
+            MirrorArg::Off => Mirror::Off,
+            MirrorArg::FirstStage => Mirror::FirstStage,
+            MirrorArg::Whole => Mirror::Whole,
         }
     }
 }
@@ -94,9 +115,10 @@ pub struct Args {
     /// Override the pyramid levels searched.
     #[arg(long)]
     levels: Option<usize>,
-    /// Search each face's mirror image too and average the two (twice the search's time).
-    #[arg(long)]
-    mirror_average: bool,
+    /// How much of each search also runs on the face's mirror image, averaged with it; default:
+    /// the mode's (the cascade's first stage in the cascade's modes).
+    #[arg(long, value_enum)]
+    mirror: Option<MirrorArg>,
     /// Search each face this many times and time the fastest (the others absorb the noise of
     /// a busy machine).
     #[arg(long, default_value_t = 1)]
@@ -124,7 +146,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     opts.search_half = a.search_half.unwrap_or(opts.search_half);
     opts.max_iters_per_level = a.iters.unwrap_or(opts.max_iters_per_level);
     opts.levels = a.levels.unwrap_or(opts.levels);
-    opts.mirror_average = a.mirror_average;
+    opts.mirror = a.mirror.map_or(opts.mirror, MirrorArg::mirror);
     let faces = list_faces(&a.dirs)?;
     let mut detector = Detector::new();
     let mut errors = Vec::with_capacity(faces.len());
@@ -193,15 +215,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         let text: String = errors.iter().map(|e| format!("{e}\n")).collect();
         std::fs::write(p, text).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
     }
-    let label = format!(
-        "{:?}{}",
-        a.mode,
-        if a.mirror_average {
-            ", mirror-averaged"
-        } else {
-            ""
-        }
-    );
+    let label = match opts.mirror {
+        Mirror::Whole => format!("{:?}, mirror-averaged", a.mode),
+        _ => format!("{:?}", a.mode),
+    };
     if let Some(p) = &a.ced_png {
         let mut curves = vec![(format!("facetrace ({label})"), errors.clone())];
         curves.extend(a.ced_with.iter().cloned());

@@ -1,4 +1,3 @@
-use facetrace::landmarks::asm::SearchOptions;
 use facetrace::landmarks::detect::Detector;
 use facetrace::shape::write_pts;
 use std::path::PathBuf;
@@ -18,14 +17,14 @@ pub struct Args {
     /// `paper`: the paper's edge-weighted search; `default`: facetrace's.
     #[arg(long, default_value = "default")]
     mode: super::eval_landmarks::Mode,
-    /// Write the search's trace (every level, iteration and landmark) as JSON (the first
-    /// search's, with --mirror-average).
+    /// Write the search's trace (every level, iteration and landmark) as JSON (the search in
+    /// the image, with `--mirror whole`).
     #[arg(long)]
     trace: Option<PathBuf>,
-    /// Search the mirror image too and average the two (more accurate on stills, twice the
-    /// search's time).
-    #[arg(long)]
-    mirror_average: bool,
+    /// How much of the search also runs on the mirror image, averaged with it; default: the
+    /// mode's (the cascade's first stage in the cascade's modes).
+    #[arg(long, value_enum)]
+    mirror: Option<super::eval_landmarks::MirrorArg>,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
@@ -39,10 +38,8 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let Some(face) = faces.first() else {
         anyhow::bail!("{}: no face found", a.image.display());
     };
-    let opts = SearchOptions {
-        mirror_average: a.mirror_average,
-        ..a.mode.options()
-    };
+    let mut opts = a.mode.options();
+    opts.mirror = a.mirror.map_or(opts.mirror, |m| m.mirror());
     let init = model.shape_in_box(face);
     let t = std::time::Instant::now();
     let found = facetrace::landmarks::asm::search(&model, &gray, &init, &opts);

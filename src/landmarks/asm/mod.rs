@@ -12,7 +12,7 @@ pub mod train;
 pub mod trees;
 pub mod turn;
 
-pub use search::{search, search_traced, SearchOptions, SearchResult};
+pub use search::{search, search_traced, Mirror, SearchOptions, SearchResult};
 pub use shape_model::{ShapeModel, Similarity};
 
 use crate::gray::GrayImage;

@@ -128,6 +128,8 @@ pub struct Pyramid<'a> {
     image: std::borrow::Cow<'a, GrayImage>,
     /// Half, quarter and eighth size (while at least 32 px).
     halves: Vec<GrayImage>,
+    /// The level `image` is (0: the source image itself; see [`Pyramid::mirrored_level`]).
+    first: usize,
 }
 
 impl<'a> Pyramid<'a> {
@@ -150,21 +152,45 @@ impl<'a> Pyramid<'a> {
             let next = last.half();
             halves.push(next);
         }
-        Pyramid { image, halves }
+        Pyramid {
+            image,
+            halves,
+            first: 0,
+        }
     }
 
-    /// The level whose pixels are closest to (not larger than) `px_per_sample` source pixels,
-    /// and its downscaling factor.
+    /// The level whose pixels are closest to (not larger than) `px_per_sample` source pixels
+    /// (of those this pyramid holds), and its downscaling factor.
     pub fn level_for(&self, px_per_sample: f32) -> (&GrayImage, f32) {
         let mut level = 0;
-        while level < self.halves.len() && (1u32 << (level + 1)) as f32 <= px_per_sample {
+        while level < self.halves.len()
+            && (1u32 << (self.first + level + 1)) as f32 <= px_per_sample
+        {
             level += 1;
         }
         let img = match level {
             0 => &*self.image,
             k => &self.halves[k - 1],
         };
-        (img, (1u32 << level) as f32)
+        (img, (1u32 << (self.first + level)) as f32)
+    }
+
+    /// The mirror image of the level [`Pyramid::level_for`] picks for `px_per_sample`, as a
+    /// pyramid of that level alone, and the axis (source pixels) it mirrors the source about:
+    /// descriptors at that spacing, read from it, are those of the mirrored source at its
+    /// level, without mirroring the whole source. The level's width in source pixels is a
+    /// whole number of its pixels, which can fall short of the source's by under one of them,
+    /// hence the axis.
+    pub fn mirrored_level(&self, px_per_sample: f32) -> (Pyramid<'static>, f32) {
+        let (img, f) = self.level_for(px_per_sample);
+        let level = f.log2().round() as usize;
+        let axis = 0.5 * (img.width as f32 * f - 1.0);
+        let mirrored = Pyramid {
+            image: std::borrow::Cow::Owned(img.mirrored()),
+            halves: Vec::new(),
+            first: level,
+        };
+        (mirrored, axis)
     }
 }
 
@@ -562,10 +588,24 @@ impl Cascade {
         init: &Shape,
         on_stage: &mut dyn FnMut(usize, &Shape, &Shape),
     ) -> Shape {
+        self.run_stages(pyr, init, .., on_stage)
+    }
+
+    /// [`Cascade::run_with`] for the stages in `stages` alone.
+    pub fn run_stages(
+        &self,
+        pyr: &Pyramid,
+        init: &Shape,
+        stages: impl std::ops::RangeBounds<usize>,
+        on_stage: &mut dyn FnMut(usize, &Shape, &Shape),
+    ) -> Shape {
         let mut shape = *init;
         let mut phi = vec![0.0f32; self.descriptor.features()];
         let mut delta = [0.0f32; 2 * N_POINTS];
         for (k, stage) in self.stages.iter().enumerate() {
+            if !stages.contains(&k) {
+                continue;
+            }
             let before = shape;
             let to_frame = frame_of(&shape, &self.reference);
             features(
@@ -1064,5 +1104,67 @@ mod tests {
         assert!((&a * &x - &b).amax() < 1e-8);
         // Not positive definite: no solution.
         assert!(solve_positive_definite(-a, b).is_none());
+    }
+
+    #[test]
+    fn a_mirrored_level_reads_as_the_mirror_images_pyramid() {
+        // Widths that halve evenly (160) and that do not (163): either way the level's own
+        // mirror image, about the axis it reports, gives the mirror image's descriptors.
+        for width in [160, 163] {
+            let mut img = GrayImage::new(width, 120);
+            for (k, v) in img.data.iter_mut().enumerate() {
+                *v = ((k * 7919) % 251) as f32 + (k % width) as f32 * 0.37;
+            }
+            let mut shape = Shape::default();
+            for i in 0..N_POINTS {
+                let a = i as f32 * 0.61;
+                shape[i] =
+                    Vec2::new(70.0, 60.0) + Vec2::new(a.cos(), a.sin()) * (12.0 + i as f32 * 0.5);
+            }
+            let pyr = Pyramid::new(&img);
+            // Spacing 6 reads the quarter-size level, away from the boundary between levels.
+            let (spacing, desc) = (6.0, Descriptor::NINTHS);
+            let px = spacing / frame_of(&shape, &shape).scale();
+            let (level, axis) = pyr.mirrored_level(px);
+            let (_, f) = pyr.level_for(px);
+            assert!(f > 1.0, "{f}");
+            let mirrored_shape = shape.mirrored(axis);
+            let to_frame = frame_of(&mirrored_shape, &shape);
+            let mut from_level = vec![0.0; desc.features()];
+            features(
+                &level,
+                &mirrored_shape,
+                &to_frame,
+                spacing,
+                desc,
+                &mut from_level,
+            );
+            // The level of the source's mirror image, made as the pyramid makes it, cut to the
+            // width of whole level pixels so the two mirror about the same axis.
+            let whole = ((2.0 * axis + 1.0) as usize).min(width);
+            let mut cut = GrayImage::new(whole, img.height);
+            for y in 0..img.height {
+                cut.data[y * whole..(y + 1) * whole]
+                    .copy_from_slice(&img.data[y * width..y * width + whole]);
+            }
+            let flipped = cut.mirrored();
+            let full = Pyramid::new(&flipped);
+            let mut from_full = vec![0.0; desc.features()];
+            features(
+                &full,
+                &mirrored_shape,
+                &to_frame,
+                spacing,
+                desc,
+                &mut from_full,
+            );
+            // The same but for rounding: a 2 x 2 block's mean adds its pixels in another order.
+            let most = from_level
+                .iter()
+                .zip(&from_full)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0f32, f32::max);
+            assert!(most < 1e-4, "width {width}: values up to {most} apart");
+        }
     }
 }

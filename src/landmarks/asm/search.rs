@@ -1,7 +1,7 @@
 //! ASM search (paper §1.1): coarse to fine over the pyramid, move each landmark to the best
 //! candidate along its normal, then project onto the shape model; iterate to convergence.
 
-use super::regression::Pyramid;
+use super::regression::{frame_of, Cascade, Pyramid};
 use super::trace::{points, LandmarkStep, SearchTrace, TraceStep};
 use super::{profile, AsmModel, FaceFrame};
 use crate::gray::GrayImage;
@@ -29,9 +29,23 @@ pub struct SearchOptions {
     pub levels: usize,
     /// A level has converged when this fraction of points moved at most half the search range.
     pub converged_fraction: f32,
-    /// Search the mirror image too, from the mirrored start, and average the two results (the
-    /// second mirrored back): the search's own left-right leanings cancel, at twice its cost.
-    pub mirror_average: bool,
+    /// What of the search also runs on the mirror image, from the mirrored start, averaged
+    /// with its result in the image (mirrored back): the search's left-right leanings cancel.
+    pub mirror: Mirror,
+}
+
+/// How much of a search is averaged with its mirror image's ([`SearchOptions::mirror`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Mirror {
+    /// One search.
+    Off,
+    /// The cascade's first stage, which makes the largest step from the start: averaged, the
+    /// later stages once (HELEN 3.67 → 3.63 %, failures 1.8 → 1.2 %; the demo's rotation error
+    /// 1.54° → 1.36°), at about a seventh more of the search's time.
+    #[default]
+    FirstStage,
+    /// The whole search (symmetric by construction), at twice its time.
+    Whole,
 }
 
 impl SearchOptions {
@@ -47,7 +61,7 @@ impl SearchOptions {
             levels: 3,
             regression: false,
             trees: false,
-            mirror_average: false,
+            mirror: Mirror::Off,
         }
     }
 
@@ -65,6 +79,7 @@ impl Default for SearchOptions {
     fn default() -> Self {
         SearchOptions {
             regression: true,
+            mirror: Mirror::FirstStage,
             ..SearchOptions::profiles()
         }
     }
@@ -141,15 +156,12 @@ fn run_search(
     trace: Option<&mut SearchTrace>,
 ) -> SearchResult {
     let found = search_once(model, img, init, opts, trace);
-    if !opts.mirror_average || !searchable(init) {
+    if opts.mirror != Mirror::Whole || !searchable(init) {
         return found;
     }
     let axis = img.mirror_axis();
     let other = search_once(model, &img.mirrored(), &init.mirrored(axis), opts, None);
-    let mut shape = found.shape;
-    for (p, q) in shape.0.iter_mut().zip(other.shape.mirrored(axis).0) {
-        *p = 0.5 * (*p + q);
-    }
+    let shape = averaged_with_mirror(&found.shape, &other.shape, axis);
     scored(model, img, shape, found.iterations + other.iterations, opts)
 }
 
@@ -215,7 +227,13 @@ fn search_once(
     let mut shape = *init;
     let mut iterations = 0;
     if let Some(c) = cascade {
-        shape = c.run_with(&pyr, &shape, &mut record);
+        let mut first = 0;
+        if opts.mirror == Mirror::FirstStage && !c.stages.is_empty() {
+            shape = mirror_averaged_first_stage(c, &pyr, &shape);
+            record(0, init, &shape);
+            first = 1;
+        }
+        shape = c.run_stages(&pyr, &shape, first.., &mut record);
         iterations += c.stages.len();
     }
     if let Some(f) = forest {
@@ -226,6 +244,27 @@ fn search_once(
         iterations += f.stages.len();
     }
     scored(model, img, shape, iterations, opts)
+}
+
+/// The cascade's first stage from `init` in `img` (its pyramid `pyr`) and in its mirror image,
+/// the two results averaged ([`Mirror::FirstStage`]).
+fn mirror_averaged_first_stage(c: &Cascade, pyr: &Pyramid, init: &Shape) -> Shape {
+    // Only the level the stage reads is mirrored.
+    let scale = frame_of(init, &c.reference).scale();
+    let (mirrored, axis) = pyr.mirrored_level(c.stages[0].spacing / scale);
+    let shape = c.run_stages(pyr, init, 0..1, &mut |_, _, _| {});
+    let other = c.run_stages(&mirrored, &init.mirrored(axis), 0..1, &mut |_, _, _| {});
+    averaged_with_mirror(&shape, &other, axis)
+}
+
+/// The mean of `shape` and `in_mirror` (a result in the image mirrored about `axis`) mirrored
+/// back.
+fn averaged_with_mirror(shape: &Shape, in_mirror: &Shape, axis: f32) -> Shape {
+    let mut out = *shape;
+    for (p, q) in out.0.iter_mut().zip(in_mirror.mirrored(axis).0) {
+        *p = 0.5 * (*p + q);
+    }
+    out
 }
 
 /// Mean Mahalanobis distance per profile value of the finest level's profiles at `shape`.
