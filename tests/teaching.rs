@@ -3,7 +3,7 @@
 use facetrace::eval::meanface::embedded;
 use facetrace::gray::GrayImage;
 use facetrace::landmarks::asm::trace::{shape_of, SearchTrace};
-use facetrace::landmarks::asm::{search, search_traced, AsmModel, SearchOptions};
+use facetrace::landmarks::asm::{search, search_traced, AsmModel, Mirror, SearchOptions};
 use glam::Vec2;
 
 fn face() -> (GrayImage, facetrace::shape::Shape) {
@@ -16,7 +16,11 @@ fn the_trace_records_every_step_and_ends_on_the_search_result() {
     let model = AsmModel::default_model();
     let (img, truth) = face();
     let init = truth.transformed(0.92, 0.05, Vec2::new(3.0, -2.0));
-    for opts in [SearchOptions::paper(), SearchOptions::default()] {
+    let single = SearchOptions {
+        mirror: Mirror::Off,
+        ..SearchOptions::default()
+    };
+    for opts in [SearchOptions::paper(), SearchOptions::default(), single] {
         let plain = search(&model, &img, &init, &opts);
         let (traced, trace) = search_traced(&model, &img, &init, &opts);
         assert_eq!(plain, traced, "tracing changed the search");
@@ -24,9 +28,18 @@ fn the_trace_records_every_step_and_ends_on_the_search_result() {
         assert_eq!(shape_of(&last.after), Some(traced.shape));
         assert_eq!(shape_of(&trace.result), Some(traced.shape));
         assert_eq!(trace.steps.len(), traced.iterations);
+        // The default averages the cascade's first stage with the mirror image's, and says so.
+        assert_eq!(
+            trace.first_stage_mirrored,
+            opts.mirror == Mirror::FirstStage
+        );
         if opts.regression || opts.trees {
             assert_eq!(trace.method, "regression");
             assert!(trace.steps.iter().all(|s| s.landmarks.is_empty()));
+            // Each stage starts where the one before it ended, the averaged first included.
+            for w in trace.steps.windows(2) {
+                assert_eq!(w[0].after, w[1].before);
+            }
             continue;
         }
         assert_eq!(trace.method, "paper");

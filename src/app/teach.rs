@@ -600,7 +600,12 @@ fn reconstruction_ui(ui: &mut egui::Ui, rec: &Reconstruction, k: usize) {
 
 fn step_label(trace: &SearchTrace, s: &TraceStep) -> String {
     if trace.method == "regression" {
-        return format!("stage {} of {}", s.level + 1, trace.steps.len());
+        let both_ways = if s.level == 0 && trace.first_stage_mirrored {
+            " (run on the image and on its mirror image, the two averaged)"
+        } else {
+            ""
+        };
+        return format!("stage {} of {}{both_ways}", s.level + 1, trace.steps.len());
     }
     let limits = if s.clamped_modes.is_empty() {
         "no shape parameter at its limit".to_string()

@@ -128,6 +128,7 @@ pub fn search_traced(
         init: points(init),
         steps: Vec::new(),
         result: Vec::new(),
+        first_stage_mirrored: false,
     };
     let result = run_search(model, img, init, opts, Some(&mut trace));
     trace.result = points(&result.shape);
@@ -210,6 +211,11 @@ fn search_once(
         return profile_search(model, img, init, opts, trace);
     }
     let pyr = Pyramid::new(img);
+    let mirrored_first =
+        opts.mirror == Mirror::FirstStage && cascade.is_some_and(|c| !c.stages.is_empty());
+    if let Some(t) = trace.as_deref_mut() {
+        t.first_stage_mirrored = mirrored_first;
+    }
     let mut record = |stage: usize, before: &Shape, after: &Shape| {
         if let Some(t) = trace.as_deref_mut() {
             let after = points(after);
@@ -228,7 +234,7 @@ fn search_once(
     let mut iterations = 0;
     if let Some(c) = cascade {
         let mut first = 0;
-        if opts.mirror == Mirror::FirstStage && !c.stages.is_empty() {
+        if mirrored_first {
             shape = mirror_averaged_first_stage(c, &pyr, &shape);
             record(0, init, &shape);
             first = 1;

@@ -36,6 +36,10 @@ pub struct SearchTrace {
     pub steps: Vec<TraceStep>,
     /// The search's result, as [`super::SearchResult::shape`] returns it.
     pub result: Points,
+    /// The cascade's first stage was also run on the mirror image and the two averaged
+    /// ([`super::Mirror::FirstStage`]).
+    #[serde(default)]
+    pub first_stage_mirrored: bool,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
