@@ -1,4 +1,4 @@
-use facetrace::eval::metrics::{nme, summarise};
+use facetrace::eval::metrics::{nme, nme_by_group, summarise, GROUPS};
 use facetrace::landmarks::asm::train::{list_faces, load_gray};
 use facetrace::landmarks::asm::{Mirror, SearchOptions};
 use facetrace::landmarks::detect::Detector;
@@ -138,6 +138,8 @@ struct Summary {
     auc_08: f32,
     ms_search: f64,
     ms_detect_search: f64,
+    /// Mean NME of each landmark group over the faces ([`GROUPS`]).
+    nme_by_group: std::collections::BTreeMap<&'static str, f32>,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
@@ -151,6 +153,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let mut detector = Detector::new();
     let mut errors = Vec::with_capacity(faces.len());
     let (mut t_search, mut t_detect, mut detected) = (0.0, 0.0, 0);
+    let (mut group_sums, mut grouped) = ([0.0f64; GROUPS.len()], 0usize);
     let mut bar = super::progress::ProgressBar::new("evaluating");
     for (i, face) in faces.iter().enumerate() {
         let img = load_gray(&face.image)?;
@@ -189,6 +192,13 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         }
         t_search += fastest;
         errors.push(nme(&found, &face.shape));
+        let groups = nme_by_group(&found, &face.shape);
+        if groups.iter().all(|g| g.is_finite()) {
+            for (sum, g) in group_sums.iter_mut().zip(groups) {
+                *sum += g as f64;
+            }
+            grouped += 1;
+        }
         if !a.json {
             bar.update(i + 1, faces.len());
         }
@@ -210,6 +220,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         auc_08: s.auc_08,
         ms_search: 1e3 * t_search / n,
         ms_detect_search: 1e3 * (t_search + t_detect) / n,
+        nme_by_group: GROUPS
+            .iter()
+            .zip(group_sums)
+            .map(|((name, _), sum)| (*name, (sum / grouped.max(1) as f64) as f32))
+            .collect(),
     };
     if let Some(p) = &a.errors {
         let text: String = errors.iter().map(|e| format!("{e}\n")).collect();
@@ -238,6 +253,11 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             summary.ms_search,
             summary.ms_detect_search,
         );
+        let groups: Vec<String> = GROUPS
+            .iter()
+            .map(|(name, _)| format!("{name} {:.2}%", 100.0 * summary.nme_by_group[name]))
+            .collect();
+        println!("NME by landmark group: {}", groups.join("  "));
     }
     Ok(())
 }

@@ -13,6 +13,24 @@ pub fn nme(estimate: &Shape, truth: &Shape) -> f32 {
     estimate.mean_distance(truth) / truth.outer_eye_distance().max(1e-6)
 }
 
+/// The landmark groups of the iBUG 68-point scheme, by name.
+pub const GROUPS: [(&str, std::ops::Range<usize>); 5] = [
+    ("jaw", 0..17),
+    ("brows", 17..27),
+    ("nose", 27..36),
+    ("eyes", 36..48),
+    ("mouth", 48..68),
+];
+
+/// [`nme`] over each of [`GROUPS`]' landmarks alone: where a shape's error lies.
+pub fn nme_by_group(estimate: &Shape, truth: &Shape) -> [f32; GROUPS.len()] {
+    let scale = truth.outer_eye_distance().max(1e-6);
+    GROUPS.map(|(_, points)| {
+        let n = points.len() as f32;
+        points.map(|i| estimate[i].distance(truth[i])).sum::<f32>() / n / scale
+    })
+}
+
 /// NME above this counts as a failure (300-W convention).
 pub const FAILURE_NME: f32 = 0.08;
 
@@ -139,5 +157,31 @@ mod tests {
         // Three faces of four below 8 %: 0.75 minus the ramps up to 1, 2 and 3 %.
         let expected = 0.75 - (0.01 + 0.02 + 0.03) / 4.0 / 0.08;
         assert!((s.auc_08 - expected).abs() < 0.01, "{}", s.auc_08);
+    }
+
+    #[test]
+    fn each_group_holds_its_own_error() {
+        let mut truth = Shape::default();
+        for i in 0..N_POINTS {
+            truth[i] = glam::Vec2::new(i as f32 * 3.0, (i % 7) as f32 * 5.0);
+        }
+        // Only the mouth moved, by 2 px.
+        let mut moved = truth;
+        for i in 48..68 {
+            moved[i].x += 2.0;
+        }
+        let groups = nme_by_group(&moved, &truth);
+        let scale = truth.outer_eye_distance();
+        assert_eq!(&groups[..4], &[0.0; 4]);
+        assert!((groups[4] - 2.0 / scale).abs() < 1e-6, "{groups:?}");
+        // The groups' errors weighted by their sizes make up the whole NME.
+        let whole: f32 = GROUPS
+            .iter()
+            .zip(groups)
+            .map(|((_, points), e)| e * points.len() as f32)
+            .sum::<f32>()
+            / N_POINTS as f32;
+        assert!((whole - nme(&moved, &truth)).abs() < 1e-6);
+        assert_eq!(GROUPS.iter().map(|(_, p)| p.len()).sum::<usize>(), N_POINTS);
     }
 }
