@@ -872,19 +872,31 @@ pub fn mean_error(samples: &[Sample], reference: &Shape) -> f32 {
 mod tests {
     use super::*;
 
+    /// An image textured at every scale (a hash of the pixel's index plus a ramp along x).
+    fn textured(width: usize, height: usize) -> GrayImage {
+        let mut img = GrayImage::new(width, height);
+        for (k, v) in img.data.iter_mut().enumerate() {
+            *v = ((k * 7919) % 251) as f32 + (k % width) as f32 * 0.37;
+        }
+        img
+    }
+
+    /// A stand-in shape: the 68 points on a spiral about `centre`, 10 to 50 px out.
+    fn spiral(centre: Vec2) -> Shape {
+        let mut s = Shape::default();
+        for i in 0..N_POINTS {
+            let a = i as f32 * 0.61;
+            s[i] = centre + Vec2::new(a.cos(), a.sin()) * (10.0 + i as f32 * 0.6);
+        }
+        s
+    }
+
     #[test]
     fn the_descriptors_are_the_same_on_every_cpu() {
         // A textured image, and a face whose windows lie inside it, across its edge and outside.
-        let mut img = GrayImage::new(160, 120);
-        for (k, v) in img.data.iter_mut().enumerate() {
-            *v = ((k * 7919) % 251) as f32 + (k % 160) as f32 * 0.37;
-        }
+        let img = textured(160, 120);
         let pyr = Pyramid::new(&img);
-        let mut reference = Shape::default();
-        for i in 0..N_POINTS {
-            let a = i as f32 * 0.61;
-            reference[i] = Vec2::new(a.cos(), a.sin()) * (10.0 + i as f32 * 0.6);
-        }
+        let reference = spiral(Vec2::ZERO);
         for (shift, scale) in [(Vec2::new(80.0, 60.0), 1.0), (Vec2::new(5.0, 60.0), 2.3)] {
             let mut shape = reference;
             for p in shape.0.iter_mut() {
@@ -1027,11 +1039,7 @@ mod tests {
                 + ((k * 7919) % 13) as f32;
         }
         let pyr = Pyramid::new(&img);
-        let mut reference = Shape::default();
-        for i in 0..N_POINTS {
-            let a = i as f32 * 0.61;
-            reference[i] = Vec2::new(a.cos(), a.sin()) * (10.0 + i as f32 * 0.6);
-        }
+        let reference = spiral(Vec2::ZERO);
         // Turned by 0.4 rad, so the windows cut across the pixel grid.
         let turn = glam::Mat2::from_angle(0.4);
         let mut shape = reference;
@@ -1111,16 +1119,8 @@ mod tests {
         // Widths that halve evenly (160) and that do not (163): either way the level's own
         // mirror image, about the axis it reports, gives the mirror image's descriptors.
         for width in [160, 163] {
-            let mut img = GrayImage::new(width, 120);
-            for (k, v) in img.data.iter_mut().enumerate() {
-                *v = ((k * 7919) % 251) as f32 + (k % width) as f32 * 0.37;
-            }
-            let mut shape = Shape::default();
-            for i in 0..N_POINTS {
-                let a = i as f32 * 0.61;
-                shape[i] =
-                    Vec2::new(70.0, 60.0) + Vec2::new(a.cos(), a.sin()) * (12.0 + i as f32 * 0.5);
-            }
+            let img = textured(width, 120);
+            let shape = spiral(Vec2::new(70.0, 60.0));
             let pyr = Pyramid::new(&img);
             // Spacing 6 reads the quarter-size level, away from the boundary between levels.
             let (spacing, desc) = (6.0, Descriptor::NINTHS);
