@@ -22,8 +22,8 @@ use ffmpeg_next as ff;
 use image::RgbImage;
 
 use super::{
-    check_dimensions, check_seek, fps_from_timestamps, video_err, Backend, Frame, FrameSource,
-    Output, VideoInfo,
+    check_dimensions, check_seek, fps_from_timestamps, next_stepped, video_err, Backend, Frame,
+    FrameSource, Output, Stepped, VideoInfo,
 };
 use crate::error::Result;
 
@@ -341,6 +341,16 @@ impl FfmpegSource {
     }
 }
 
+impl Stepped for FfmpegSource {
+    fn decode_more(&mut self) {
+        self.step();
+    }
+
+    fn parts(&mut self) -> (&mut Output, &mut usize, bool) {
+        (&mut self.out, &mut self.pos, self.ended)
+    }
+}
+
 impl FrameSource for FfmpegSource {
     fn info(&self) -> &VideoInfo {
         &self.info
@@ -357,16 +367,7 @@ impl FrameSource for FfmpegSource {
     }
 
     fn next_frame(&mut self) -> Result<Option<Frame>> {
-        loop {
-            if let Some((item, pos)) = self.out.pop(&self.info.path) {
-                self.pos = pos;
-                return item;
-            }
-            if self.ended {
-                return Ok(None);
-            }
-            self.step();
-        }
+        next_stepped(self)
     }
 
     fn seek(&mut self, index: usize) -> Result<()> {
@@ -453,7 +454,17 @@ impl FrameSource for Mp4Fallback {
                 if damage.frames.start < self.native.first_frame_cut_off() =>
             {
                 match self.take_over(damage.frames.start) {
-                    Some(f) => f.next_frame(),
+                    // Lost to FFmpeg too: OpenH264's reason is often the more telling one.
+                    Some(f) => match f.next_frame() {
+                        Err(crate::Error::Damaged {
+                            path,
+                            damage: mut d,
+                        }) if d.frames.start == damage.frames.start => {
+                            d.reason = format!("{}; OpenH264: {}", d.reason, damage.reason);
+                            Err(crate::Error::Damaged { path, damage: d })
+                        }
+                        other => other,
+                    },
                     None => Err(crate::Error::Damaged { path, damage }),
                 }
             }

@@ -446,24 +446,42 @@ impl Output {
         self.complaints.retain(|(d, _)| *d > end);
     }
 
-    /// The next frame or damage report, as `next_frame` returns it, with the position after it.
-    pub fn pop(&mut self, path: &Path) -> Option<(Result<Option<Frame>>, usize)> {
-        Some(match self.items.pop_front()? {
-            Ok(f) => {
-                let pos = f.index + 1;
-                (Ok(Some(f)), pos)
-            }
-            Err(d) => {
-                let pos = d.frames.end;
-                (
-                    Err(Error::Damaged {
-                        path: path.to_path_buf(),
-                        damage: d,
-                    }),
-                    pos,
-                )
-            }
-        })
+    /// The next frame or damage report, with the position after it.
+    fn pop(&mut self) -> Option<(std::result::Result<Frame, Damage>, usize)> {
+        let item = self.items.pop_front()?;
+        let pos = match &item {
+            Ok(f) => f.index + 1,
+            Err(d) => d.frames.end,
+        };
+        Some((item, pos))
+    }
+}
+
+/// A source whose decoder fills an [`Output`] a step at a time (the MP4 and FFmpeg sources).
+pub(crate) trait Stepped: FrameSource {
+    /// Feeds the decoder or drains it; at the end of the stream it sets the ended flag.
+    fn decode_more(&mut self);
+
+    /// The output, the position [`FrameSource::position`] reports, and whether the stream ended.
+    fn parts(&mut self) -> (&mut Output, &mut usize, bool);
+}
+
+/// [`FrameSource::next_frame`] of a [`Stepped`] source: decodes until a frame or a damage
+/// report is ready, or the stream ends.
+pub(crate) fn next_stepped(s: &mut impl Stepped) -> Result<Option<Frame>> {
+    loop {
+        let (out, pos, ended) = s.parts();
+        if let Some((item, after)) = out.pop() {
+            *pos = after;
+            return item.map(Some).map_err(|damage| Error::Damaged {
+                path: s.info().path.clone(),
+                damage,
+            });
+        }
+        if ended {
+            return Ok(None);
+        }
+        s.decode_more();
     }
 }
 
@@ -637,11 +655,10 @@ mod tests {
     /// What `out` hands out: frames by index, and the frames each damage report names.
     fn handed_out(out: &mut Output) -> (Vec<usize>, Vec<Range<usize>>) {
         let (mut frames, mut lost) = (Vec::new(), Vec::new());
-        while let Some((item, _)) = out.pop(Path::new("t.mp4")) {
+        while let Some((item, _)) = out.pop() {
             match item {
-                Ok(Some(f)) => frames.push(f.index),
-                Err(Error::Damaged { damage, .. }) => lost.push(damage.frames),
-                other => panic!("{other:?}"),
+                Ok(f) => frames.push(f.index),
+                Err(damage) => lost.push(damage.frames),
             }
         }
         (frames, lost)

@@ -20,8 +20,8 @@ use std::path::Path;
 
 use super::h264::{H264Decoder, Picture};
 use super::{
-    check_dimensions, check_seek, fps_from_timestamps, video_err, Backend, Frame, FrameSource,
-    Output, VideoInfo,
+    check_dimensions, check_seek, fps_from_timestamps, next_stepped, video_err, Backend, Frame,
+    FrameSource, Output, Stepped, VideoInfo,
 };
 use crate::error::{Error, Result};
 
@@ -367,6 +367,16 @@ fn take_picture(p: &Picture<'_>, info: &VideoInfo, display_ts: &[f64], out: &mut
     });
 }
 
+impl Stepped for Mp4Source {
+    fn decode_more(&mut self) {
+        self.step();
+    }
+
+    fn parts(&mut self) -> (&mut Output, &mut usize, bool) {
+        (&mut self.out, &mut self.pos, self.ended)
+    }
+}
+
 impl FrameSource for Mp4Source {
     fn info(&self) -> &VideoInfo {
         &self.info
@@ -381,16 +391,7 @@ impl FrameSource for Mp4Source {
     }
 
     fn next_frame(&mut self) -> Result<Option<Frame>> {
-        loop {
-            if let Some((item, pos)) = self.out.pop(&self.info.path) {
-                self.pos = pos;
-                return item;
-            }
-            if self.ended {
-                return Ok(None);
-            }
-            self.step();
-        }
+        next_stepped(self)
     }
 
     fn seek(&mut self, index: usize) -> Result<()> {
