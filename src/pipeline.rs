@@ -106,6 +106,7 @@ impl FitStage {
 /// Time spent per stage on one frame, milliseconds.
 #[derive(Clone, Copy, Debug, Default, PartialEq, serde::Serialize)]
 pub struct Times {
+    /// Decoding the frame and making the grey image the tracker reads.
     pub decode_ms: f64,
     pub detect_ms: f64,
     pub asm_ms: f64,
@@ -151,7 +152,12 @@ impl Pipeline {
     }
 
     pub fn process(&mut self, frame: &Frame, decode_ms: f64) -> FrameResult {
+        // The grey image the tracker reads counts with the decode, as the peers' decoders hand
+        // them grey frames (about a fifth of the tracking's time on franck.mp4, once counted
+        // nowhere).
+        let t = Instant::now();
         let gray = frame.gray();
+        let decode_ms = decode_ms + t.elapsed().as_secs_f64() * 1e3;
         let track = self.tracker.process(&gray, frame.timestamp_s);
         let mut times = Times {
             decode_ms,
