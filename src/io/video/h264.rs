@@ -17,7 +17,7 @@ use openh264::decoder::{Decoder, DecoderConfig, Flush};
 use openh264::OpenH264API;
 use openh264_sys2 as sys;
 
-use super::{chroma_terms, rgb_with};
+use super::chroma_pairs_to_rgb;
 
 pub(crate) struct H264Decoder {
     dec: Decoder,
@@ -192,17 +192,7 @@ impl Picture<'_> {
             let luma = &yp[y * self.strides[0]..][..w];
             let c = (y / 2) * self.strides[1];
             let (u, v) = (&up[c..][..w.div_ceil(2)], &vp[c..][..w.div_ceil(2)]);
-            // Two pixels share each chroma pair (fixed-size chunks, so the loop compiles tight).
-            let pairs = row.chunks_exact_mut(6).zip(luma.chunks_exact(2));
-            for (((px, l), &cu), &cv) in pairs.zip(u).zip(v) {
-                let terms = chroma_terms(cu, cv, false);
-                px[..3].copy_from_slice(&rgb_with(l[0], terms, false));
-                px[3..].copy_from_slice(&rgb_with(l[1], terms, false));
-            }
-            if w % 2 == 1 {
-                let terms = chroma_terms(u[w / 2], v[w / 2], false);
-                row[3 * w - 3..].copy_from_slice(&rgb_with(luma[w - 1], terms, false));
-            }
+            chroma_pairs_to_rgb(row, luma, u, v, false);
         }
         RgbImage::from_raw(w as u32, h as u32, out).expect("buffer matches size")
     }

@@ -12,8 +12,8 @@ use std::path::{Path, PathBuf};
 use image::RgbImage;
 
 use super::{
-    check_dimensions, check_seek, damaged, rgb_to_yuv_f32, video_err, yuv_to_rgb, Backend, Damage,
-    Frame, FrameSource, VideoInfo,
+    check_dimensions, check_seek, chroma_pairs_to_rgb, damaged, rgb_to_yuv_f32, video_err,
+    yuv_to_rgb, Backend, Damage, Frame, FrameSource, VideoInfo,
 };
 use crate::error::{Error, Result};
 
@@ -197,14 +197,18 @@ impl Y4mSource {
                 _ => y,
             };
             let row = &mut out[y * w * 3..(y + 1) * w * 3];
-            for x in 0..w {
-                let luma = yp[y * w + x];
+            let luma = &yp[y * w..(y + 1) * w];
+            if let Layout::C420 | Layout::C422 = self.layout {
+                let (u, v) = (&up[cy * cw..][..cw], &vp[cy * cw..][..cw]);
+                chroma_pairs_to_rgb(row, luma, u, v, self.full_range);
+                continue;
+            }
+            for (x, (px, &l)) in row.chunks_exact_mut(3).zip(luma).enumerate() {
                 let (u, v) = match self.layout {
-                    Layout::Mono => (128, 128),
                     Layout::C444 => (up[cy * cw + x], vp[cy * cw + x]),
-                    Layout::C420 | Layout::C422 => (up[cy * cw + x / 2], vp[cy * cw + x / 2]),
+                    _ => (128, 128),
                 };
-                row[x * 3..x * 3 + 3].copy_from_slice(&yuv_to_rgb(luma, u, v, self.full_range));
+                px.copy_from_slice(&yuv_to_rgb(l, u, v, self.full_range));
             }
         }
         RgbImage::from_raw(w as u32, h as u32, out).expect("buffer matches size")
