@@ -20,7 +20,7 @@ fn luma_one_by_one(rgb: &[u8], out: &mut [f32]) {
 }
 
 /// [`luma_one_by_one`] for AVX2, eight pixels at a time, which the compiler turns into vector
-/// code there (1.5 times as fast; the same arithmetic, so the same values).
+/// code there (about 1.5 times as fast; the same arithmetic, so the same values).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn luma_avx2(rgb: &[u8], out: &mut [f32]) {

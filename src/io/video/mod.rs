@@ -606,8 +606,8 @@ pub(crate) fn chroma_pairs_to_rgb(rgb: &mut [u8], luma: &[u8], u: &[u8], v: &[u8
 }
 
 /// [`chroma_pairs_to_rgb`] for AVX2: sixteen pixels at a time, which the compiler turns into
-/// vector code there (3.3 times as fast on a 720 x 576 frame; without AVX2 the blocks are
-/// slower than the pairs one by one).
+/// vector code there (twice as fast or more: 15 % of an `eval-track franck.mp4` run before,
+/// 7 % after; without AVX2 the blocks are slower than the pairs one by one).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn chroma_pairs_to_rgb_avx2(rgb: &mut [u8], luma: &[u8], u: &[u8], v: &[u8], full: bool) {
