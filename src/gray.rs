@@ -12,6 +12,15 @@ pub struct GrayImage {
 }
 
 /// Rec. 601 luma of each RGB pixel of `rgb` into `out`.
+fn luma(rgb: &[u8], out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked just above.
+        return unsafe { luma_avx2(rgb, out) };
+    }
+    luma_one_by_one(rgb, out);
+}
+
 #[inline(always)]
 fn luma_one_by_one(rgb: &[u8], out: &mut [f32]) {
     for (o, p) in out.iter_mut().zip(rgb.chunks_exact(3)) {
@@ -46,15 +55,7 @@ impl GrayImage {
         let (w, h) = img.dimensions();
         let rgb = img.as_raw();
         let mut data = vec![0.0; rgb.len() / 3];
-        #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx2") {
-            // SAFETY: the CPU has AVX2, checked just above.
-            unsafe { luma_avx2(rgb, &mut data) };
-        } else {
-            luma_one_by_one(rgb, &mut data);
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        luma_one_by_one(rgb, &mut data);
+        luma(rgb, &mut data);
         GrayImage {
             width: w as usize,
             height: h as usize,

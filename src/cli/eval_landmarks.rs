@@ -29,27 +29,6 @@ impl Mode {
     }
 }
 
-/// How much of each search is averaged with the mirror image's ([`Mirror`]).
-#[derive(Clone, Copy, Debug, clap::ValueEnum)]
-pub enum MirrorArg {
-    /// One search.
-    Off,
-    /// The cascade's first stage (the default of the cascade's modes).
-    FirstStage,
-    /// The whole search, at twice its time.
-    Whole,
-}
-
-impl MirrorArg {
-    pub fn mirror(self) -> Mirror {
-        match self {
-            MirrorArg::Off => Mirror::Off,
-            MirrorArg::FirstStage => Mirror::FirstStage,
-            MirrorArg::Whole => Mirror::Whole,
-        }
-    }
-}
-
 #[derive(Clone, Copy, Debug, clap::ValueEnum)]
 enum Init {
     Detector,
@@ -117,8 +96,9 @@ pub struct Args {
     levels: Option<usize>,
     /// How much of each search also runs on the face's mirror image, averaged with it; default:
     /// the mode's (the cascade's first stage in the cascade's modes).
-    #[arg(long, value_enum)]
-    mirror: Option<MirrorArg>,
+    /// `off`, `first-stage` or `whole`.
+    #[arg(long)]
+    mirror: Option<Mirror>,
     /// Search each face this many times and time the fastest (the others absorb the noise of
     /// a busy machine).
     #[arg(long, default_value_t = 1)]
@@ -148,7 +128,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     opts.search_half = a.search_half.unwrap_or(opts.search_half);
     opts.max_iters_per_level = a.iters.unwrap_or(opts.max_iters_per_level);
     opts.levels = a.levels.unwrap_or(opts.levels);
-    opts.mirror = a.mirror.map_or(opts.mirror, MirrorArg::mirror);
+    opts.mirror = a.mirror.unwrap_or(opts.mirror);
     let faces = list_faces(&a.dirs)?;
     let mut detector = Detector::new();
     let mut errors = Vec::with_capacity(faces.len());

@@ -23,8 +23,9 @@ pub struct Args {
     trace: Option<PathBuf>,
     /// How much of the search also runs on the mirror image, averaged with it; default: the
     /// mode's (the cascade's first stage in the cascade's modes).
-    #[arg(long, value_enum)]
-    mirror: Option<super::eval_landmarks::MirrorArg>,
+    /// `off`, `first-stage` or `whole`.
+    #[arg(long)]
+    mirror: Option<facetrace::landmarks::asm::Mirror>,
 }
 
 pub fn run(a: Args) -> anyhow::Result<()> {
@@ -39,7 +40,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         anyhow::bail!("{}: no face found", a.image.display());
     };
     let mut opts = a.mode.options();
-    opts.mirror = a.mirror.map_or(opts.mirror, |m| m.mirror());
+    opts.mirror = a.mirror.unwrap_or(opts.mirror);
     let init = model.shape_in_box(face);
     let t = std::time::Instant::now();
     let found = facetrace::landmarks::asm::search(&model, &gray, &init, &opts);

@@ -198,17 +198,22 @@ impl Y4mSource {
             };
             let row = &mut out[y * w * 3..(y + 1) * w * 3];
             let luma = &yp[y * w..(y + 1) * w];
-            if let Layout::C420 | Layout::C422 = self.layout {
-                let (u, v) = (&up[cy * cw..][..cw], &vp[cy * cw..][..cw]);
-                chroma_pairs_to_rgb(row, luma, u, v, self.full_range);
-                continue;
-            }
-            for (x, (px, &l)) in row.chunks_exact_mut(3).zip(luma).enumerate() {
-                let (u, v) = match self.layout {
-                    Layout::C444 => (up[cy * cw + x], vp[cy * cw + x]),
-                    _ => (128, 128),
-                };
-                px.copy_from_slice(&yuv_to_rgb(l, u, v, self.full_range));
+            match self.layout {
+                Layout::C420 | Layout::C422 => {
+                    let (u, v) = (&up[cy * cw..][..cw], &vp[cy * cw..][..cw]);
+                    chroma_pairs_to_rgb(row, luma, u, v, self.full_range);
+                }
+                Layout::C444 => {
+                    for (x, (px, &l)) in row.chunks_exact_mut(3).zip(luma).enumerate() {
+                        let (u, v) = (up[cy * cw + x], vp[cy * cw + x]);
+                        px.copy_from_slice(&yuv_to_rgb(l, u, v, self.full_range));
+                    }
+                }
+                Layout::Mono => {
+                    for (px, &l) in row.chunks_exact_mut(3).zip(luma) {
+                        px.copy_from_slice(&yuv_to_rgb(l, 128, 128, self.full_range));
+                    }
+                }
             }
         }
         RgbImage::from_raw(w as u32, h as u32, out).expect("buffer matches size")

@@ -48,6 +48,19 @@ pub enum Mirror {
     Whole,
 }
 
+impl std::str::FromStr for Mirror {
+    type Err = String;
+    /// `off`, `first-stage` or `whole` (the command line's names).
+    fn from_str(s: &str) -> std::result::Result<Mirror, String> {
+        match s {
+            "off" => Ok(Mirror::Off),
+            "first-stage" => Ok(Mirror::FirstStage),
+            "whole" => Ok(Mirror::Whole),
+            _ => Err(format!("unknown mirror {s:?} (off, first-stage, whole)")),
+        }
+    }
+}
+
 impl SearchOptions {
     /// The paper's configuration: edge-weighted grey profiles over 3 levels.
     pub fn paper() -> SearchOptions {
