@@ -41,6 +41,55 @@ unsafe fn luma_avx2(rgb: &[u8], out: &mut [f32]) {
     luma_one_by_one(pixels.remainder(), blocks.into_remainder());
 }
 
+/// One row of [`GrayImage::half`]: `out[x]` the mean of `top[2x..2x + 2]` and
+/// `bottom[2x..2x + 2]`, each column's pair summed first.
+fn half_row(top: &[f32], bottom: &[f32], out: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if std::arch::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2, checked just above.
+        return unsafe { half_row_avx2(top, bottom, out) };
+    }
+    half_row_one_by_one(top, bottom, out);
+}
+
+#[inline(always)]
+fn half_row_one_by_one(top: &[f32], bottom: &[f32], out: &mut [f32]) {
+    let blocks = top.chunks_exact(2).zip(bottom.chunks_exact(2));
+    for (o, (t, b)) in out.iter_mut().zip(blocks) {
+        *o = 0.25 * ((t[0] + b[0]) + (t[1] + b[1]));
+    }
+}
+
+/// [`half_row_one_by_one`] eight outputs at a time: the same additions in the same order, so
+/// the same values.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn half_row_avx2(top: &[f32], bottom: &[f32], out: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let blocks = out.len() / 8;
+    assert!(top.len() >= 16 * blocks && bottom.len() >= 16 * blocks);
+    for k in 0..blocks {
+        // SAFETY: 16 values from 16·k lie in both rows (the assertion), 8 from 8·k in out.
+        unsafe {
+            let (t, b) = (top.as_ptr().add(16 * k), bottom.as_ptr().add(16 * k));
+            let columns =
+                |i: usize| _mm256_add_ps(_mm256_loadu_ps(t.add(i)), _mm256_loadu_ps(b.add(i)));
+            // Neighbouring columns summed: outputs 0 1, 4 5 | 2 3, 6 7 of the eight, then the
+            // 64-bit quarters put back in order.
+            let pairs = _mm256_hadd_ps(columns(0), columns(8));
+            let pairs = _mm256_castpd_ps(_mm256_permute4x64_pd::<0b11_01_10_00>(_mm256_castps_pd(
+                pairs,
+            )));
+            _mm256_storeu_ps(
+                out.as_mut_ptr().add(8 * k),
+                _mm256_mul_ps(_mm256_set1_ps(0.25), pairs),
+            );
+        }
+    }
+    let done = 8 * blocks;
+    half_row_one_by_one(&top[2 * done..], &bottom[2 * done..], &mut out[done..]);
+}
+
 impl GrayImage {
     pub fn new(width: usize, height: usize) -> GrayImage {
         GrayImage {
@@ -76,7 +125,13 @@ impl GrayImage {
         let raw = self
             .data
             .iter()
-            .map(|v| v.round().clamp(0.0, 255.0) as u8)
+            .map(|&v| {
+                // Rounded half away from zero, as `f32::round` does, without its library call
+                // (about one in five of a still's detection samples went to it).
+                let v = v.clamp(0.0, 255.0);
+                let t = v as u8;
+                t + (v - t as f32 >= 0.5) as u8
+            })
             .collect();
         ::image::GrayImage::from_raw(self.width as u32, self.height as u32, raw)
             .expect("buffer size matches dimensions")
@@ -157,10 +212,7 @@ impl GrayImage {
             for (y, row) in out.data.chunks_exact_mut(w).enumerate() {
                 let top = &self.data[2 * y * self.width..][..2 * w];
                 let bottom = &self.data[(2 * y + 1) * self.width..][..2 * w];
-                let blocks = top.chunks_exact(2).zip(bottom.chunks_exact(2));
-                for (o, (t, b)) in row.iter_mut().zip(blocks) {
-                    *o = 0.25 * (t[0] + t[1] + b[0] + b[1]);
-                }
+                half_row(top, bottom, row);
             }
             return out;
         }
@@ -168,10 +220,8 @@ impl GrayImage {
             for x in 0..w {
                 let (sx, sy) = (2 * x as isize, 2 * y as isize);
                 out.data[y * w + x] = 0.25
-                    * (self.at_clamped(sx, sy)
-                        + self.at_clamped(sx + 1, sy)
-                        + self.at_clamped(sx, sy + 1)
-                        + self.at_clamped(sx + 1, sy + 1));
+                    * ((self.at_clamped(sx, sy) + self.at_clamped(sx, sy + 1))
+                        + (self.at_clamped(sx + 1, sy) + self.at_clamped(sx + 1, sy + 1)));
             }
         }
         out
@@ -299,5 +349,57 @@ mod tests {
         assert_eq!(GrayImage::from_rgb(&rgb).data, want);
         let p = rgb.get_pixel(12, 6).0.map(f32::from);
         assert_eq!(want[90], 0.299 * p[0] + 0.587 * p[1] + 0.114 * p[2]);
+    }
+
+    #[test]
+    fn half_is_the_same_by_blocks_and_one_by_one() {
+        // 37 x 9 of fractional values: 18 outputs a row, two blocks of eight and two left over.
+        let mut img = GrayImage::new(37, 9);
+        for (k, v) in img.data.iter_mut().enumerate() {
+            *v = (k as f32 * 0.737).sin() * 100.0 + 101.3;
+        }
+        let half = img.half();
+        assert_eq!((half.width, half.height), (18, 4));
+        for y in 0..4 {
+            let mut want = vec![0.0; 18];
+            half_row_one_by_one(
+                &img.data[2 * y * 37..][..36],
+                &img.data[(2 * y + 1) * 37..][..36],
+                &mut want,
+            );
+            assert_eq!(&half.data[y * 18..][..18], &want[..]);
+            let (t, b) = (&img.data[2 * y * 37..], &img.data[(2 * y + 1) * 37..]);
+            assert_eq!(want[17], 0.25 * ((t[34] + b[34]) + (t[35] + b[35])));
+        }
+    }
+
+    #[test]
+    fn to_luma8_rounds_as_round_does() {
+        let values = [
+            -3.0,
+            -0.5,
+            0.0,
+            0.49999997,
+            0.5,
+            1.5,
+            2.5,
+            127.49,
+            127.5,
+            254.5,
+            254.9,
+            255.0,
+            300.0,
+            f32::NAN,
+        ];
+        let img = GrayImage {
+            width: values.len(),
+            height: 1,
+            data: values.to_vec(),
+        };
+        let want: Vec<u8> = values
+            .iter()
+            .map(|v| v.round().clamp(0.0, 255.0) as u8)
+            .collect();
+        assert_eq!(img.to_luma8().into_raw(), want);
     }
 }

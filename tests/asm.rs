@@ -2,7 +2,7 @@
 
 use facetrace::eval::metrics::nme;
 use facetrace::gray::GrayImage;
-use facetrace::landmarks::asm::regression::Descriptor;
+use facetrace::landmarks::asm::regression::{Descriptor, Stage};
 use facetrace::landmarks::asm::shape_model::{align, procrustes, ShapeModel};
 use facetrace::landmarks::asm::{search, AsmModel, Mirror, SearchOptions};
 use facetrace::shape::{parse_pts, Shape, N_POINTS};
@@ -133,9 +133,9 @@ fn version_3_models_read_as_two_by_two_cells_and_odd_layouts_are_rejected() {
     let c = quarters.cascade.as_mut().unwrap();
     c.descriptor = Descriptor::QUARTERS;
     for st in &mut c.stages {
-        st.weights.resize(Descriptor::QUARTERS.rows() * 136, 3);
-        st.scales = vec![1e-3; 136];
-        st.basis = None;
+        let mut weights = st.weights();
+        weights.resize(Descriptor::QUARTERS.rows() * 136, 3);
+        *st = Stage::new(st.spacing, &weights, vec![1e-3; 136], None, st.bias.clone());
     }
     let v4 = quarters.to_bytes();
     let mut v3 = [&v4[..at], &v4[at + 8..]].concat();

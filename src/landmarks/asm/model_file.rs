@@ -61,7 +61,7 @@ impl AsmModel {
                     if let Some(b) = &st.basis {
                         w.f32s(b);
                     }
-                    w.i8s(&st.weights);
+                    w.i8s(&st.weights());
                 }
             }
         }
@@ -210,13 +210,8 @@ fn parse(bytes: &[u8]) -> std::result::Result<AsmModel, String> {
             } else {
                 None
             };
-            stages.push(Stage {
-                spacing,
-                scales,
-                bias,
-                basis,
-                weights: r.i8s(descriptor.rows() * rank)?,
-            });
+            let weights = r.i8s(descriptor.rows() * rank)?;
+            stages.push(Stage::new(spacing, &weights, scales, basis, bias));
         }
         Some(Cascade {
             reference,

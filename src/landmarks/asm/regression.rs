@@ -64,8 +64,11 @@ impl Descriptor {
 pub struct Stage {
     /// Distance between descriptor samples, in frame pixels.
     pub spacing: f32,
-    /// Row-major (descriptor rows) x rank; weight = q · scales[column].
-    pub weights: Vec<i8>,
+    /// W by columns, each column's descriptor rows padded with zeros to whole blocks of
+    /// [`ROW_BLOCK`] (the product reads a column at a time); weight = q · scales[column].
+    columns: Vec<i8>,
+    /// Descriptor rows of W.
+    rows: usize,
     /// One per column of W (its rank).
     pub scales: Vec<f32>,
     /// Row-major rank x 136, orthonormal rows; None: W's columns are the coordinates.
@@ -74,7 +77,43 @@ pub struct Stage {
     pub bias: Vec<f32>,
 }
 
+/// The product reads descriptor rows in blocks of this many.
+const ROW_BLOCK: usize = 32;
+/// A descriptor value `v` (0 to 0.25, [`features`]) enters the product as the integer
+/// `round(v · PHI_STEPS)`, 0 to 127, so that two products of it and a weight sum within 16
+/// bits (127 · 127 · 2 < 2¹⁵). On HELEN's test faces the shipped model's NME moves by under
+/// 0.001 points.
+const PHI_STEPS: f32 = 127.0 / 0.25;
+
 impl Stage {
+    /// A stage from its weights W as 8-bit integers, row-major (descriptor rows) x rank, the
+    /// rank being the number of scales.
+    pub fn new(
+        spacing: f32,
+        weights: &[i8],
+        scales: Vec<f32>,
+        basis: Option<Vec<f32>>,
+        bias: Vec<f32>,
+    ) -> Stage {
+        let cols = scales.len();
+        let rows = weights.len() / cols.max(1);
+        let stride = rows.div_ceil(ROW_BLOCK) * ROW_BLOCK;
+        let mut columns = vec![0i8; cols * stride];
+        for (r, row) in weights.chunks_exact(cols.max(1)).enumerate() {
+            for (c, &w) in row.iter().enumerate() {
+                columns[c * stride + r] = w;
+            }
+        }
+        Stage {
+            spacing,
+            columns,
+            rows,
+            scales,
+            basis,
+            bias,
+        }
+    }
+
     /// Quantises a row-major (descriptor rows) x rank f32 matrix, rank being 136 without a
     /// basis and the basis's rows with one.
     pub fn quantised(spacing: f32, w: &[f32], basis: Option<Vec<f32>>, bias: Vec<f32>) -> Stage {
@@ -99,18 +138,29 @@ impl Stage {
                 };
             }
         }
-        Stage {
-            spacing,
-            weights,
-            scales,
-            basis,
-            bias,
-        }
+        Stage::new(spacing, &weights, scales, basis, bias)
     }
 
     /// Columns of W.
     pub fn rank(&self) -> usize {
         self.scales.len()
+    }
+
+    /// W row-major, as [`Stage::new`] takes it (and the model file keeps it).
+    pub fn weights(&self) -> Vec<i8> {
+        let (cols, stride) = (self.rank(), self.stride());
+        let mut w = vec![0i8; self.rows * cols];
+        for (r, row) in w.chunks_exact_mut(cols.max(1)).enumerate() {
+            for (c, v) in row.iter_mut().enumerate() {
+                *v = self.columns[c * stride + r];
+            }
+        }
+        w
+    }
+
+    /// Length of a stored column.
+    fn stride(&self) -> usize {
+        self.rows.div_ceil(ROW_BLOCK) * ROW_BLOCK
     }
 }
 
@@ -214,19 +264,11 @@ pub fn features(
         // SAFETY: the CPU has AVX2, checked just above.
         return unsafe { features_avx2(pyr, shape, to_frame, spacing, desc, out) };
     }
-    features_with(
-        pyr,
-        shape,
-        to_frame,
-        spacing,
-        desc,
-        out,
-        |img, start, step, cells| sample_row_inside(img, start, step, 0, cells),
-    )
+    features_with(pyr, shape, to_frame, spacing, desc, out, window_inside)
 }
 
-/// [`features`] compiled for AVX2, reading eight samples of a row at once
-/// ([`sample8_inside`]); the same arithmetic, so the same descriptors.
+/// [`features`] compiled for AVX2, reading the window eight samples at once
+/// ([`window_inside_avx2`]); the same arithmetic, so the same descriptors.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn features_avx2(
@@ -244,78 +286,86 @@ unsafe fn features_avx2(
         spacing,
         desc,
         out,
-        |img, start, step, cells| {
+        |img, grid, window| {
             // The gathers index with 32-bit offsets.
             if img.data.len() > i32::MAX as usize {
-                return sample_row_inside(img, start, step, 0, cells);
+                return window_inside(img, grid, window);
             }
-            // The first eight and the last eight (a window row is 10 or 11 samples, so they
-            // overlap): the overlap is sampled twice, to the same values.
-            let last = cells.len() - 8;
-            // SAFETY: AVX2 is enabled here, the caller's row lies inside the image, and every
+            // SAFETY: AVX2 is enabled here, the caller's window lies inside the image, and every
             // offset into it fits in 32 bits.
-            unsafe {
-                sample8_inside(img, start, step, 0, &mut cells[..8]);
-                sample8_inside(img, start, step, last, &mut cells[last..]);
-            }
+            unsafe { window_inside_avx2(img, grid, window) }
         },
     )
 }
 
-/// Bilinear samples at `start + step·k` for k = first, first + 1, ... into `cells`, every one
-/// inside the image (where [`GrayImage::sample_inside`] is valid).
-#[inline(always)]
-fn sample_row_inside(img: &GrayImage, start: Vec2, step: Vec2, first: usize, cells: &mut [f32]) {
-    for (u, g) in cells.iter_mut().enumerate() {
-        *g = img.sample_inside(start + step * (first + u) as f32);
+/// Samples per side of the largest window: the descriptor's grid and a sample around it for
+/// the gradients.
+const MAX_SIDE: usize = MAX_GRID + 2;
+/// A window's samples, laid out row by row, rounded up to whole blocks of eight.
+const WINDOW: usize = (MAX_SIDE * MAX_SIDE).div_ceil(8) * 8;
+
+/// Where a landmark's window samples lie: sample `(u, v)` of an `n` x `n` window at
+/// `(start + ay·v) + ax·u` (level pixels), kept at index `v·n + u` of the window.
+struct WindowGrid {
+    start: Vec2,
+    ax: Vec2,
+    ay: Vec2,
+    /// Per index, u and v (0 for the indices past the window's `n²`, which read its start).
+    u: [f32; WINDOW],
+    v: [f32; WINDOW],
+}
+
+impl WindowGrid {
+    fn point(&self, j: usize) -> Vec2 {
+        self.start + self.ay * self.v[j] + self.ax * self.u[j]
     }
 }
 
-/// [`sample_row_inside`] for eight samples, k = first .. first + 7, by AVX2 gathers. The same
-/// operations in the same order (no fused multiply-add), so the same values.
+/// Bilinear samples of the whole window, every one inside the image (where
+/// [`GrayImage::sample_inside`] is valid).
+fn window_inside(img: &GrayImage, grid: &WindowGrid, window: &mut [f32; WINDOW]) {
+    for (j, w) in window.iter_mut().enumerate() {
+        *w = img.sample_inside(grid.point(j));
+    }
+}
+
+/// [`window_inside`] eight samples at a time by AVX2 gathers. The same operations in the same
+/// order (no fused multiply-add), so the same values.
 ///
 /// # Safety
-/// The CPU must have AVX2, every `start + step·k` must lie in
-/// `[0, width−1) x [0, height−1)`, and the image must hold at most `i32::MAX` pixels.
+/// The CPU must have AVX2, every point of the grid must lie in `[0, width−1) x [0, height−1)`,
+/// and the image must hold at most `i32::MAX` pixels.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-unsafe fn sample8_inside(
-    img: &GrayImage,
-    start: Vec2,
-    step: Vec2,
-    first: usize,
-    cells: &mut [f32],
-) {
+unsafe fn window_inside_avx2(img: &GrayImage, grid: &WindowGrid, window: &mut [f32; WINDOW]) {
     use std::arch::x86_64::*;
-    assert!(cells.len() >= 8);
-    let k = _mm256_add_ps(
-        _mm256_set1_ps(first as f32),
-        _mm256_setr_ps(0.0, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0),
-    );
-    let x = _mm256_add_ps(
-        _mm256_set1_ps(start.x),
-        _mm256_mul_ps(_mm256_set1_ps(step.x), k),
-    );
-    let y = _mm256_add_ps(
-        _mm256_set1_ps(start.y),
-        _mm256_mul_ps(_mm256_set1_ps(step.y), k),
-    );
-    // Truncation is the floor: the points are at non-negative coordinates.
-    let (x0, y0) = (_mm256_cvttps_epi32(x), _mm256_cvttps_epi32(y));
-    let fx = _mm256_sub_ps(x, _mm256_cvtepi32_ps(x0));
-    let fy = _mm256_sub_ps(y, _mm256_cvtepi32_ps(y0));
     let w = img.width;
-    let i = _mm256_add_epi32(_mm256_mullo_epi32(y0, _mm256_set1_epi32(w as i32)), x0);
     let p = img.data.as_ptr();
-    // SAFETY: each point's 2x2 neighbourhood lies inside the image (the caller's promise), so
-    // every index gathered from p, p + 1, p + w and p + w + 1 is within the data.
-    unsafe {
-        let (a, b) = gather_pairs(p, i);
-        let (c, d) = gather_pairs(p.add(w), i);
-        let top = _mm256_add_ps(a, _mm256_mul_ps(_mm256_sub_ps(b, a), fx));
-        let bottom = _mm256_add_ps(c, _mm256_mul_ps(_mm256_sub_ps(d, c), fx));
-        let v = _mm256_add_ps(top, _mm256_mul_ps(_mm256_sub_ps(bottom, top), fy));
-        _mm256_storeu_ps(cells.as_mut_ptr(), v);
+    let (sx, sy) = (_mm256_set1_ps(grid.start.x), _mm256_set1_ps(grid.start.y));
+    let (ax, ay) = (grid.ax, grid.ay);
+    for j in (0..WINDOW).step_by(8) {
+        // SAFETY: j + 8 <= WINDOW, the length of the tables and of the window.
+        unsafe {
+            let u = _mm256_loadu_ps(grid.u.as_ptr().add(j));
+            let v = _mm256_loadu_ps(grid.v.as_ptr().add(j));
+            let row_x = _mm256_add_ps(sx, _mm256_mul_ps(_mm256_set1_ps(ay.x), v));
+            let row_y = _mm256_add_ps(sy, _mm256_mul_ps(_mm256_set1_ps(ay.y), v));
+            let x = _mm256_add_ps(row_x, _mm256_mul_ps(_mm256_set1_ps(ax.x), u));
+            let y = _mm256_add_ps(row_y, _mm256_mul_ps(_mm256_set1_ps(ax.y), u));
+            // Truncation is the floor: the points are at non-negative coordinates.
+            let (x0, y0) = (_mm256_cvttps_epi32(x), _mm256_cvttps_epi32(y));
+            let fx = _mm256_sub_ps(x, _mm256_cvtepi32_ps(x0));
+            let fy = _mm256_sub_ps(y, _mm256_cvtepi32_ps(y0));
+            let i = _mm256_add_epi32(_mm256_mullo_epi32(y0, _mm256_set1_epi32(w as i32)), x0);
+            // Each point's 2x2 neighbourhood lies inside the image (the caller's promise), so
+            // every index gathered from p, p + 1, p + w and p + w + 1 is within the data.
+            let (a, b) = gather_pairs(p, i);
+            let (c, d) = gather_pairs(p.add(w), i);
+            let top = _mm256_add_ps(a, _mm256_mul_ps(_mm256_sub_ps(b, a), fx));
+            let bottom = _mm256_add_ps(c, _mm256_mul_ps(_mm256_sub_ps(d, c), fx));
+            let s = _mm256_add_ps(top, _mm256_mul_ps(_mm256_sub_ps(bottom, top), fy));
+            _mm256_storeu_ps(window.as_mut_ptr().add(j), s);
+        }
     }
 }
 
@@ -357,49 +407,55 @@ fn features_with(
     spacing: f32,
     desc: Descriptor,
     out: &mut [f32],
-    row_inside: impl Fn(&GrayImage, Vec2, Vec2, &mut [f32]),
+    window_inside: impl Fn(&GrayImage, &WindowGrid, &mut [f32; WINDOW]),
 ) {
     debug_assert_eq!(out.len(), desc.features());
-    let (grid, per_cell, len) = (desc.grid(), desc.grid() / desc.cells, desc.per_landmark());
+    let (cells, len) = (desc.cells, desc.per_landmark());
+    let per_cell = desc.grid() / cells;
     let to_image = to_frame.inverse();
     let (img, f) = pyr.level_for(spacing / to_frame.scale());
     let offset = Vec2::splat(0.5 * (f - 1.0));
     // Frame axes in level pixels: one grid step along frame x and frame y.
     let ax = to_image.a.rotate(Vec2::X) * spacing / f;
     let ay = to_image.a.rotate(Vec2::Y) * spacing / f;
-    let n = grid + 2;
-    let mut window = [0.0f32; (MAX_GRID + 2) * (MAX_GRID + 2)];
+    let n = desc.grid() + 2;
+    let mut grid = WindowGrid {
+        start: Vec2::ZERO,
+        ax,
+        ay,
+        u: [0.0; WINDOW],
+        v: [0.0; WINDOW],
+    };
+    for j in 0..n * n {
+        (grid.u[j], grid.v[j]) = ((j % n) as f32, (j / n) as f32);
+    }
+    // The gradients are taken at every sample of the window's inner rows, n·(n − 2) of them
+    // from index n on, in whole blocks of eight (the few past the last row's end, and the
+    // columns at the window's sides, are worked out and never read).
+    let gradients = (n * (n - 2)).div_ceil(8) * 8;
+    debug_assert!(2 * n + gradients <= WINDOW);
+    let span = (n - 1) as f32;
+    let mut window = [0.0f32; WINDOW];
+    let mut mags = [0.0f32; WINDOW];
+    let mut bins = [0.0f32; WINDOW];
     for i in 0..N_POINTS {
         let centre = (shape[i] - offset) / f;
-        let start = centre - ax * (0.5 * (n - 1) as f32) - ay * (0.5 * (n - 1) as f32);
-        let span = (n - 1) as f32;
-        let inside = img.contains_parallelogram(start, ax * span, ay * span);
-        for v in 0..n {
-            let row = start + ay * v as f32;
-            let cells = &mut window[v * n..(v + 1) * n];
-            if inside {
-                row_inside(img, row, ax, cells);
-            } else {
-                for (u, g) in cells.iter_mut().enumerate() {
-                    *g = img.sample(row + ax * u as f32);
-                }
+        grid.start = centre - ax * (0.5 * span) - ay * (0.5 * span);
+        if img.contains_parallelogram(grid.start, ax * span, ay * span) {
+            window_inside(img, &grid, &mut window);
+        } else {
+            for (j, w) in window.iter_mut().enumerate() {
+                *w = img.sample(grid.point(j));
             }
         }
-        // Each gradient's magnitude and signed orientation in bins, a row of the window at a
-        // time (straight-line arithmetic, so it runs several lanes at once), then the votes.
-        let mut mags = [0.0f32; MAX_GRID * MAX_GRID];
-        let mut bins = [0.0f32; MAX_GRID * MAX_GRID];
-        for v in 0..grid {
-            let (mag, pos) = (&mut mags[v * grid..][..grid], &mut bins[v * grid..][..grid]);
-            let (left, right) = (
-                &window[(v + 1) * n..][..grid],
-                &window[(v + 1) * n + 2..][..grid],
-            );
-            let (up, down) = (
-                &window[v * n + 1..][..grid],
-                &window[(v + 2) * n + 1..][..grid],
-            );
-            for u in 0..grid {
+        // Each gradient's magnitude and signed orientation in bins, eight at a time
+        // (straight-line arithmetic over whole blocks, so it runs in vector lanes), then the
+        // votes.
+        for b in (n..n + gradients).step_by(8) {
+            let (mag, pos) = (&mut mags[b..b + 8], &mut bins[b..b + 8]);
+            let (left, right) = (&window[b - 1..b + 7], &window[b + 1..b + 9]);
+            let (up, down) = (&window[b - n..b - n + 8], &window[b + n..b + n + 8]);
+            for u in 0..8 {
                 let (gx, gy) = (right[u] - left[u], down[u] - up[u]);
                 let m = (gx * gx + gy * gy).sqrt();
                 mag[u] = if m < 1e-6 { 0.0 } else { m };
@@ -409,13 +465,13 @@ fn features_with(
         }
         let d = &mut out[i * len..(i + 1) * len];
         for (c, hist) in d.chunks_exact_mut(BINS).enumerate() {
-            let (rows, cols) = (c / desc.cells * per_cell, c % desc.cells * per_cell);
+            let (rows, cols) = (c / cells * per_cell, c % cells * per_cell);
             // Each sample votes into the two bins nearest its orientation, split linearly: as
             // one 8-lane step over all the bins (weight 1 − circular distance, floored at 0)
             // rather than two scattered additions, which waited on each other in memory.
             let mut h = [0.0f32; BINS];
-            for v in rows..rows + per_cell {
-                for k in v * grid + cols..v * grid + cols + per_cell {
+            for v in rows + 1..rows + 1 + per_cell {
+                for k in v * n + cols + 1..v * n + cols + 1 + per_cell {
                     let (mag, pos) = (mags[k], bins[k]);
                     for (b, hb) in h.iter_mut().enumerate() {
                         let dist = (pos - b as f32).abs();
@@ -478,50 +534,45 @@ pub fn predict(stage: &Stage, phi: &[f32], delta: &mut [f32; 2 * N_POINTS]) {
         // SAFETY: the CPU has AVX2, checked just above.
         return unsafe { predict_avx2(stage, phi, delta) };
     }
-    predict_with(stage, phi, delta)
+    predict_with(stage, phi, delta, steps, column_dots)
 }
 
-/// [`predict`] compiled for AVX2: the 136 columns of each row in 8-lane steps, the same
-/// additions in the same order (no fused multiply-add), so the result is the same.
+/// [`predict`] compiled for AVX2, the descriptor's steps by [`steps_avx2`] and the columns'
+/// products by [`column_dots_avx2`]: the same integers, so the same result.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 unsafe fn predict_avx2(stage: &Stage, phi: &[f32], delta: &mut [f32; 2 * N_POINTS]) {
-    predict_with(stage, phi, delta)
+    predict_with(
+        stage,
+        phi,
+        delta,
+        // SAFETY (both): AVX2 is enabled here.
+        |phi, q| unsafe { steps_avx2(phi, q) },
+        |q, w, sums| unsafe { column_dots_avx2(q, w, sums) },
+    )
 }
 
 #[inline(always)]
-fn predict_with(stage: &Stage, phi: &[f32], delta: &mut [f32; 2 * N_POINTS]) {
-    let cols = stage.rank();
+fn predict_with(
+    stage: &Stage,
+    phi: &[f32],
+    delta: &mut [f32; 2 * N_POINTS],
+    steps: impl Fn(&[f32], &mut [u8]),
+    dots: impl Fn(&[u8], &[i8], &mut [i32]),
+) {
     let rows = phi.len() - 1;
+    assert_eq!(rows, stage.rows, "descriptor and stage differ in length");
     debug_assert!(rows <= MAX_ROWS);
-    // The rows whose feature is non-zero (a descriptor's empty bins add nothing), listed
-    // without a branch, so the product below has none to mispredict.
-    let mut listed = [0u16; MAX_ROWS];
-    let mut count = 0;
-    for (r, &x) in phi[..rows].iter().enumerate() {
-        listed[count] = r as u16;
-        count += (x != 0.0) as usize;
-    }
-    let listed = &listed[..count];
+    // The descriptor as 7-bit integers, its padding zero.
+    let mut q = [0u8; MAX_ROWS];
+    let q = &mut q[..stage.stride()];
+    steps(&phi[..rows], &mut q[..rows]);
+    let mut sums = [0i32; 2 * N_POINTS];
+    dots(q, &stage.columns, &mut sums[..stage.rank()]);
     let mut acc = [0.0f32; 2 * N_POINTS];
-    let acc = &mut acc[..cols];
-    // Columns in tiles held in registers across all the rows: 40 (the shipped rank), then 8s,
-    // then singles. Each column adds its rows in order whatever the tiling.
-    let mut col = 0;
-    while col + 40 <= cols {
-        accumulate::<40>(&stage.weights, cols, col, phi, listed, acc);
-        col += 40;
-    }
-    while col + 8 <= cols {
-        accumulate::<8>(&stage.weights, cols, col, phi, listed, acc);
-        col += 8;
-    }
-    while col < cols {
-        accumulate::<1>(&stage.weights, cols, col, phi, listed, acc);
-        col += 1;
-    }
-    for (a, s) in acc.iter_mut().zip(&stage.scales) {
-        *a *= s;
+    let acc = &mut acc[..stage.rank()];
+    for ((a, &sum), s) in acc.iter_mut().zip(&sums).zip(&stage.scales) {
+        *a = sum as f32 * (s / PHI_STEPS);
     }
     let constant = phi[rows];
     for (d, b) in delta.iter_mut().zip(&stage.bias) {
@@ -543,26 +594,114 @@ fn predict_with(stage: &Stage, phi: &[f32], delta: &mut [f32; 2 * N_POINTS]) {
     }
 }
 
-/// `acc[col0..col0 + N] = Σ_r phi[r] · W[r, col0..col0 + N]` over the listed rows, in their order.
-#[inline(always)]
-fn accumulate<const N: usize>(
-    weights: &[i8],
-    cols: usize,
-    col0: usize,
-    phi: &[f32],
-    listed: &[u16],
-    acc: &mut [f32],
-) {
-    let mut tile = [0.0f32; N];
-    for &r in listed {
-        let r = r as usize;
-        let x = phi[r];
-        let w: &[i8; N] = weights[r * cols + col0..][..N].try_into().unwrap();
-        for (t, &w) in tile.iter_mut().zip(w) {
-            *t += x * w as f32;
+/// `q[r] = round(phi[r] · PHI_STEPS)`, `phi[r]` clamped to the descriptor's range first.
+fn steps(phi: &[f32], q: &mut [u8]) {
+    for (q, &v) in q.iter_mut().zip(phi) {
+        *q = (v.clamp(0.0, 0.25) * PHI_STEPS + 0.5) as u8;
+    }
+}
+
+/// [`steps`] 32 values at a time: the same arithmetic, so the same integers.
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn steps_avx2(phi: &[f32], q: &mut [u8]) {
+    use std::arch::x86_64::*;
+    assert_eq!(phi.len(), q.len());
+    let blocks = phi.len() / ROW_BLOCK;
+    let (low, high, scale, half) = (
+        _mm256_setzero_ps(),
+        _mm256_set1_ps(0.25),
+        _mm256_set1_ps(PHI_STEPS),
+        _mm256_set1_ps(0.5),
+    );
+    // packs and packus interleave their inputs' 128-bit lanes: put the 4-byte groups back.
+    let order = _mm256_setr_epi32(0, 4, 1, 5, 2, 6, 3, 7);
+    for k in 0..blocks {
+        // SAFETY: 32 values from 32·k lie in both (k < blocks).
+        unsafe {
+            let p = phi.as_ptr().add(ROW_BLOCK * k);
+            // Clamped as f32::clamp does (and a NaN to 0, as `as u8` makes it), then
+            // truncated: the values are not negative.
+            let step = |i: usize| {
+                let v = _mm256_min_ps(_mm256_max_ps(_mm256_loadu_ps(p.add(i)), low), high);
+                _mm256_cvttps_epi32(_mm256_add_ps(_mm256_mul_ps(v, scale), half))
+            };
+            let words = (
+                _mm256_packs_epi32(step(0), step(8)),
+                _mm256_packs_epi32(step(16), step(24)),
+            );
+            let bytes = _mm256_packus_epi16(words.0, words.1);
+            _mm256_storeu_si256(
+                q.as_mut_ptr().add(ROW_BLOCK * k).cast(),
+                _mm256_permutevar8x32_epi32(bytes, order),
+            );
         }
     }
-    acc[col0..col0 + N].copy_from_slice(&tile);
+    let done = ROW_BLOCK * blocks;
+    steps(&phi[done..], &mut q[done..]);
+}
+
+/// `sums[c] = Σ_r q[r] · columns[c · q.len() + r]`.
+fn column_dots(q: &[u8], columns: &[i8], sums: &mut [i32]) {
+    for (sum, w) in sums.iter_mut().zip(columns.chunks_exact(q.len())) {
+        *sum = q.iter().zip(w).map(|(&q, &w)| q as i32 * w as i32).sum();
+    }
+}
+
+/// [`column_dots`] four columns and 32 rows at a time (`q` a whole number of [`ROW_BLOCK`]s
+/// long): the products summed in pairs to 16 bits (`q` under 128, so no pair saturates), then
+/// in fours to 32 bits.
+///
+/// # Safety
+/// The CPU must have AVX2.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn column_dots_avx2(q: &[u8], columns: &[i8], sums: &mut [i32]) {
+    use std::arch::x86_64::*;
+    let n = q.len();
+    assert!(n.is_multiple_of(ROW_BLOCK) && columns.len() >= sums.len() * n);
+    let ones = _mm256_set1_epi16(1);
+    let total = |v: __m256i| {
+        let half = _mm_add_epi32(_mm256_castsi256_si128(v), _mm256_extracti128_si256::<1>(v));
+        let half = _mm_add_epi32(half, _mm_shuffle_epi32::<0b01_00_11_10>(half));
+        _mm_cvtsi128_si32(_mm_add_epi32(
+            half,
+            _mm_shuffle_epi32::<0b00_00_00_01>(half),
+        ))
+    };
+    let dot = |acc: __m256i, a: __m256i, w: *const i8| {
+        // SAFETY: the callers read 32 bytes that lie in a column.
+        let w = unsafe { _mm256_loadu_si256(w.cast()) };
+        _mm256_add_epi32(acc, _mm256_madd_epi16(_mm256_maddubs_epi16(a, w), ones))
+    };
+    let base = columns.as_ptr();
+    let mut c = 0;
+    while c < sums.len() {
+        // Four columns at once where four are left (each row block of q read once for them).
+        let width = if c + 4 <= sums.len() { 4 } else { 1 };
+        let mut acc = [_mm256_setzero_si256(); 4];
+        for k in (0..n).step_by(ROW_BLOCK) {
+            // SAFETY: 32 bytes from k lie in q, and in each of the columns c .. c + width
+            // (the assertion).
+            unsafe {
+                let a = _mm256_loadu_si256(q.as_ptr().add(k).cast());
+                let w = base.add(c * n + k);
+                acc[0] = dot(acc[0], a, w);
+                if width == 4 {
+                    acc[1] = dot(acc[1], a, w.add(n));
+                    acc[2] = dot(acc[2], a, w.add(2 * n));
+                    acc[3] = dot(acc[3], a, w.add(3 * n));
+                }
+            }
+        }
+        for (o, &acc) in sums[c..c + width].iter_mut().zip(&acc) {
+            *o = total(acc);
+        }
+        c += width;
+    }
 }
 
 /// Moves `shape` (image pixels) by a frame-coordinate update.
@@ -918,22 +1057,24 @@ mod tests {
                     spacing,
                     desc,
                     &mut plain,
-                    |i, s, d, c| sample_row_inside(i, s, d, 0, c),
+                    window_inside,
                 );
                 assert_eq!(fast, plain, "spacing {spacing}, scale {scale}, {desc:?}");
                 assert!(fast.iter().all(|v| v.is_finite()) && fast[len - 1] == 1.0);
-                let stage = Stage {
+                let weights: Vec<i8> = (0..desc.rows() * 2 * N_POINTS)
+                    .map(|k| (k % 255) as i8)
+                    .collect();
+                let stage = Stage::new(
                     spacing,
-                    weights: (0..desc.rows() * 2 * N_POINTS)
-                        .map(|k| (k % 255) as i8)
-                        .collect(),
-                    scales: vec![1e-3; 2 * N_POINTS],
-                    basis: None,
-                    bias: vec![0.5; 2 * N_POINTS],
-                };
+                    &weights,
+                    vec![1e-3; 2 * N_POINTS],
+                    None,
+                    vec![0.5; 2 * N_POINTS],
+                );
+                assert_eq!(stage.weights(), weights);
                 let (mut a, mut b) = ([0.0; 2 * N_POINTS], [0.0; 2 * N_POINTS]);
                 predict(&stage, &fast, &mut a);
-                predict_with(&stage, &fast, &mut b);
+                predict_with(&stage, &fast, &mut b, steps, column_dots);
                 assert_eq!(a, b);
                 // Through a basis: the identity's gives the same; a low rank's the same on
                 // every CPU.
@@ -953,36 +1094,42 @@ mod tests {
                 };
                 predict(&identity, &fast, &mut b);
                 assert_eq!(a, b);
-                let rank = 40;
-                let low = Stage {
-                    weights: stage.weights[..desc.rows() * rank].to_vec(),
-                    scales: vec![1e-3; rank],
-                    basis: Some(
-                        (0..rank * 2 * N_POINTS)
-                            .map(|k| (k as f32 * 0.37).sin())
-                            .collect(),
-                    ),
-                    ..stage.clone()
+                // W's first `rank` columns, row-major.
+                let first_columns = |rank: usize| -> Vec<i8> {
+                    weights
+                        .chunks_exact(2 * N_POINTS)
+                        .flat_map(|row| row[..rank].to_vec())
+                        .collect()
                 };
+                let rank = 40;
+                let basis = (0..rank * 2 * N_POINTS)
+                    .map(|k| (k as f32 * 0.37).sin())
+                    .collect();
+                let low = Stage::new(
+                    spacing,
+                    &first_columns(rank),
+                    vec![1e-3; rank],
+                    Some(basis),
+                    vec![0.5; 2 * N_POINTS],
+                );
                 predict(&low, &fast, &mut a);
-                predict_with(&low, &fast, &mut b);
+                predict_with(&low, &fast, &mut b, steps, column_dots);
                 assert_eq!(a, b);
                 assert!(a.iter().all(|v| v.is_finite()));
-                // Every tiling of the columns (40s, 8s, singles) gives the plain product.
+                // Each column is the plain product of the descriptor in steps of 1 / PHI_STEPS
+                // and the column; at full rank the update is it plus the bias.
                 for rank in [136, 40, 27, 3] {
-                    let s = Stage {
-                        scales: vec![1e-3; rank],
-                        weights: stage.weights[..desc.rows() * rank].to_vec(),
-                        basis: None,
-                        ..stage.clone()
-                    };
+                    let w = first_columns(rank);
+                    let s =
+                        Stage::new(spacing, &w, vec![1e-3; rank], None, vec![0.5; 2 * N_POINTS]);
                     predict(&s, &fast, &mut a);
                     for (c, &got) in a[..rank].iter().enumerate() {
-                        let mut sum = 0.0f32;
+                        let mut sum = 0i64;
                         for (r, &x) in fast[..desc.rows()].iter().enumerate() {
-                            sum += x * s.weights[r * rank + c] as f32;
+                            sum += (x * PHI_STEPS).round() as i64 * w[r * rank + c] as i64;
                         }
-                        assert_eq!(got, sum * 1e-3 + 0.5, "rank {rank}, column {c}");
+                        let want = sum as f32 * (1e-3 / PHI_STEPS) + 0.5;
+                        assert_eq!(got, want, "rank {rank}, column {c}");
                     }
                 }
             }
@@ -1069,6 +1216,32 @@ mod tests {
                 // fast_atan2 is within 0.3° of atan2: a vote's split moves by under 1 % of it.
                 assert!(worst < 0.01, "{desc:?}, landmark {i}: off by {worst}");
             }
+        }
+    }
+
+    #[test]
+    fn descriptor_steps_are_the_same_by_blocks_and_one_by_one() {
+        // 70 values (two blocks of 32 and six left over), in range, outside it and NaN.
+        let mut phi: Vec<f32> = (0..70).map(|k| (k as f32 * 0.91).sin() * 0.3).collect();
+        phi[3] = f32::NAN;
+        phi[40] = -0.0;
+        phi[41] = 0.25;
+        let mut want = vec![0u8; 70];
+        steps(&phi, &mut want);
+        assert_eq!(want[3], 0);
+        assert_eq!(want[41], 127);
+        assert!(want.iter().all(|&q| q <= 127));
+        for (q, &v) in want.iter().zip(&phi) {
+            if v.is_finite() {
+                assert_eq!(*q as f32, (v.clamp(0.0, 0.25) * PHI_STEPS).round(), "{v}");
+            }
+        }
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx2") {
+            let mut got = vec![0u8; 70];
+            // SAFETY: the CPU has AVX2, checked just above.
+            unsafe { steps_avx2(&phi, &mut got) };
+            assert_eq!(got, want);
         }
     }
 
