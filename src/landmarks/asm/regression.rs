@@ -85,6 +85,11 @@ const ROW_BLOCK: usize = 32;
 /// 0.001 points.
 const PHI_STEPS: f32 = 127.0 / 0.25;
 
+/// `rows` rounded up to whole blocks of [`ROW_BLOCK`]: the length of a stored column.
+fn padded(rows: usize) -> usize {
+    rows.div_ceil(ROW_BLOCK) * ROW_BLOCK
+}
+
 impl Stage {
     /// A stage from its weights W as 8-bit integers, row-major (descriptor rows) x rank, the
     /// rank being the number of scales.
@@ -97,7 +102,7 @@ impl Stage {
     ) -> Stage {
         let cols = scales.len();
         let rows = weights.len() / cols.max(1);
-        let stride = rows.div_ceil(ROW_BLOCK) * ROW_BLOCK;
+        let stride = padded(rows);
         let mut columns = vec![0i8; cols * stride];
         for (r, row) in weights.chunks_exact(cols.max(1)).enumerate() {
             for (c, &w) in row.iter().enumerate() {
@@ -160,7 +165,7 @@ impl Stage {
 
     /// Length of a stored column.
     fn stride(&self) -> usize {
-        self.rows.div_ceil(ROW_BLOCK) * ROW_BLOCK
+        padded(self.rows)
     }
 }
 
