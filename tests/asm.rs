@@ -2,6 +2,7 @@
 
 use facetrace::eval::metrics::nme;
 use facetrace::gray::GrayImage;
+use facetrace::landmarks::asm::local::LocalOptions;
 use facetrace::landmarks::asm::regression::{Descriptor, Stage};
 use facetrace::landmarks::asm::shape_model::{align, procrustes, ShapeModel};
 use facetrace::landmarks::asm::{search, AsmModel, Mirror, SearchOptions};
@@ -132,12 +133,15 @@ fn version_3_models_read_as_two_by_two_cells_and_odd_layouts_are_rejected() {
     let mut quarters = model.clone();
     let c = quarters.cascade.as_mut().unwrap();
     c.descriptor = Descriptor::QUARTERS;
+    // Version 3 and 4 files have no local step.
+    c.local = None;
     for st in &mut c.stages {
         let mut weights = st.weights();
         weights.resize(Descriptor::QUARTERS.rows() * 136, 3);
         *st = Stage::new(st.spacing, &weights, vec![1e-3; 136], None, st.bias.clone());
     }
-    let v4 = quarters.to_bytes();
+    let v5 = quarters.to_bytes();
+    let v4 = without_local_count(&quarters, &v5);
     let mut v3 = [&v4[..at], &v4[at + 8..]].concat();
     v3[8..12].copy_from_slice(&3u32.to_le_bytes());
     let back = AsmModel::from_bytes(&v3, Path::new("old.ftasm")).unwrap();
@@ -152,6 +156,76 @@ fn version_3_models_read_as_two_by_two_cells_and_odd_layouts_are_rejected() {
     wide[at + 4..at + 8].copy_from_slice(&137u32.to_le_bytes());
     let err = AsmModel::from_bytes(&wide, Path::new("wide.ftasm")).unwrap_err();
     assert!(err.to_string().contains("regression rank 137"), "{err}");
+}
+
+/// Where a model's local step begins in its file (its count of spacings): before the trees'
+/// part (the model's bytes without the trees, less their zero count) and the local step's own
+/// bytes.
+fn local_offset(model: &AsmModel) -> usize {
+    let bare = AsmModel {
+        forest: None,
+        ..model.clone()
+    };
+    let local = model.cascade.as_ref().and_then(|c| c.local.as_ref());
+    let own = local.map_or(4, |l| 4 + 4 * (l.spacings.len() + l.weights.len()));
+    bare.to_bytes().len() - 4 - own
+}
+
+/// `bytes` (a version-5 file of `model`, whose cascade has no local step) as version 4 wrote
+/// it: without the local step's zero count.
+fn without_local_count(model: &AsmModel, bytes: &[u8]) -> Vec<u8> {
+    let at = local_offset(model);
+    assert_eq!(bytes[at..at + 4], [0; 4]);
+    let mut v4 = [&bytes[..at], &bytes[at + 4..]].concat();
+    v4[8..12].copy_from_slice(&4u32.to_le_bytes());
+    v4
+}
+
+#[test]
+fn the_shipped_cascade_ends_with_its_local_step_and_version_4_files_read_without_one() {
+    let model = AsmModel::default_model();
+    let c = model.cascade.as_ref().unwrap();
+    let local = c
+        .local
+        .as_ref()
+        .expect("the shipped cascade has its local step");
+    assert_eq!(local.spacings, LocalOptions::default().spacings);
+    assert_eq!(c.steps(), c.stages.len() + 1);
+
+    let mut bare = model.clone();
+    bare.cascade.as_mut().unwrap().local = None;
+    let v4 = without_local_count(&bare, &bare.to_bytes());
+    let back = AsmModel::from_bytes(&v4, Path::new("v4.ftasm")).unwrap();
+    assert_eq!(back, bare);
+
+    // A spacing of 0, and the local step's weights cut short.
+    let bytes = model.to_bytes();
+    let at = local_offset(&model) + 4;
+    let mut zero = bytes.clone();
+    zero[at..at + 4].copy_from_slice(&0f32.to_le_bytes());
+    let err = AsmModel::from_bytes(&zero, Path::new("zero.ftasm")).unwrap_err();
+    assert!(err.to_string().contains("local step spacing 0"), "{err}");
+    let cut = &bytes[..at + 4 * local.spacings.len() + 100];
+    let err = AsmModel::from_bytes(cut, Path::new("cut.ftasm")).unwrap_err();
+    assert!(err.to_string().contains("truncated"), "{err}");
+}
+
+#[test]
+fn the_local_step_brings_a_search_closer_on_the_mean_face() {
+    // The cascade with and without its last step, from the same displaced start.
+    let model = AsmModel::default_model();
+    let mut bare = model.clone();
+    bare.cascade.as_mut().unwrap().local = None;
+    let (img, truth) = moved_mean_face(1.0, 0.05, Vec2::new(3.0, -2.0));
+    let (min, max) = truth.bbox();
+    let init = model.shape_in_bbox(min, max);
+    let opts = SearchOptions::default();
+    let with = nme(&search(&model, &img, &init, &opts).shape, &truth);
+    let without = nme(&search(&bare, &img, &init, &opts).shape, &truth);
+    assert!(
+        with < without,
+        "with the local step {with:.4}, without {without:.4}"
+    );
 }
 
 #[test]

@@ -77,11 +77,18 @@ pub struct AsmArgs {
     /// An ASM model file (as `train-asm` writes); default: the embedded one.
     #[arg(long, value_name = "FILE")]
     pub asm_model: Option<PathBuf>,
+    /// End the cascade without its local step (landmark by landmark), as it was before it.
+    #[arg(long)]
+    pub no_local: bool,
 }
 
 impl AsmArgs {
     pub fn load(&self) -> facetrace::Result<AsmModel> {
-        AsmModel::load_or_default(self.asm_model.as_deref())
+        let mut model = AsmModel::load_or_default(self.asm_model.as_deref())?;
+        if let Some(c) = model.cascade.as_mut().filter(|_| self.no_local) {
+            c.local = None;
+        }
+        Ok(model)
     }
 }
 

@@ -1,3 +1,4 @@
+use facetrace::landmarks::asm::local::LocalOptions;
 use facetrace::landmarks::asm::regression::Descriptor;
 use facetrace::landmarks::asm::train::{list_faces, train, TrainOptions};
 use facetrace::landmarks::asm::trees::TreeOptions;
@@ -42,6 +43,12 @@ pub struct Args {
     #[arg(long, default_value_t = TrainOptions::default().regression_rank as u64,
           value_parser = clap::value_parser!(u64).range(1..=136))]
     cascade_rank: u64,
+    /// Descriptor spacings of the cascade's last step, landmark by landmark (frame pixels).
+    #[arg(long, value_delimiter = ',', default_values_t = LocalOptions::default().spacings)]
+    local_spacings: Vec<f32>,
+    /// Train the cascade without its last step, landmark by landmark.
+    #[arg(long)]
+    no_local: bool,
     /// Stages of the ensemble of regression trees (0: no trees).
     #[arg(long, default_value_t = TreeOptions::default().stages)]
     tree_stages: usize,
@@ -66,6 +73,10 @@ pub fn run(a: Args) -> anyhow::Result<()> {
             cells: a.cascade_cells as usize,
         },
         regression_rank: a.cascade_rank as usize,
+        regression_local: (!a.no_local).then(|| LocalOptions {
+            spacings: a.local_spacings.clone(),
+            ..LocalOptions::default()
+        }),
         trees: (a.tree_stages > 0).then(|| TreeOptions {
             stages: a.tree_stages,
             trees_per_stage: a.trees,

@@ -2,6 +2,7 @@
 //! pyramid level, a Gaussian model of the normalised grey-level derivative profile along the
 //! contour normal. `train` builds it from annotated faces, `search` fits it to an image.
 
+pub mod local;
 mod model_file;
 pub mod profile;
 pub mod regression;

@@ -2,6 +2,7 @@
 //! the box placement, every profile model, the linear regression cascade and the regression
 //! trees, all little-endian f32/u32 (8-bit integers for the learned weights).
 
+use super::local::LocalStage;
 use super::regression::{Cascade, Descriptor, Stage};
 use super::trees::{Forest, Split, Tree, TreeStage, LEAVES, SPLITS};
 use super::{AsmConfig, AsmModel, BoxPlacement, ProfileModel, ShapeModel};
@@ -12,9 +13,10 @@ use glam::Vec2;
 use std::path::Path;
 
 const MAGIC: &[u8; 8] = b"FTASM\0\0\0";
-/// Version 4 stores the cascade's descriptor layout and the rank of its regressions; version 3
-/// files (2 x 2 cells, full rank, before issue 18's step to 3 x 3) are still read.
-const VERSION: u32 = 4;
+/// Version 5 adds the cascade's local step (its spacings, then its weights); version 4 stores
+/// the cascade's descriptor layout and the rank of its regressions; version 3 files (2 x 2
+/// cells, full rank, before issue 18's step to 3 x 3) are still read.
+const VERSION: u32 = 5;
 const OLDEST_VERSION: u32 = 3;
 
 impl AsmModel {
@@ -62,6 +64,14 @@ impl AsmModel {
                         w.f32s(b);
                     }
                     w.i8s(&st.weights());
+                }
+                match &c.local {
+                    None => w.u32(0),
+                    Some(l) => {
+                        w.u32(l.spacings.len() as u32);
+                        w.f32s(&l.spacings);
+                        w.f32s(&l.weights);
+                    }
                 }
             }
         }
@@ -213,10 +223,16 @@ fn parse(bytes: &[u8]) -> std::result::Result<AsmModel, String> {
             let weights = r.i8s(descriptor.rows() * rank)?;
             stages.push(Stage::new(spacing, &weights, scales, basis, bias));
         }
+        let local = if version < 5 {
+            None
+        } else {
+            parse_local(&mut r, descriptor)?
+        };
         Some(Cascade {
             reference,
             descriptor,
             stages,
+            local,
         })
     };
     let forest = parse_forest(&mut r)?;
@@ -239,6 +255,25 @@ fn parse(bytes: &[u8]) -> std::result::Result<AsmModel, String> {
         placement,
         provenance,
     })
+}
+
+fn parse_local(
+    r: &mut Reader<'_>,
+    descriptor: Descriptor,
+) -> std::result::Result<Option<LocalStage>, String> {
+    let n = r.count("local step spacings", 8, true)?;
+    if n == 0 {
+        return Ok(None);
+    }
+    let spacings = r.f32s(n)?;
+    if let Some(s) = spacings.iter().find(|s| !(s.is_finite() && **s > 0.0)) {
+        return Err(format!("local step spacing {s} is not positive"));
+    }
+    let weights = r.f32s(N_POINTS * 2 * LocalStage::inputs(n, descriptor))?;
+    if weights.iter().any(|w| !w.is_finite()) {
+        return Err("the local step's weights are not all finite".into());
+    }
+    Ok(Some(LocalStage { spacings, weights }))
 }
 
 fn parse_forest(r: &mut Reader<'_>) -> std::result::Result<Option<Forest>, String> {

@@ -3,6 +3,7 @@
 //! Torre 2013). Each stage looks at the image around the current landmarks in a frame normalised
 //! for the current similarity, and predicts the step toward the true shape.
 
+use super::local::{self, LocalOptions, LocalStage};
 use super::shape_model::{align, Similarity};
 use crate::gray::GrayImage;
 use crate::shape::{Shape, N_POINTS};
@@ -175,6 +176,8 @@ pub struct Cascade {
     pub reference: Shape,
     pub descriptor: Descriptor,
     pub stages: Vec<Stage>,
+    /// The last step, landmark by landmark (absent in models before it).
+    pub local: Option<LocalStage>,
 }
 
 /// The image and its 2x pyramid, so descriptors sample at about one source pixel per sample.
@@ -735,7 +738,12 @@ impl Cascade {
         self.run_stages(pyr, init, .., on_stage)
     }
 
-    /// [`Cascade::run_with`] for the stages in `stages` alone.
+    /// Its steps: the stages, then the local step where there is one (step `stages.len()`).
+    pub fn steps(&self) -> usize {
+        self.stages.len() + usize::from(self.local.is_some())
+    }
+
+    /// [`Cascade::run_with`] for the steps in `stages` alone ([`Cascade::steps`]).
     pub fn run_stages(
         &self,
         pyr: &Pyramid,
@@ -764,6 +772,12 @@ impl Cascade {
             apply(&mut shape, &to_frame, &delta);
             on_stage(k, &before, &shape);
         }
+        let last = self.stages.len();
+        if let Some(local) = self.local.as_ref().filter(|_| stages.contains(&last)) {
+            let before = shape;
+            local.refine(pyr, &self.reference, self.descriptor, &mut shape);
+            on_stage(last, &before, &shape);
+        }
         shape
     }
 }
@@ -775,20 +789,34 @@ pub struct Sample<'a> {
     pub current: Shape,
 }
 
+/// How a cascade is learnt.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CascadeOptions {
+    /// Descriptor spacing of each stage (frame pixels).
+    pub spacings: Vec<f32>,
+    /// Ridge penalty relative to the mean feature energy.
+    pub ridge: f32,
+    pub descriptor: Descriptor,
+    /// Directions each stage's regression is reduced to (136: none left out).
+    pub rank: usize,
+    /// The last step, landmark by landmark; None: none.
+    pub local: Option<LocalOptions>,
+}
+
 /// Learns the cascade stage by stage by ridge regression, updating every sample's estimate
-/// with each learned stage before the next (supervised descent). `ridge` scales the penalty
-/// relative to the mean feature energy; a `rank` under 136 reduces each stage's regression to
-/// that many directions ([`reduced_rank`]). Returns the cascade and the mean error (frame pixels)
-/// before and after each stage.
+/// with each learned stage before the next (supervised descent); a rank under 136 reduces each
+/// stage's regression to that many directions ([`reduced_rank`]); then the local step from the
+/// stages' results (`normal` draws its random moves). Returns the cascade and the mean error
+/// (frame pixels) before and after each step.
 pub fn train(
     reference: Shape,
-    descriptor: Descriptor,
-    rank: usize,
+    opts: &CascadeOptions,
     samples: &mut [Sample],
-    spacings: &[f32],
-    ridge: f32,
+    normal: &mut dyn FnMut() -> f32,
     progress: &mut dyn FnMut(usize, usize),
 ) -> (Cascade, Vec<f32>) {
+    let (descriptor, rank, ridge) = (opts.descriptor, opts.rank, opts.ridge);
+    let spacings = &opts.spacings;
     let n = samples.len();
     let features_len = descriptor.features();
     let mut stages = Vec::new();
@@ -846,12 +874,21 @@ pub fn train(
         stages.push(stage);
         progress(si + 1, spacings.len());
     }
+    let local = opts.local.as_ref().map(|lo| {
+        errors.push(mean_error(samples, &reference));
+        let stage = local::train(&reference, descriptor, samples, lo, normal);
+        for s in samples.iter_mut() {
+            stage.refine(s.pyramid, &reference, descriptor, &mut s.current);
+        }
+        stage
+    });
     errors.push(mean_error(samples, &reference));
     (
         Cascade {
             reference,
             descriptor,
             stages,
+            local,
         },
         errors,
     )

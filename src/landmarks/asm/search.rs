@@ -253,7 +253,7 @@ fn search_once(
             first = 1;
         }
         shape = c.run_stages(&pyr, &shape, first.., &mut record);
-        iterations += c.stages.len();
+        iterations += c.steps();
     }
     if let Some(f) = forest {
         let first = iterations;

@@ -1,6 +1,7 @@
 //! ASM training: Procrustes + PCA shape model, per-level per-landmark profile Gaussians, and the
 //! placement of the mean shape in the detector's boxes.
 
+use super::local::LocalOptions;
 use super::trees::{self, TreeOptions};
 use super::{
     profile, regression, AsmConfig, AsmModel, BoxPlacement, FaceFrame, ProfileModel, ShapeModel,
@@ -78,6 +79,8 @@ pub struct TrainOptions {
     pub regression_descriptor: regression::Descriptor,
     /// Directions each regression is reduced to (136: none left out).
     pub regression_rank: usize,
+    /// The cascade's last step, landmark by landmark; None: none.
+    pub regression_local: Option<LocalOptions>,
     /// The ensemble of regression trees, trained to refine the cascade's result; None: none.
     pub trees: Option<TreeOptions>,
 }
@@ -101,7 +104,25 @@ impl Default for TrainOptions {
             // Rank 40 of 136: HELEN 3.78 % (full rank 3.80 %, 24: 3.80 %), the model 2.4 MB
             // instead of 5.1 MB and its search 0.62 ms instead of 0.76 ms.
             regression_rank: 40,
+            regression_local: Some(LocalOptions::default()),
             trees: Some(TreeOptions::default()),
+        }
+    }
+}
+
+impl TrainOptions {
+    /// The cascade's part of the options.
+    fn cascade(&self) -> regression::CascadeOptions {
+        regression::CascadeOptions {
+            spacings: self.regression_spacings.clone(),
+            ridge: self.regression_ridge,
+            descriptor: self.regression_descriptor,
+            rank: self.regression_rank,
+            local: self.regression_local.clone().map(|l| LocalOptions {
+                // The training lists each view's starts together, the detector's first.
+                every: self.regression_starts.max(1),
+                ..l
+            }),
         }
     }
 }
@@ -290,16 +311,14 @@ pub fn train(
     let tree_starts = opts
         .trees
         .as_ref()
-        .map(|_| held_out_cascade_results(reference, &samples, opts));
+        .map(|_| held_out_cascade_results(reference, &samples, opts, &mut rng));
     let mut regression_errors = Vec::new();
     if !opts.regression_spacings.is_empty() {
         let (cascade, errors) = regression::train(
             reference,
-            opts.regression_descriptor,
-            opts.regression_rank,
+            &opts.cascade(),
             &mut samples,
-            &opts.regression_spacings,
-            opts.regression_ridge,
+            &mut || rng.normal(),
             progress,
         );
         model.cascade = Some(cascade);
@@ -347,6 +366,7 @@ fn held_out_cascade_results(
     reference: Shape,
     samples: &[regression::Sample],
     opts: &TrainOptions,
+    rng: &mut SplitMix,
 ) -> Vec<Shape> {
     let mut out: Vec<Shape> = samples.iter().map(|s| s.current).collect();
     if opts.regression_spacings.is_empty() {
@@ -367,11 +387,9 @@ fn held_out_cascade_results(
             .collect();
         let (cascade, _) = regression::train(
             reference,
-            opts.regression_descriptor,
-            opts.regression_rank,
+            &opts.cascade(),
             &mut learn,
-            &opts.regression_spacings,
-            opts.regression_ridge,
+            &mut || rng.normal(),
             &mut |_, _| {},
         );
         for (k, s) in samples.iter().enumerate() {
