@@ -359,7 +359,8 @@ fn a_mirror_averaged_search_gives_the_mirror_image_of_its_result_on_the_mirror_i
 /// The mean face on the shipped 3D head, turned by `yaw_deg` (the synthetic clip's renderer,
 /// no expression), searched from the mean shape in the landmarks' box: the NME per mode.
 /// The bound on the NME at ±40° yaw. Measured with the shipped model, the first stage averaged
-/// with the mirror image's: 3.13 % at +40°, 3.25 % at −40° (with the trees 3.23 %, 3.24 %; a
+/// with the mirror image's and the local step: 3.00 % at +40°, 2.97 % at −40° (with the trees
+/// 2.99 %, 2.80 %; before the local step 3.13 %, 3.25 %, with the trees 3.23 %, 3.24 %; a
 /// single search 3.23 %, 3.20 %; six stages before 3.57 %, 3.36 %; the 2 x 2 cells 4.19 %, 3.11 %; five cascade
 /// stages 4.37 %, 3.46 %; before the turned training faces 4.25 %, 3.37 %); the far
 /// contour is hidden there, and the truth keeps its 3D point where the 300-W annotation (and so
@@ -510,7 +511,8 @@ fn mean_face_turned_in_3d_nme(yaw_deg: f32, opts: &SearchOptions) -> f32 {
 
 /// The bound at ±40°. Measured with the shipped model (trained with faces turned to 30° by
 /// `turn-faces`; the mean face is not among them), the first stage averaged with the mirror
-/// image's: 2.37 % at +40°, 2.07 % at −40° (with the trees 2.36 %, 2.20 %; a single search
+/// image's, and the local step: 2.26 % at +40°, 2.08 % at −40° (with the trees 2.27 %, 2.15 %;
+/// before the local step 2.37 %, 2.07 %, with the trees 2.36 %, 2.20 %; a single search
 /// 2.31 %, 2.08 %; six stages before 2.56 %, 2.57 %; the 2 x 2 cells 3.40 %, 2.55 %; five cascade stages 2.86 %, 2.76 %);
 /// the model trained on the 300-W photos alone: 6.62 %, 4.84 % (6.15 %, 5.38 %).
 const BOUND_TURNED_IN_3D: f32 = 0.03;

@@ -420,7 +420,7 @@ fn broken_asm_model_files() {
         (
             "version_1.ftasm",
             patch(8, &le(1)),
-            "format version 1, this build reads versions 3 to 4",
+            "format version 1, this build reads versions 3 to 5",
         ),
         (
             "version_huge.ftasm",
