@@ -16,6 +16,7 @@ use facetrace::app::clip::ModelSource;
 use facetrace::app::commands::Command;
 use facetrace::app::worker::Input;
 use facetrace::app::{App, AppOptions};
+use facetrace::landmarks::asm::AsmModel;
 use facetrace::pictures::render::{Gpu, GraphicsApi};
 use std::time::{Duration, Instant};
 
@@ -545,6 +546,17 @@ fn teaching_views_step_the_search_morph_the_shape_and_show_the_rank_cut() {
         "the plotted profile did not change"
     );
     assert!(first.level >= second.level);
+    // facetrace's side names the cascade's last step, the local one, where it comes to it.
+    let cascade_stages = AsmModel::default_model().cascade.unwrap().stages.len();
+    h.state_mut().teach.step[1] = cascade_stages;
+    h.step();
+    h.step();
+    assert_eq!(h.state().teach.shown_step(1).unwrap().level, cascade_stages);
+    assert_eq!(
+        h.get_all_by_label_contains("the local step, each landmark moved")
+            .count(),
+        1
+    );
     // Shape modes: moving mode 0's slider moves the drawn shape.
     h.state_mut().teach.tab = Tab::Modes;
     h.step();

@@ -33,6 +33,9 @@ fn the_trace_records_every_step_and_ends_on_the_search_result() {
             trace.first_stage_mirrored,
             opts.mirror == Mirror::FirstStage
         );
+        // The cascade's modes end it with its local step, after its seven stages.
+        let cascade = model.cascade.as_ref().filter(|_| opts.regression);
+        assert_eq!(trace.local_step, cascade.map(|c| c.stages.len()));
         if opts.regression || opts.trees {
             assert_eq!(trace.method, "regression");
             assert!(trace.steps.iter().all(|s| s.landmarks.is_empty()));

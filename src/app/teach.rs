@@ -600,12 +600,14 @@ fn reconstruction_ui(ui: &mut egui::Ui, rec: &Reconstruction, k: usize) {
 
 fn step_label(trace: &SearchTrace, s: &TraceStep) -> String {
     if trace.method == "regression" {
-        let both_ways = if s.level == 0 && trace.first_stage_mirrored {
+        let note = if s.level == 0 && trace.first_stage_mirrored {
             " (run on the image and on its mirror image, the two averaged)"
+        } else if trace.local_step == Some(s.level) {
+            ": the local step, each landmark moved by its own neighbourhood"
         } else {
             ""
         };
-        return format!("stage {} of {}{both_ways}", s.level + 1, trace.steps.len());
+        return format!("stage {} of {}{note}", s.level + 1, trace.steps.len());
     }
     let limits = if s.clamped_modes.is_empty() {
         "no shape parameter at its limit".to_string()

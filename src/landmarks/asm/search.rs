@@ -142,6 +142,7 @@ pub fn search_traced(
         steps: Vec::new(),
         result: Vec::new(),
         first_stage_mirrored: false,
+        local_step: None,
     };
     let result = run_search(model, img, init, opts, Some(&mut trace));
     trace.result = points(&result.shape);
@@ -228,6 +229,9 @@ fn search_once(
         opts.mirror == Mirror::FirstStage && cascade.is_some_and(|c| !c.stages.is_empty());
     if let Some(t) = trace.as_deref_mut() {
         t.first_stage_mirrored = mirrored_first;
+        t.local_step = cascade
+            .filter(|c| c.local.is_some())
+            .map(|c| c.stages.len());
     }
     let mut record = |stage: usize, before: &Shape, after: &Shape| {
         if let Some(t) = trace.as_deref_mut() {

@@ -40,6 +40,9 @@ pub struct SearchTrace {
     /// ([`super::Mirror::FirstStage`]).
     #[serde(default)]
     pub first_stage_mirrored: bool,
+    /// The step that is the cascade's local step, landmark by landmark (None: it has none).
+    #[serde(default)]
+    pub local_step: Option<usize>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

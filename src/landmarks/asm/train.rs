@@ -134,8 +134,8 @@ pub struct TrainReport {
     pub detected: usize,
     /// Variance share of each kept shape mode.
     pub mode_shares: Vec<f64>,
-    /// Mean landmark error of the regression's training starts before each stage and after the
-    /// last, in frame pixels (shape RMS radius 50 px).
+    /// Mean landmark error of the regression's training starts before each step (the stages,
+    /// then the local step) and after the last, in frame pixels (shape RMS radius 50 px).
     pub regression_errors: Vec<f32>,
     /// The same for the trees' training starts.
     pub tree_errors: Vec<f32>,
