@@ -420,7 +420,7 @@ fn broken_asm_model_files() {
         (
             "version_1.ftasm",
             patch(8, &le(1)),
-            "format version 1, this build reads versions 3 to 5",
+            "format version 1, this build reads versions 3 to 6",
         ),
         (
             "version_huge.ftasm",

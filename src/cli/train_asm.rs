@@ -15,6 +15,12 @@ pub struct Args {
     /// Do not add mirrored copies of the faces.
     #[arg(long)]
     no_mirror: bool,
+    /// How far right a mirror image's annotation is put beyond the mirror of the photo's, in
+    /// frame pixels (the face's RMS radius 50), so both follow the annotations' convention
+    /// (300-W's: 1.16; 0: the plain mirror).
+    #[arg(long, default_value_t = TrainOptions::default().mirror_shift,
+          value_parser = mirror_shift)]
+    mirror_shift: f32,
     /// Fraction of the shape variance the PCA keeps.
     #[arg(long, default_value_t = 0.98)]
     keep_variance: f64,
@@ -65,6 +71,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
     let faces = list_faces(&a.dirs)?;
     let mut opts = TrainOptions {
         mirror: !a.no_mirror,
+        mirror_shift: a.mirror_shift,
         keep_variance: a.keep_variance,
         regression_spacings: a.cascade_spacings.clone(),
         regression_starts: a.cascade_starts.max(1),
@@ -156,4 +163,16 @@ fn print_stage_errors(learner: &str, errors: &[f32]) {
         "{learner}: mean training error per stage (frame px, radius 50): {}",
         e.join(" -> ")
     );
+}
+
+/// A mirror shift of at most 8 frame px either way (as a model file holds it).
+fn mirror_shift(s: &str) -> Result<f32, String> {
+    let v: f32 = s.parse().map_err(|e| format!("{s}: {e}"))?;
+    if v.abs() <= 8.0 {
+        Ok(v)
+    } else {
+        Err(format!(
+            "{s}: a mirror shift is at most 8 frame px either way"
+        ))
+    }
 }

@@ -92,13 +92,29 @@ pub struct AsmModel {
     pub cascade: Option<regression::Cascade>,
     /// The ensemble of regression trees (absent in older or profiles-only models).
     pub forest: Option<trees::Forest>,
+    /// How far right a mirror image's annotation was put beyond the mirror of the photo's, in
+    /// frame pixels ([`train::TrainOptions::mirror_shift`]): a result in a mirror image goes
+    /// back through the same mirror ([`AsmModel::annotation_axis`]).
+    pub mirror_shift: f32,
     /// What the model was trained on, in words.
     pub provenance: String,
 }
 
 static DEFAULT_MODEL: &[u8] = include_bytes!("../../../assets/asm68.ftasm");
 
+/// The axis `shape`, annotated by a convention whose mirror is `mirror_shift` frame pixels
+/// right of the geometric one, mirrors about in an image that mirrors about `image_axis`: half
+/// the shift (scaled to the shape's size) right of it, so that mirroring twice is the identity.
+pub fn annotation_axis(image_axis: f32, mirror_shift: f32, shape: &Shape) -> f32 {
+    image_axis + 0.5 * mirror_shift * shape.rms_radius() / regression::FRAME_RADIUS
+}
+
 impl AsmModel {
+    /// [`annotation_axis`] by this model's convention.
+    pub fn annotation_axis(&self, image_axis: f32, shape: &Shape) -> f32 {
+        annotation_axis(image_axis, self.mirror_shift, shape)
+    }
+
     /// The model shipped in `assets/`, embedded in the binary.
     pub fn default_model() -> AsmModel {
         AsmModel::from_bytes(

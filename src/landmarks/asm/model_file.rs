@@ -1,6 +1,7 @@
 //! The ASM model file: magic `FTASM`, a format version, then the configuration, the shape model,
 //! the box placement, every profile model, the linear regression cascade and the regression
-//! trees, all little-endian f32/u32 (8-bit integers for the learned weights).
+//! trees, then the mirror shift, all little-endian f32/u32 (8-bit integers for the learned
+//! weights).
 
 use super::local::LocalStage;
 use super::regression::{Cascade, Descriptor, Stage};
@@ -13,10 +14,11 @@ use glam::Vec2;
 use std::path::Path;
 
 const MAGIC: &[u8; 8] = b"FTASM\0\0\0";
-/// Version 5 adds the cascade's local step (its spacings, then its weights); version 4 stores
+/// Version 6 adds the mirror shift its training used (older files: none); version 5 adds the
+/// cascade's local step (its spacings, then its weights); version 4 stores
 /// the cascade's descriptor layout and the rank of its regressions; version 3 files (2 x 2
 /// cells, full rank, before issue 18's step to 3 x 3) are still read.
-const VERSION: u32 = 5;
+const VERSION: u32 = 6;
 const OLDEST_VERSION: u32 = 3;
 
 impl AsmModel {
@@ -99,6 +101,7 @@ impl AsmModel {
                 }
             }
         }
+        w.f32(self.mirror_shift);
         w.bytes
     }
 
@@ -236,10 +239,18 @@ fn parse(bytes: &[u8]) -> std::result::Result<AsmModel, String> {
         })
     };
     let forest = parse_forest(&mut r)?;
+    let mirror_shift = if version < 6 { 0.0 } else { r.f32()? };
+    // A shift of a few pixels at most is a convention; more would move every mirrored result.
+    if mirror_shift.abs() > 8.0 {
+        return Err(format!(
+            "mirror shift {mirror_shift} frame px (at most 8 either way)"
+        ));
+    }
     r.finish()?;
     Ok(AsmModel {
         cascade,
         forest,
+        mirror_shift,
         config: AsmConfig {
             levels,
             profile_half,

@@ -176,7 +176,7 @@ fn run_search(
     }
     let axis = img.mirror_axis();
     let other = search_once(model, &img.mirrored(), &init.mirrored(axis), opts, None);
-    let shape = averaged_with_mirror(&found.shape, &other.shape, axis);
+    let shape = averaged_with_mirror(model, &found.shape, &other.shape, axis);
     scored(model, img, shape, found.iterations + other.iterations, opts)
 }
 
@@ -252,7 +252,7 @@ fn search_once(
     if let Some(c) = cascade {
         let mut first = 0;
         if mirrored_first {
-            shape = mirror_averaged_first_stage(c, &pyr, &shape);
+            shape = mirror_averaged_first_stage(model, c, &pyr, &shape);
             record(0, init, &shape);
             first = 1;
         }
@@ -269,22 +269,28 @@ fn search_once(
     scored(model, img, shape, iterations, opts)
 }
 
-/// The cascade's first stage from `init` in `img` (its pyramid `pyr`) and in its mirror image,
-/// the two results averaged ([`Mirror::FirstStage`]).
-fn mirror_averaged_first_stage(c: &Cascade, pyr: &Pyramid, init: &Shape) -> Shape {
+/// The cascade's first stage (of `model`) from `init` in `img` (its pyramid `pyr`) and in its
+/// mirror image, the two results averaged ([`Mirror::FirstStage`]).
+fn mirror_averaged_first_stage(
+    model: &AsmModel,
+    c: &Cascade,
+    pyr: &Pyramid,
+    init: &Shape,
+) -> Shape {
     // Only the level the stage reads is mirrored.
     let scale = frame_of(init, &c.reference).scale();
     let (mirrored, axis) = pyr.mirrored_level(c.stages[0].spacing / scale);
     let shape = c.run_stages(pyr, init, 0..1, &mut |_, _, _| {});
     let other = c.run_stages(&mirrored, &init.mirrored(axis), 0..1, &mut |_, _, _| {});
-    averaged_with_mirror(&shape, &other, axis)
+    averaged_with_mirror(model, &shape, &other, axis)
 }
 
 /// The mean of `shape` and `in_mirror` (a result in the image mirrored about `axis`) mirrored
-/// back.
-fn averaged_with_mirror(shape: &Shape, in_mirror: &Shape, axis: f32) -> Shape {
+/// back by the model's annotation convention ([`AsmModel::annotation_axis`]).
+fn averaged_with_mirror(model: &AsmModel, shape: &Shape, in_mirror: &Shape, axis: f32) -> Shape {
+    let back = in_mirror.mirrored(model.annotation_axis(axis, in_mirror));
     let mut out = *shape;
-    for (p, q) in out.0.iter_mut().zip(in_mirror.mirrored(axis).0) {
+    for (p, q) in out.0.iter_mut().zip(back.0) {
         *p = 0.5 * (*p + q);
     }
     out

@@ -4,7 +4,8 @@
 use super::local::LocalOptions;
 use super::trees::{self, TreeOptions};
 use super::{
-    profile, regression, AsmConfig, AsmModel, BoxPlacement, FaceFrame, ProfileModel, ShapeModel,
+    annotation_axis, profile, regression, AsmConfig, AsmModel, BoxPlacement, FaceFrame,
+    ProfileModel, ShapeModel,
 };
 use crate::error::{Error, Result};
 use crate::gray::GrayImage;
@@ -65,6 +66,15 @@ pub struct TrainOptions {
     pub config: AsmConfig,
     /// Add the mirror image of every face (with the point order mirrored).
     pub mirror: bool,
+    /// How far right a mirror image's annotation is put beyond the mirror of the photo's, in
+    /// frame pixels (the face's RMS radius being [`regression::FRAME_RADIUS`]). 300-W's points
+    /// are not placed mirror-symmetrically: a model that learnt from the plain mirrors put
+    /// HELEN's training faces' points 0.72 % of the eyes' distance (0.85 px, 0.58 frame px)
+    /// left of their annotations (along the eyes' line, 118 faces; dlib's shipped model leaves
+    /// the test faces' 0.86 px left), a bias the regressions cannot learn since it flips
+    /// between a face and its mirror. Shifting the mirrors' annotations by twice that makes
+    /// both follow the photos' convention.
+    pub mirror_shift: f32,
     /// Fraction of shape variance the PCA keeps.
     pub keep_variance: f64,
     /// Ridge added to each profile covariance, as a fraction of its mean diagonal.
@@ -90,6 +100,7 @@ impl Default for TrainOptions {
         TrainOptions {
             config: AsmConfig::default(),
             mirror: true,
+            mirror_shift: 1.16,
             keep_variance: 0.98,
             ridge: 0.05,
             // A seventh, finest stage: HELEN 3.78 → 3.67 %, the demo's NME 3.03 → 2.86 %, franck's
@@ -240,11 +251,16 @@ pub fn train(
         if opts.mirror {
             let m = views[0].0.mirrored();
             let axis = views[0].0.mirror_axis();
+            // The detector's box is mirrored as the image is; the annotation by 300-W's
+            // convention.
             let mirrored_box = found.map(|b| FaceBox {
                 x: 2.0 * axis - b.x - b.width,
                 ..b
             });
-            views.push((m, face.shape.mirrored(axis), mirrored_box));
+            let shape = face
+                .shape
+                .mirrored(annotation_axis(axis, opts.mirror_shift, &face.shape));
+            views.push((m, shape, mirrored_box));
         }
         for (img, shape, found) in views {
             let shape = &shape;
@@ -298,6 +314,7 @@ pub fn train(
         placement,
         cascade: None,
         forest: None,
+        mirror_shift: if opts.mirror { opts.mirror_shift } else { 0.0 },
         provenance: provenance.to_string(),
     };
     let seconds_faces = start.elapsed().as_secs_f64();
