@@ -2,6 +2,7 @@ use facetrace::landmarks::asm::local::LocalOptions;
 use facetrace::landmarks::asm::regression::Descriptor;
 use facetrace::landmarks::asm::train::{list_faces, train, TrainOptions};
 use facetrace::landmarks::asm::trees::TreeOptions;
+use facetrace::landmarks::asm::MAX_MIRROR_SHIFT;
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
@@ -165,14 +166,14 @@ fn print_stage_errors(learner: &str, errors: &[f32]) {
     );
 }
 
-/// A mirror shift of at most 8 frame px either way (as a model file holds it).
+/// A mirror shift a model file can hold ([`MAX_MIRROR_SHIFT`]).
 fn mirror_shift(s: &str) -> Result<f32, String> {
     let v: f32 = s.parse().map_err(|e| format!("{s}: {e}"))?;
-    if v.abs() <= 8.0 {
+    if v.abs() <= MAX_MIRROR_SHIFT {
         Ok(v)
     } else {
         Err(format!(
-            "{s}: a mirror shift is at most 8 frame px either way"
+            "{s}: a mirror shift is at most {MAX_MIRROR_SHIFT} frame px either way"
         ))
     }
 }

@@ -100,6 +100,10 @@ pub struct AsmModel {
     pub provenance: String,
 }
 
+/// The largest mirror shift either way, frame pixels: a few at most is a convention; more would
+/// move every mirrored result.
+pub const MAX_MIRROR_SHIFT: f32 = 8.0;
+
 static DEFAULT_MODEL: &[u8] = include_bytes!("../../../assets/asm68.ftasm");
 
 /// The axis `shape`, annotated by a convention whose mirror is `mirror_shift` frame pixels

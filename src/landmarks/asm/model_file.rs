@@ -6,7 +6,7 @@
 use super::local::LocalStage;
 use super::regression::{Cascade, Descriptor, Stage};
 use super::trees::{Forest, Split, Tree, TreeStage, LEAVES, SPLITS};
-use super::{AsmConfig, AsmModel, BoxPlacement, ProfileModel, ShapeModel};
+use super::{AsmConfig, AsmModel, BoxPlacement, ProfileModel, ShapeModel, MAX_MIRROR_SHIFT};
 use crate::error::{Error, Result};
 use crate::io::binio::{Reader, Writer};
 use crate::shape::{Shape, N_POINTS};
@@ -240,10 +240,9 @@ fn parse(bytes: &[u8]) -> std::result::Result<AsmModel, String> {
     };
     let forest = parse_forest(&mut r)?;
     let mirror_shift = if version < 6 { 0.0 } else { r.f32()? };
-    // A shift of a few pixels at most is a convention; more would move every mirrored result.
-    if mirror_shift.abs() > 8.0 {
+    if mirror_shift.abs() > MAX_MIRROR_SHIFT {
         return Err(format!(
-            "mirror shift {mirror_shift} frame px (at most 8 either way)"
+            "mirror shift {mirror_shift} frame px (at most {MAX_MIRROR_SHIFT} either way)"
         ));
     }
     r.finish()?;
